@@ -1,0 +1,146 @@
+//! The phytac gRPC service.
+//!
+//! `phytac-server` serves the three decisions of the Phy-Tac method: which
+//! grasp pose to take ([`ranking`], RankGrasps), what the tactile image of the
+//! force-optimal stable grasp looks like (PredictTactileGoal) and how far to
+//! close the gripper frame by frame (ServoStep). [`serve`] runs the service
+//! with the standard health and reflection services beside it; [`service`]
+//! holds the thin handlers; the physics and numerics live in plain-Rust
+//! modules the handlers call.
+
+pub mod config;
+pub mod ranking;
+pub mod service;
+pub mod wire;
+
+use std::{future::Future, time::Duration};
+
+use phytac_proto::v1::phytac_server::PhytacServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::ServingStatus;
+use tower::{limit::GlobalConcurrencyLimitLayer, ServiceBuilder};
+
+pub use config::Config;
+pub use service::PhytacService;
+
+/// Errors that stop the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The reflection service could not read the descriptor sets.
+    #[error("building the reflection service: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The transport failed (accepting connections, HTTP/2).
+    #[error("serving: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Serves phytac on `listener` until `shutdown` completes, then reports
+/// NOT_SERVING on the health service, stops accepting connections, lets
+/// in-flight calls and streams drain for up to `config.shutdown_grace()`, and
+/// returns.
+pub async fn serve(
+    config: &Config,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<PhytacServer<PhytacService>>().await;
+    health.set_service_status("", ServingStatus::Serving).await;
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(phytac_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(phytac_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+
+    let phytac = PhytacServer::new(PhytacService::new())
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+
+    let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
+    let reporter = health.clone();
+    let on_shutdown = async move {
+        shutdown.await;
+        tracing::info!("shutdown requested: reporting NOT_SERVING and draining");
+        reporter
+            .set_not_serving::<PhytacServer<PhytacService>>()
+            .await;
+        reporter
+            .set_service_status("", ServingStatus::NotServing)
+            .await;
+        let _ = drain_tx.send(true);
+    };
+
+    let router = tonic::transport::Server::builder()
+        .timeout(config.request_timeout())
+        .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
+        .layer(
+            ServiceBuilder::new()
+                .load_shed()
+                .layer(GlobalConcurrencyLimitLayer::new(
+                    config.max_concurrent_calls,
+                )),
+        )
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(phytac);
+
+    let serving =
+        router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), on_shutdown);
+    let grace = config.shutdown_grace();
+    let deadline = async move {
+        let mut rx = drain_rx;
+        while !*rx.borrow() {
+            if rx.changed().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        }
+        tokio::time::sleep(grace).await;
+    };
+    tokio::select! {
+        result = serving => result?,
+        () = deadline => tracing::warn!(grace_s = grace.as_secs_f64(), "drain time over: closing remaining streams"),
+    }
+    Ok(())
+}
+
+/// Completes on SIGTERM or Ctrl-C (SIGINT).
+pub async fn termination_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!("cannot listen for Ctrl-C: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+}
+
+/// Binds `config.listen`, with a clear error when the port is taken.
+pub async fn bind(config: &Config) -> std::io::Result<TcpListener> {
+    TcpListener::bind(config.listen).await
+}
+
+/// How long a test or embedding caller should wait for the server to accept.
+pub const STARTUP_HINT: Duration = Duration::from_secs(5);

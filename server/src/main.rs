@@ -1,0 +1,25 @@
+//! `phytac-server`: parses the configuration and runs the service.
+
+use anyhow::Context;
+use clap::Parser;
+use phytac_server::Config;
+use tracing_subscriber::EnvFilter;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let config = Config::parse();
+    let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&config.log))?;
+    tracing_subscriber::fmt().with_env_filter(filter).init();
+    let listener = phytac_server::bind(&config)
+        .await
+        .with_context(|| format!("cannot listen on {}", config.listen))?;
+    tracing::info!(
+        addr = %listener.local_addr()?,
+        max_message_bytes = config.max_message_bytes,
+        max_concurrent_calls = config.max_concurrent_calls,
+        "phytac-server listening"
+    );
+    phytac_server::serve(&config, listener, phytac_server::termination_signal()).await?;
+    tracing::info!("phytac-server stopped");
+    Ok(())
+}

@@ -123,11 +123,26 @@ impl RgbImage {
     }
 }
 
-/// The viridis colour map at `t ∈ [0, 1]` (clamped), as 8-bit RGB.
-///
-/// A degree-6 polynomial fit of matplotlib's viridis (max error below one
-/// 8-bit level), so no 256-entry table is needed. O(1).
+/// The viridis colour map at `t ∈ [0, 1]` (clamped), as 8-bit RGB, from a
+/// 1024-entry table built once (O(1), a few ns).
 pub fn viridis(t: f64) -> [u8; 3] {
+    static TABLE: std::sync::OnceLock<Vec<[u8; 3]>> = std::sync::OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        (0..1024)
+            .map(|i| viridis_exact(f64::from(i) / 1023.0))
+            .collect()
+    });
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    table[(t * 1023.0 + 0.5) as usize]
+}
+
+/// The viridis colour map evaluated directly: a degree-6 polynomial fit of
+/// matplotlib's viridis (max error below one 8-bit level).
+pub fn viridis_exact(t: f64) -> [u8; 3] {
     const C: [[f64; 3]; 7] = [
         [
             0.277_727_327_223_417_7,

@@ -17,7 +17,7 @@ use std::{future::Future, time::Duration};
 
 use phytac_proto::v1::phytac_server::PhytacServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::codegen::http;
 use tonic_health::ServingStatus;
 use tower::{limit::GlobalConcurrencyLimitLayer, ServiceBuilder};
 
@@ -77,9 +77,14 @@ pub async fn serve(
 
     let router = tonic::transport::Server::builder()
         .timeout(config.request_timeout())
+        // Large windows: a 20,000-point cloud is 240 kB, a depth-image answer
+        // several hundred; the 64 kB default costs a round trip per window.
+        .initial_stream_window_size(4 << 20)
+        .initial_connection_window_size(8 << 20)
         .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
         .layer(
             ServiceBuilder::new()
+                .map_response(oversize_is_resource_exhausted)
                 .load_shed()
                 .layer(GlobalConcurrencyLimitLayer::new(
                     config.max_concurrent_calls,
@@ -90,8 +95,13 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(phytac);
 
-    let serving =
-        router.serve_with_incoming_shutdown(TcpListenerStream::new(listener), on_shutdown);
+    // Nagle's algorithm on the server's writes meets the client's delayed
+    // ACK and stalls multi-segment responses by up to 40 ms: measured 26 ms
+    // against 4 ms of work for a 4-candidate RankGrasps before this.
+    let incoming = tonic::transport::server::TcpIncoming::from(listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(Some(Duration::from_secs(60)));
+    let serving = router.serve_with_incoming_shutdown(incoming, on_shutdown);
     let grace = config.shutdown_grace();
     let deadline = async move {
         let mut rx = drain_rx;
@@ -107,6 +117,26 @@ pub async fn serve(
         () = deadline => tracing::warn!(grace_s = grace.as_secs_f64(), "drain time over: closing remaining streams"),
     }
     Ok(())
+}
+
+/// tonic's codec answers a request message over the size limit with
+/// OUT_OF_RANGE; the gRPC status-code guide names RESOURCE_EXHAUSTED for it,
+/// which is what clients retry-classify as "too big". The status of a
+/// refused unary call travels in the headers of a trailers-only response, so
+/// it is corrected there, for exactly that message and nothing else.
+fn oversize_is_resource_exhausted(
+    mut resp: http::Response<tonic::body::Body>,
+) -> http::Response<tonic::body::Body> {
+    let headers = resp.headers_mut();
+    let oversize = headers.get("grpc-status").is_some_and(|v| v == "11")
+        && headers
+            .get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            .is_some_and(|m| m.contains("message%20length%20too%20large"));
+    if oversize {
+        headers.insert("grpc-status", http::HeaderValue::from_static("8"));
+    }
+    resp
 }
 
 /// Completes on SIGTERM or Ctrl-C (SIGINT).

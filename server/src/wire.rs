@@ -37,7 +37,7 @@ fn vec3(v: &Option<pb::Vec3>, field: &str) -> Result<Vector3<f64>, RankError> {
 }
 
 fn packed_points(values: &[f32], field: &str) -> Result<Vec<Point3<f64>>, RankError> {
-    if values.len() % 3 != 0 {
+    if !values.len().is_multiple_of(3) {
         return Err(RankError::invalid(
             field,
             format!(
@@ -75,7 +75,7 @@ pub fn rank_input(req: &pb::RankGraspsRequest) -> Result<RankInput, RankError> {
         Some(pb::object_geometry::Shape::Mesh(m)) => {
             let vertices =
                 packed_points(&m.vertices, "vertices").map_err(|e| e.within("object.mesh"))?;
-            if m.indices.len() % 3 != 0 {
+            if !m.indices.len().is_multiple_of(3) {
                 return Err(RankError::invalid(
                     "object.mesh.indices",
                     format!("{} indices is not a multiple of 3", m.indices.len()),

@@ -72,7 +72,7 @@ impl<'a> KdTree<'a> {
                     if best.len() < k {
                         insert_sorted(best, (d2, idx));
                     } else if d2 < best[k - 1].0 {
-                        best.pop();
+                        best.truncate(k - 1);
                         insert_sorted(best, (d2, idx));
                     }
                 }
@@ -98,9 +98,16 @@ impl<'a> KdTree<'a> {
     }
 }
 
+/// Insertion into a short sorted list; a hand loop, because `Vec::insert`'s
+/// memmove call dominated queries with k ≈ 16.
 fn insert_sorted(best: &mut Vec<(f64, u32)>, item: (f64, u32)) {
-    let pos = best.partition_point(|b| b.0 <= item.0);
-    best.insert(pos, item);
+    best.push(item);
+    let mut i = best.len() - 1;
+    while i > 0 && best[i - 1].0 > item.0 {
+        best[i] = best[i - 1];
+        i -= 1;
+    }
+    best[i] = item;
 }
 
 fn build_node(

@@ -180,36 +180,34 @@ pub fn rank(
     order.sort_by(|&a, &b| candidates[b].score.total_cmp(&candidates[a].score));
     order.truncate(n);
 
-    let mut ranked: Vec<RankedCandidate> = order
-        .into_iter()
-        .map(|index| {
-            let grasp = candidates[index];
-            let fingers = patch::grasp_patches(
-                cloud.points(),
-                cloud.normals(),
-                &grasp,
-                &params.pad,
-                &params.patch,
-            );
-            let in_contact = fingers.iter().all(FingerPatch::in_contact);
-            let [l, r] = [&fingers[0].terms, &fingers[1].terms];
-            let raw = Terms {
-                s_rough: 0.5 * (l.s_rough + r.s_rough),
-                c_n: 0.5 * (l.c_n + r.c_n),
-                u_c: 0.5 * (l.u_c + r.u_c),
-            };
-            RankedCandidate {
-                index,
-                grasp,
-                w_p: f64::INFINITY,
-                f: 0.0,
-                raw,
-                normalized: Terms::default(),
-                fingers,
-                in_contact,
-            }
-        })
-        .collect();
+    let score_one = |index: usize| {
+        let grasp = candidates[index];
+        let fingers = patch::grasp_patches(
+            cloud.points(),
+            cloud.normals(),
+            &grasp,
+            &params.pad,
+            &params.patch,
+        );
+        let in_contact = fingers.iter().all(FingerPatch::in_contact);
+        let [l, r] = [&fingers[0].terms, &fingers[1].terms];
+        let raw = Terms {
+            s_rough: 0.5 * (l.s_rough + r.s_rough),
+            c_n: 0.5 * (l.c_n + r.c_n),
+            u_c: 0.5 * (l.u_c + r.u_c),
+        };
+        RankedCandidate {
+            index,
+            grasp,
+            w_p: f64::INFINITY,
+            f: 0.0,
+            raw,
+            normalized: Terms::default(),
+            fingers,
+            in_contact,
+        }
+    };
+    let mut ranked = parallel_map(&order, score_one);
 
     let contacting: Vec<usize> = (0..ranked.len())
         .filter(|&i| ranked[i].in_contact)
@@ -234,6 +232,37 @@ pub fn rank(
             .then(b.grasp.score.total_cmp(&a.grasp.score))
     });
     Ok(ranked)
+}
+
+/// Maps `f` over `items` on up to `available_parallelism` scoped threads,
+/// keeping order. Candidates are independent and each costs about a
+/// millisecond, so a request's latency drops with the cores; a thread spawn
+/// costs ~20 µs, so one item runs inline.
+fn parallel_map<T: Send>(items: &[usize], f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(items.len());
+    if threads <= 1 {
+        return items.iter().map(|&i| f(i)).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let f = &f;
+        let handles: Vec<_> = items
+            .chunks(chunk)
+            .map(|part| scope.spawn(move || part.iter().map(|&i| f(i)).collect::<Vec<T>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| match h.join() {
+                Ok(v) => v,
+                // A panic in scoring is a bug; re-raise it on this thread so
+                // the blocking task reports it instead of losing candidates.
+                Err(p) => std::panic::resume_unwind(p),
+            })
+            .collect()
+    })
 }
 
 /// The combination of DESIGN §6 for one candidate.

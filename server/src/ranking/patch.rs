@@ -257,7 +257,10 @@ fn finger_patch(
         };
         sum_cn += n_z.abs();
         sum_var2 += local.surface_variation * local.surface_variation;
-        if let Some(&(d2, _)) = scratch.get(1) {
+        // The distance to the 6th neighbour: a disc that holds a few points
+        // however irregular the sampling (nearest-neighbour distances of
+        // random samples are half their mean spacing, which leaves holes).
+        if let Some(&(d2, _)) = scratch.get(6.min(scratch.len() - 1)) {
             spacing.push(d2.sqrt());
         }
     }
@@ -294,12 +297,13 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 /// Shepard (inverse-square-distance) interpolation of the patch's gaps onto
-/// the pixel grid, each point reaching 1.5 point spacings (at least one
-/// pixel): holes between scan points are filled, the patch's outline kept.
+/// the pixel grid, each point reaching its typical 6th-neighbour distance (at
+/// least one pixel): holes between scan points are filled, the patch's
+/// outline kept.
 fn splat_depth(depth: &mut DepthMap, pts: &[Point3<f64>], z_min: f64, spacing: f64, pad: &Pad) {
     let (w, h) = (depth.width as usize, depth.height as usize);
     let (px, py) = (depth.pixel_width, depth.pixel_height);
-    let radius = (1.5 * spacing).max(px.max(py));
+    let radius = spacing.max(px.max(py));
     let (rx, ry) = ((radius / px).ceil() as isize, (radius / py).ceil() as isize);
     let mut acc = vec![0.0f64; w * h];
     let mut wsum = vec![0.0f64; w * h];
@@ -326,6 +330,42 @@ fn splat_depth(depth: &mut DepthMap, pts: &[Point3<f64>], z_min: f64, spacing: f
     for ((g, a), s) in depth.gap.iter_mut().zip(&acc).zip(&wsum) {
         if *s > 0.0 {
             *g = (a / s) as f32;
+        }
+    }
+    close_pinholes(&mut depth.gap, w, h);
+}
+
+/// Fills empty pixels that are surrounded (at least 6 of 8 neighbours set)
+/// with their neighbours' mean: random surface samples leave rare Poisson
+/// gaps wider than any fixed splat radius, which would read as pinholes in
+/// the contact. The patch's outline has at most 5 set neighbours and stays.
+fn close_pinholes(gap: &mut [f32], w: usize, h: usize) {
+    let src = gap.to_vec();
+    for row in 1..h.saturating_sub(1) {
+        for col in 1..w.saturating_sub(1) {
+            if src[row * w + col] >= 0.0 {
+                continue;
+            }
+            let (mut n, mut sum) = (0, 0.0f32);
+            for (dr, dc) in [
+                (-1, -1),
+                (-1, 0),
+                (-1, 1),
+                (0, -1),
+                (0, 1),
+                (1, -1),
+                (1, 0),
+                (1, 1),
+            ] {
+                let v = src[(row as isize + dr) as usize * w + (col as isize + dc) as usize];
+                if v >= 0.0 {
+                    n += 1;
+                    sum += v;
+                }
+            }
+            if n >= 6 {
+                gap[row * w + col] = sum / n as f32;
+            }
         }
     }
 }

@@ -1,0 +1,70 @@
+//! An in-process phytac server on a loopback port, for commands run without
+//! `--server` and for end-to-end tests.
+
+use std::net::SocketAddr;
+
+use phytac_server::Config;
+use tokio::{sync::oneshot, task::JoinHandle};
+
+/// A server running on this process's runtime. Dropping it without
+/// [`InProcessServer::shutdown`] aborts it.
+pub struct InProcessServer {
+    addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<JoinHandle<Result<(), phytac_server::ServeError>>>,
+}
+
+impl InProcessServer {
+    /// Binds 127.0.0.1 on a free port and serves with `config` (its `listen`
+    /// is ignored).
+    pub async fn start(config: Config) -> std::io::Result<Self> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (tx, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            phytac_server::serve(&config, listener, async {
+                let _ = rx.await;
+            })
+            .await
+        });
+        Ok(Self {
+            addr,
+            stop: Some(tx),
+            task: Some(task),
+        })
+    }
+
+    /// Starts with the default configuration.
+    pub async fn start_default() -> std::io::Result<Self> {
+        Self::start(Config::with_listen(SocketAddr::from(([127, 0, 0, 1], 0)))).await
+    }
+
+    /// The bound address.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// `http://addr`, for a tonic client.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Requests shutdown and waits for the server to drain and stop.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(task) = self.task.take() {
+            task.await??;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for InProcessServer {
+    fn drop(&mut self) {
+        if let Some(task) = self.task.take() {
+            task.abort();
+        }
+    }
+}

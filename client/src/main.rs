@@ -51,18 +51,80 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Generate the simulated physics-conditioned data set (DESIGN §4).
+    Dataset {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Master seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Tactile image size, WxH (native 400x700).
+        #[arg(long, default_value = "100x175", value_parser = parse_resolution)]
+        resolution: (u32, u32),
+        /// Objects: library names (e.g. Apple Screw1) or object files
+        /// (`key = value`, see the docs of ObjectSpec::from_file). Default:
+        /// the 34-object library.
+        #[arg(long, num_args = 1..)]
+        objects: Vec<String>,
+        /// Stable grasps in all.
+        #[arg(long, default_value_t = 306)]
+        grasps: usize,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Render a simulated screw frame beside a real frame of the sample.
+    Compare {
+        /// Output folder.
+        #[arg(long, default_value = "out/compare")]
+        out: PathBuf,
+        /// The real sample (folder holding Tool/Screw1).
+        #[arg(
+            long,
+            env = "PHYTAC_SAMPLE_DIR",
+            default_value = "../shared/data/phy-tac-sample"
+        )]
+        sample: PathBuf,
+    },
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or("expected WxH, e.g. 100x175")?;
+    let w: u32 = w.parse().map_err(|_| format!("bad width {w:?}"))?;
+    let h: u32 = h.parse().map_err(|_| format!("bad height {h:?}"))?;
+    if !(8..=2048).contains(&w) || !(8..=2048).contains(&h) {
+        return Err("width and height must lie in 8..=2048".into());
+    }
+    Ok((w, h))
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Dataset {
+            out,
+            seed,
+            resolution,
+            objects,
+            grasps,
+            threads,
+        } => phytac_client::commands::dataset(&out, seed, resolution, &objects, grasps, threads),
+        Command::Compare { out, sample } => phytac_client::commands::compare(&out, &sample),
+        command => tokio::runtime::Runtime::new()?.block_on(run_rpc(cli.server, command)),
+    }
+}
+
+async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .init();
-    let cli = Cli::parse();
-    let local = match &cli.server {
+    let local = match &server {
         Some(_) => None,
         None => Some(
             InProcessServer::start_default()
@@ -70,8 +132,7 @@ async fn main() -> anyhow::Result<()> {
                 .context("starting the in-process server")?,
         ),
     };
-    let url = cli
-        .server
+    let url = server
         .clone()
         .or_else(|| local.as_ref().map(InProcessServer::url))
         .unwrap_or_default();
@@ -80,7 +141,7 @@ async fn main() -> anyhow::Result<()> {
         .with_context(|| format!("connecting to {url}"))?
         .max_decoding_message_size(256 << 20)
         .max_encoding_message_size(256 << 20);
-    match cli.command {
+    match command {
         Command::Rank {
             mesh,
             scale,
@@ -125,6 +186,9 @@ async fn main() -> anyhow::Result<()> {
                     dir.display()
                 );
             }
+        }
+        Command::Dataset { .. } | Command::Compare { .. } => {
+            anyhow::bail!("this command runs locally, without a server")
         }
     }
     if let Some(server) = local {

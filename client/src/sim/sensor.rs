@@ -1,0 +1,367 @@
+//! The GelSight-style tactile sensor: the object's height field under the
+//! pad, the gel's deformation, and the rendered difference image.
+//!
+//! Optical model (after Taxim, Si & Yuan 2022, and gelsight_simulation,
+//! Gomes et al. 2021): the gel surface takes the local indentation where the
+//! object presses and relaxes smoothly around it (a pyramid of Gaussian
+//! smoothings, each max-ed with the raw indentation so the gel stays on the
+//! object where it touches); its surface normals are lit by red, green and
+//! blue lights 120° apart at a grazing elevation (Lambert); the image of the
+//! flat gel is subtracted and a grey offset, a slowly varying residual and
+//! per-pixel noise are added — the difference images of the real data set.
+
+use nalgebra::{Point3, Vector3};
+use parry3d_f64::{
+    query::{Ray, RayCast},
+    shape::TriMesh,
+};
+
+use phytac_models::RgbImage;
+use phytac_server::ranking::grasp::FingerFrame;
+
+/// Sensor constants. Every default is stated with its source.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorParams {
+    /// Pad width (across the finger), mm. 20 mm: the 4:7 aspect of the
+    /// sensor's 400 × 700 image; the size class of GelSight-type pads (TACTO's
+    /// gel is 20 × 30 mm).
+    pub pad_width: f64,
+    /// Pad height (along the finger), mm. 35 mm.
+    pub pad_height: f64,
+    /// Image width, px. Native 400; the data-set default is 100 (one quarter:
+    /// the goal model works well below native resolution, and a 16× smaller
+    /// frame keeps a 300-grasp data set within minutes and a few hundred MB).
+    pub width: u32,
+    /// Image height, px. Native 700; default 175.
+    pub height: u32,
+    /// Gel thickness, mm. 3 mm, typical of GelSight elastomers.
+    pub gel_thickness: f64,
+    /// Gel Winkler modulus (pressure per mm of indentation), N/mm³. 0.05:
+    /// E ≈ 0.15 MPa over the 3 mm layer, the soft silicones (Shore 00-20 to
+    /// 00-30 class) tactile gels are cast from. It puts a 20 mm sphere
+    /// pressed 0.5 mm at k·π·R·d² = 0.8 N; Taxim's GelSight calibration
+    /// reads 4.68 N at 0.50 mm for its (unstated) indenter, so this gel is at
+    /// the soft end of the range — chosen so the light objects of the data
+    /// set (20–60 g, slip forces of 0.1–1 N) leave imprints at all.
+    pub gel_stiffness: f64,
+    /// Lateral relaxation lengths of the gel around an imprint, mm (the
+    /// pyramid's Gaussian σ, coarse to fine). Sized to the gel thickness, the
+    /// length over which an elastic layer spreads a point load.
+    pub spread_sigmas: [f64; 3],
+    /// Light elevation above the gel plane, degrees. 30°: grazing light, as
+    /// in TACTO (polar 30°/150°/270° around the normal there).
+    pub light_elevation_deg: f64,
+    /// Gain from the change in Lambert shading to 8-bit levels (the camera's
+    /// gain and exposure). 600 puts a 10° slope facing a light at about +90
+    /// levels: the real sample's imprint rims saturate (levels 0 to 236)
+    /// where a gel edge slopes by a few degrees.
+    pub gain: f64,
+    /// Grey offset of the difference image, 8-bit RGB: the real sample's
+    /// no-contact frame averages (108, 110, 111).
+    pub background: [f64; 3],
+    /// Low-frequency residual of the background, σ in levels: the real
+    /// no-contact frame's spread (4.5–5.7) less its pixel noise.
+    pub residual_sigma: f64,
+    /// Per-pixel temporal noise, σ in levels: the real sample's
+    /// neighbour-difference estimate is 0.44–0.65.
+    pub noise_sigma: f64,
+}
+
+impl Default for SensorParams {
+    fn default() -> Self {
+        Self {
+            pad_width: 20.0,
+            pad_height: 35.0,
+            width: 100,
+            height: 175,
+            gel_thickness: 3.0,
+            gel_stiffness: 0.05,
+            spread_sigmas: [0.8, 0.4, 0.2],
+            light_elevation_deg: 30.0,
+            gain: 600.0,
+            background: [108.0, 110.0, 111.0],
+            residual_sigma: 4.0,
+            noise_sigma: 0.6,
+        }
+    }
+}
+
+impl SensorParams {
+    /// The native 400 × 700 resolution with every other default.
+    pub fn native() -> Self {
+        Self {
+            width: 400,
+            height: 700,
+            ..Self::default()
+        }
+    }
+
+    /// mm per pixel across the pad.
+    pub fn pixel_width(&self) -> f64 {
+        self.pad_width / f64::from(self.width)
+    }
+
+    /// mm per pixel along the pad.
+    pub fn pixel_height(&self) -> f64 {
+        self.pad_height / f64::from(self.height)
+    }
+
+    /// Area of one pixel, mm².
+    pub fn pixel_area(&self) -> f64 {
+        self.pixel_width() * self.pixel_height()
+    }
+
+    /// Pad coordinates (x, y) of a pixel centre (row 0 at the fingertip,
+    /// +y; column 0 at −x).
+    pub fn pixel_center(&self, col: u32, row: u32) -> (f64, f64) {
+        (
+            -0.5 * self.pad_width + (f64::from(col) + 0.5) * self.pixel_width(),
+            0.5 * self.pad_height - (f64::from(row) + 0.5) * self.pixel_height(),
+        )
+    }
+}
+
+/// The object's surface under one pad: distance from the pad plane (at the
+/// open pose) along the closing direction, per pixel; +∞ where the pad sees
+/// no surface. Computed once per grasp: the object does not move relative to
+/// the pad while the gripper closes, so every frame reuses it.
+#[derive(Debug, Clone)]
+pub struct HeightField {
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Row-major distances, mm.
+    pub distance: Vec<f64>,
+}
+
+impl HeightField {
+    /// Casts one ray per pixel from the pad plane along the closing
+    /// direction against the mesh (parry's BVH; about 1 µs a ray), up to
+    /// `max_distance`. Also returns the surface normals at the hits (pad
+    /// frame), for rendering checks.
+    pub fn cast(
+        mesh: &TriMesh,
+        frame: &FingerFrame,
+        sensor: &SensorParams,
+        max_distance: f64,
+    ) -> Self {
+        let mut distance = Vec::with_capacity(sensor.width as usize * sensor.height as usize);
+        for row in 0..sensor.height {
+            for col in 0..sensor.width {
+                let (x, y) = sensor.pixel_center(col, row);
+                let origin: Point3<f64> = frame.origin + frame.x * x + frame.y * y;
+                let ray = Ray::new(origin, frame.z);
+                let d = mesh
+                    .cast_local_ray(&ray, max_distance, false)
+                    .unwrap_or(f64::INFINITY);
+                distance.push(d);
+            }
+        }
+        Self {
+            width: sensor.width,
+            height: sensor.height,
+            distance,
+        }
+    }
+
+    /// The least distance: where the pad first touches. +∞ when it never does.
+    pub fn first_contact(&self) -> f64 {
+        self.distance.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Per-trial random state of the sensor: its background residual and the
+/// noise generator.
+#[derive(Debug, Clone)]
+pub struct SensorNoise {
+    residual: Vec<[f32; 3]>,
+    state: u64,
+}
+
+impl SensorNoise {
+    /// A smooth residual field (bilinear over a 6 × 10 lattice of Gaussian
+    /// values, σ = `residual_sigma`) and a noise stream, both from `seed`.
+    pub fn new(sensor: &SensorParams, seed: u64) -> Self {
+        let (gw, gh) = (6usize, 10usize);
+        let mut state = seed ^ 0xA076_1D64_78BD_642F;
+        let lattice: Vec<[f64; 3]> = (0..gw * gh)
+            .map(|_| [0, 1, 2].map(|_| gaussian(&mut state) * sensor.residual_sigma))
+            .collect();
+        let (w, h) = (sensor.width as usize, sensor.height as usize);
+        let mut residual = Vec::with_capacity(w * h);
+        for row in 0..h {
+            let fy = row as f64 / (h.max(2) - 1) as f64 * (gh - 1) as f64;
+            let (y0, ty) = (
+                (fy.floor() as usize).min(gh - 2),
+                fy - fy.floor().min((gh - 2) as f64),
+            );
+            for col in 0..w {
+                let fx = col as f64 / (w.max(2) - 1) as f64 * (gw - 1) as f64;
+                let (x0, tx) = (
+                    (fx.floor() as usize).min(gw - 2),
+                    fx - fx.floor().min((gw - 2) as f64),
+                );
+                let at = |x: usize, y: usize, c: usize| lattice[y * gw + x][c];
+                residual.push([0, 1, 2].map(|c| {
+                    let a = at(x0, y0, c) * (1.0 - tx) + at(x0 + 1, y0, c) * tx;
+                    let b = at(x0, y0 + 1, c) * (1.0 - tx) + at(x0 + 1, y0 + 1, c) * tx;
+                    (a * (1.0 - ty) + b * ty) as f32
+                }));
+            }
+        }
+        Self { residual, state }
+    }
+}
+
+/// A standard normal draw (sum of four uniforms from one SplitMix64 step,
+/// rescaled: the Irwin–Hall approximation, exact in mean and variance and
+/// within 1 % in its quantiles to ±2.5σ; a tenth the cost of Box–Muller).
+fn gaussian(state: &mut u64) -> f64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    let sum: f64 = (0..4)
+        .map(|i| ((z >> (16 * i)) & 0xFFFF) as f64 / 65535.0)
+        .sum();
+    (sum - 2.0) * 3f64.sqrt()
+}
+
+/// Renders the difference image of one frame.
+///
+/// `indentation` is the gel's local indentation per pixel, mm (0 where the
+/// gel is free). Work is confined to the bounding box of the contact plus
+/// three of the widest relaxation length, so a small imprint costs little;
+/// the full frame pays for the noise only.
+pub fn render(sensor: &SensorParams, indentation: &[f64], noise: &mut SensorNoise) -> RgbImage {
+    let (w, h) = (sensor.width as usize, sensor.height as usize);
+    let (px, py) = (sensor.pixel_width(), sensor.pixel_height());
+    // Contact bounding box.
+    let (mut c0, mut c1, mut r0, mut r1) = (w, 0usize, h, 0usize);
+    for row in 0..h {
+        for col in 0..w {
+            if indentation[row * w + col] > 0.0 {
+                c0 = c0.min(col);
+                c1 = c1.max(col);
+                r0 = r0.min(row);
+                r1 = r1.max(row);
+            }
+        }
+    }
+    let mut shade = vec![[0.0f32; 3]; w * h];
+    if c0 <= c1 {
+        let margin = 3.0 * sensor.spread_sigmas.iter().copied().fold(0.0, f64::max);
+        let (mx, my) = ((margin / px).ceil() as usize, (margin / py).ceil() as usize);
+        let (c0, c1) = (c0.saturating_sub(mx), (c1 + mx).min(w - 1));
+        let (r0, r1) = (r0.saturating_sub(my), (r1 + my).min(h - 1));
+        let (bw, bh) = (c1 - c0 + 1, r1 - r0 + 1);
+        let raw: Vec<f64> = (r0..=r1)
+            .flat_map(|row| (c0..=c1).map(move |col| (row, col)))
+            .map(|(row, col)| indentation[row * w + col])
+            .collect();
+        let mut gel = raw.clone();
+        for &sigma in &sensor.spread_sigmas {
+            gaussian_blur(&mut gel, bw, bh, sigma / px, sigma / py);
+            for (g, r) in gel.iter_mut().zip(&raw) {
+                *g = g.max(*r);
+            }
+        }
+        let e = sensor.light_elevation_deg.to_radians();
+        let lights: [Vector3<f64>; 3] = [90.0f64, 210.0, 330.0].map(|az: f64| {
+            let a = az.to_radians();
+            Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin())
+        });
+        let flat = e.sin();
+        for by in 0..bh {
+            for bx in 0..bw {
+                let at = |x: usize, y: usize| gel[y * bw + x];
+                let (xl, xr) = (bx.saturating_sub(1), (bx + 1).min(bw - 1));
+                let (yu, yd) = (by.saturating_sub(1), (by + 1).min(bh - 1));
+                // Indentation pushes the gel surface away from the viewer;
+                // the surface height is −indentation. Image x grows with
+                // column, image y with row (rows run down the pad, −y).
+                let gx = -(at(xr, by) - at(xl, by)) / (px * (xr - xl).max(1) as f64);
+                let gy = (at(bx, yd) - at(bx, yu)) / (py * (yd - yu).max(1) as f64);
+                let n = Vector3::new(-gx, -gy, 1.0).normalize();
+                let out = &mut shade[(r0 + by) * w + c0 + bx];
+                for (k, l) in lights.iter().enumerate() {
+                    out[k] = (sensor.gain * (n.dot(l).max(0.0) - flat)) as f32;
+                }
+            }
+        }
+    }
+    let mut data = Vec::with_capacity(w * h * 3);
+    for (i, s) in shade.iter().enumerate() {
+        let res = noise.residual[i];
+        for c in 0..3 {
+            let v = sensor.background[c]
+                + f64::from(s[c])
+                + f64::from(res[c])
+                + sensor.noise_sigma * gaussian(&mut noise.state);
+            data.push(v.round().clamp(0.0, 255.0) as u8);
+        }
+    }
+    RgbImage {
+        width: sensor.width,
+        height: sensor.height,
+        data,
+    }
+}
+
+/// In-place Gaussian blur of a `w × h` field with σ (in pixels) per axis,
+/// as three passes of box filters per axis (Wells 1986): O(pixels) whatever
+/// the σ, within a few percent of the true Gaussian.
+pub fn gaussian_blur(field: &mut [f64], w: usize, h: usize, sigma_x: f64, sigma_y: f64) {
+    let mut line = Vec::new();
+    let mut out = Vec::new();
+    let rx = box_radius(sigma_x);
+    let ry = box_radius(sigma_y);
+    for _ in 0..3 {
+        if rx > 0 {
+            for row in 0..h {
+                line.clear();
+                line.extend_from_slice(&field[row * w..(row + 1) * w]);
+                box_pass(&line, rx, &mut out);
+                field[row * w..(row + 1) * w].copy_from_slice(&out);
+            }
+        }
+        if ry > 0 {
+            for col in 0..w {
+                line.clear();
+                line.extend((0..h).map(|row| field[row * w + col]));
+                box_pass(&line, ry, &mut out);
+                for (row, v) in out.iter().enumerate() {
+                    field[row * w + col] = *v;
+                }
+            }
+        }
+    }
+}
+
+/// Half-width of a box whose three-fold convolution has variance σ²:
+/// a box of width 2r+1 has variance ((2r+1)² − 1)/12 per pass.
+fn box_radius(sigma: f64) -> usize {
+    let r = ((4.0 * sigma * sigma + 1.0).sqrt() - 1.0) / 2.0;
+    r.round().max(0.0) as usize
+}
+
+/// Running-sum box filter of half-width r, edges clamped.
+fn box_pass(src: &[f64], r: usize, out: &mut Vec<f64>) {
+    let n = src.len();
+    out.clear();
+    out.resize(n, 0.0);
+    if n == 0 {
+        return;
+    }
+    let at = |i: isize| src[i.clamp(0, n as isize - 1) as usize];
+    let r = r as isize;
+    let mut sum: f64 = (-r..=r).map(at).sum();
+    let width = (2 * r + 1) as f64;
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = sum / width;
+        let i = i as isize;
+        sum += at(i + r + 1) - at(i - r);
+    }
+}

@@ -41,16 +41,60 @@ pub fn resolve_objects(names: &[String]) -> anyhow::Result<Vec<ObjectSpec>> {
         .collect()
 }
 
+/// An object from a mesh file with mass and material from the command line;
+/// rigid plastic-like defaults for the rest (μ 0.5, 5 N/mm³, no damage below
+/// 1000 N), centre of mass at the vertex centroid.
+pub fn external_object(
+    path: &Path,
+    scale: f64,
+    mass_g: f64,
+    material: &str,
+) -> anyhow::Result<ObjectSpec> {
+    anyhow::ensure!(
+        mass_g.is_finite() && mass_g > 0.0,
+        "--mass-g must be > 0, got {mass_g}"
+    );
+    let mesh = crate::mesh::Mesh::load(path, scale)?;
+    let sum = mesh
+        .vertices
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + p.coords);
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "External".into());
+    Ok(ObjectSpec {
+        name,
+        category: crate::sim::objects::Category::Tool,
+        mass_g,
+        material: material.to_string(),
+        friction: 0.5,
+        stiffness: 5.0,
+        damage_force: 1000.0,
+        center_of_mass: nalgebra::Point3::from(sum / mesh.vertices.len().max(1) as f64),
+        geometry: crate::sim::objects::Geometry::File {
+            path: path.display().to_string(),
+            scale,
+        },
+    })
+}
+
 /// `phytac-client dataset`.
 pub fn dataset(
     out: &Path,
     seed: u64,
     resolution: (u32, u32),
     objects: &[String],
+    external: Option<ObjectSpec>,
     grasps: usize,
     threads: Option<usize>,
 ) -> anyhow::Result<()> {
-    let objects = resolve_objects(objects)?;
+    let mut objects = if objects.is_empty() && external.is_some() {
+        Vec::new()
+    } else {
+        resolve_objects(objects)?
+    };
+    objects.extend(external);
     let sensor = SensorParams {
         width: resolution.0,
         height: resolution.1,

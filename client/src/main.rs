@@ -67,6 +67,19 @@ enum Command {
         /// the 34-object library.
         #[arg(long, num_args = 1..)]
         objects: Vec<String>,
+        /// An external mesh (OBJ, STL, PLY) to add as an object; needs
+        /// --mass-g and --material.
+        #[arg(long, requires_all = ["mass_g", "material"])]
+        mesh: Option<PathBuf>,
+        /// Mass of --mesh, g.
+        #[arg(long)]
+        mass_g: Option<f64>,
+        /// Material label of --mesh.
+        #[arg(long)]
+        material: Option<String>,
+        /// Multiplier from --mesh's units to mm.
+        #[arg(long, default_value_t = 1.0)]
+        mesh_scale: f64,
         /// Stable grasps in all.
         #[arg(long, default_value_t = 306)]
         grasps: usize,
@@ -109,9 +122,23 @@ fn main() -> anyhow::Result<()> {
             seed,
             resolution,
             objects,
+            mesh,
+            mass_g,
+            material,
+            mesh_scale,
             grasps,
             threads,
-        } => phytac_client::commands::dataset(&out, seed, resolution, &objects, grasps, threads),
+        } => {
+            let external = match (mesh, mass_g, material) {
+                (Some(path), Some(mass_g), Some(material)) => Some(
+                    phytac_client::commands::external_object(&path, mesh_scale, mass_g, &material)?,
+                ),
+                _ => None,
+            };
+            phytac_client::commands::dataset(
+                &out, seed, resolution, &objects, external, grasps, threads,
+            )
+        }
         Command::Compare { out, sample } => phytac_client::commands::compare(&out, &sample),
         command => tokio::runtime::Runtime::new()?.block_on(run_rpc(cli.server, command)),
     }

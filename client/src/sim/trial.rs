@@ -132,6 +132,8 @@ pub struct GripperParams {
     pub servo_stiffness: f64,
     /// Largest grip force, N (per pad).
     pub force_limit: f64,
+    /// Largest opening, mm: wider objects cannot be grasped.
+    pub max_opening: f64,
 }
 
 impl Default for GripperParams {
@@ -141,6 +143,7 @@ impl Default for GripperParams {
             lag_s: 0.06,
             servo_stiffness: 2.0,
             force_limit: 40.0,
+            max_opening: 110.0,
         }
     }
 }
@@ -345,7 +348,7 @@ pub fn run_protocol(
     plan: &TrialPlan,
     gripper: GripperParams,
 ) -> Option<TrialResult> {
-    if !contact.touches() {
+    if !contact.touches() || contact.object_width + 1.5 > gripper.max_opening {
         return None;
     }
     let load = scene.load(&plan.actual, plan.friction);

@@ -253,12 +253,21 @@ fn read_ply(path: &Path) -> Result<Mesh, PlyFail> {
         }
     }
     for (i, f) in ply.payload.get("face").into_iter().flatten().enumerate() {
+        let signed = |v: Vec<i64>| -> Result<Vec<u32>, PlyFail> {
+            v.into_iter()
+                .map(|x| {
+                    u32::try_from(x)
+                        .map_err(|_| PlyFail::Parse(format!("face {i}: negative vertex index {x}")))
+                })
+                .collect()
+        };
         let list: Vec<u32> = match f.get("vertex_indices").or_else(|| f.get("vertex_index")) {
-            Some(Property::ListInt(v)) => v.iter().map(|&x| x.max(0) as u32).collect(),
+            Some(Property::ListInt(v)) => signed(v.iter().map(|&x| i64::from(x)).collect())?,
+            Some(Property::ListShort(v)) => signed(v.iter().map(|&x| i64::from(x)).collect())?,
+            Some(Property::ListChar(v)) => signed(v.iter().map(|&x| i64::from(x)).collect())?,
             Some(Property::ListUInt(v)) => v.clone(),
             Some(Property::ListUChar(v)) => v.iter().map(|&x| u32::from(x)).collect(),
             Some(Property::ListUShort(v)) => v.iter().map(|&x| u32::from(x)).collect(),
-            Some(Property::ListShort(v)) => v.iter().map(|&x| x.max(0) as u32).collect(),
             _ => return Err(PlyFail::Parse(format!("face {i} lacks vertex_indices"))),
         };
         // Fan-triangulate polygons.

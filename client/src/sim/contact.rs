@@ -59,7 +59,7 @@ impl PadContact {
         for g in &sorted {
             prefix.push(prefix[prefix.len() - 1] + g);
         }
-        let k_gel = sensor.gel_stiffness;
+        let k_gel = sensor.gel_stiffness();
         Self {
             gap,
             sorted,

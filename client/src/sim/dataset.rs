@@ -156,7 +156,9 @@ pub fn generate(
             });
         }
     });
-    let mut results = results.into_inner().unwrap_or_default();
+    let mut results = results
+        .into_inner()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
     results.sort_by_key(|(i, _)| *i);
     let mut summary = DatasetSummary {
         slip_force: (f64::INFINITY, 0.0),

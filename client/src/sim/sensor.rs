@@ -34,16 +34,13 @@ pub struct SensorParams {
     pub width: u32,
     /// Image height, px. Native 700; default 175.
     pub height: u32,
-    /// Gel thickness, mm. 3 mm, typical of GelSight elastomers.
+    /// Gel thickness t, mm. 3 mm, typical of GelSight elastomers.
     pub gel_thickness: f64,
-    /// Gel Winkler modulus (pressure per mm of indentation), N/mm³. 0.05:
-    /// E ≈ 0.15 MPa over the 3 mm layer, the soft silicones (Shore 00-20 to
-    /// 00-30 class) tactile gels are cast from. It puts a 20 mm sphere
-    /// pressed 0.5 mm at k·π·R·d² = 0.8 N; Taxim's GelSight calibration
-    /// reads 4.68 N at 0.50 mm for its (unstated) indenter, so this gel is at
-    /// the soft end of the range — chosen so the light objects of the data
-    /// set (20–60 g, slip forces of 0.1–1 N) leave imprints at all.
-    pub gel_stiffness: f64,
+    /// Gel Young's modulus E, MPa (N/mm²). 0.15 MPa: the soft silicones
+    /// (Shore 00-20 to 00-30 class) tactile gels are cast from. A thin
+    /// layer on a rigid backing acts as local springs of modulus E/t (see
+    /// [`SensorParams::gel_stiffness`]).
+    pub gel_modulus: f64,
     /// Lateral relaxation lengths of the gel around an imprint, mm (the
     /// pyramid's Gaussian σ, coarse to fine). Sized to the gel thickness, the
     /// length over which an elastic layer spreads a point load.
@@ -75,7 +72,7 @@ impl Default for SensorParams {
             width: 100,
             height: 175,
             gel_thickness: 3.0,
-            gel_stiffness: 0.05,
+            gel_modulus: 0.15,
             spread_sigmas: [0.8, 0.4, 0.2],
             light_elevation_deg: 30.0,
             gain: 600.0,
@@ -94,6 +91,16 @@ impl SensorParams {
             height: 700,
             ..Self::default()
         }
+    }
+
+    /// The gel's Winkler modulus E/t, N/mm³: pressure per mm of local
+    /// indentation. 0.05 by default, which puts a 20 mm sphere pressed 0.5 mm
+    /// at k·π·R·d² = 0.8 N; Taxim's GelSight calibration reads 4.68 N at
+    /// 0.50 mm for its (unstated) indenter, so this gel is at the soft end of
+    /// the range — where the light objects of the data set (20–60 g, slip
+    /// forces of 0.1–1 N) still leave imprints.
+    pub fn gel_stiffness(&self) -> f64 {
+        self.gel_modulus / self.gel_thickness
     }
 
     /// mm per pixel across the pad.

@@ -5,6 +5,7 @@
 //! rest of the system shares: PNG encoding and decoding of RGB8 images and the
 //! colour map the real data set uses for contact-depth images.
 
+pub mod conv;
 pub mod dataset;
 pub mod image;
 

@@ -1,0 +1,433 @@
+//! 2-D convolution at GEMM speed on the CPU, forward and backward.
+//!
+//! candle's CPU conv2d runs a direct loop (about 31 GFLOP/s on the 2-core
+//! machine where its matmul reaches 186), and its input gradient goes
+//! through an even slower `conv_transpose2d`. Here every pass is one large
+//! GEMM on the same `gemm` crate candle's matmul uses:
+//!
+//! - forward: `cols = im2col(x)` as a `[C_in·k_h·k_w, B·H_o·W_o]` matrix for
+//!   the whole batch, `Y = W · cols`, then a permutation to `[B, C_out, H_o, W_o]`;
+//! - weight gradient: `dW = dY · colsᵀ` (one GEMM over the whole batch);
+//! - input gradient: `dcols = Wᵀ · dY`, scattered back by `col2im`.
+//!
+//! A 1×1, stride-1, unpadded convolution skips im2col: its columns are the
+//! input itself. im2col and col2im run in parallel across rows and planes
+//! (rayon); the GEMMs parallelise themselves. The bias is added with
+//! candle's broadcast add, whose backward is a reduction.
+//!
+//! Cost: the GEMM's `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops plus two memory
+//! passes over the columns (`C_in·k_h·k_w·B·H_o·W_o` floats of scratch).
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+
+/// Stride and zero padding of a square-kernel convolution (dilation 1,
+/// one group).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvConfig {
+    /// Stride along both axes.
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub padding: usize,
+}
+
+impl Default for ConvConfig {
+    fn default() -> Self {
+        Self {
+            stride: 1,
+            padding: 0,
+        }
+    }
+}
+
+/// The geometry of one convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Geometry {
+    batch: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    pad: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geometry {
+    fn new(x: &[usize], w: &[usize], cfg: ConvConfig) -> Result<Self> {
+        let (&[batch, c_in, h, wd], &[c_out, c_in_k, kh, kw]) = (x, w) else {
+            candle_core::bail!("conv2d: expected 4-D input and kernel, got {x:?} and {w:?}")
+        };
+        if c_in != c_in_k {
+            candle_core::bail!("conv2d: input has {c_in} channels, kernel expects {c_in_k}");
+        }
+        if cfg.stride == 0 {
+            candle_core::bail!("conv2d: stride must be ≥ 1");
+        }
+        if h + 2 * cfg.padding < kh || wd + 2 * cfg.padding < kw {
+            candle_core::bail!("conv2d: kernel {kh}×{kw} larger than the padded input {h}×{wd}");
+        }
+        Ok(Self {
+            batch,
+            c_in,
+            h,
+            w: wd,
+            c_out,
+            kh,
+            kw,
+            stride: cfg.stride,
+            pad: cfg.padding,
+            ho: (h + 2 * cfg.padding - kh) / cfg.stride + 1,
+            wo: (wd + 2 * cfg.padding - kw) / cfg.stride + 1,
+        })
+    }
+
+    /// Rows of the column matrix: C_in·k_h·k_w.
+    fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+
+    /// Output positions per sample.
+    fn n(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Whether the columns are the input itself.
+    fn pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// Multiply-adds ×2 of the forward pass.
+    fn flops(&self) -> f64 {
+        2.0 * (self.c_out * self.k() * self.batch * self.n()) as f64
+    }
+}
+
+/// The element types the kernels run on.
+trait Float: Copy + Send + Sync + 'static + num_traits::Zero + num_traits::One + std::ops::AddAssign {}
+impl Float for f32 {}
+impl Float for f64 {}
+
+/// `dst[m×n] = lhs[m×k] · rhs[k×n]` with arbitrary strides (row, column).
+#[allow(clippy::too_many_arguments)]
+fn gemm_into<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    (dst_rs, dst_cs): (isize, isize),
+    lhs: &[T],
+    (lhs_rs, lhs_cs): (isize, isize),
+    rhs: &[T],
+    (rhs_rs, rhs_cs): (isize, isize),
+) {
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the callers size `dst`, `lhs` and `rhs` to hold every element
+    // the (m, n, k) extents and strides address; the buffers do not alias.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_cs,
+            dst_rs,
+            false,
+            lhs.as_ptr(),
+            lhs_cs,
+            lhs_rs,
+            rhs.as_ptr(),
+            rhs_cs,
+            rhs_rs,
+            T::zero(),
+            T::one(),
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+/// Column matrix `[K, B·N]` of the batch.
+fn im2col<T: Float>(x: &[T], g: &Geometry) -> Vec<T> {
+    let (n, bn) = (g.n(), g.batch * g.n());
+    let mut cols = vec![T::zero(); g.k() * bn];
+    cols.par_chunks_mut(bn).enumerate().for_each(|(row, out)| {
+        let c = row / (g.kh * g.kw);
+        let ky = (row / g.kw) % g.kh;
+        let kx = row % g.kw;
+        for b in 0..g.batch {
+            let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
+            let dst = &mut out[b * n..][..n];
+            for oy in 0..g.ho {
+                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                if iy < 0 || iy >= g.h as isize {
+                    continue;
+                }
+                let src_row = &plane[iy as usize * g.w..][..g.w];
+                let dst_row = &mut dst[oy * g.wo..][..g.wo];
+                for (ox, d) in dst_row.iter_mut().enumerate() {
+                    let ix = (ox * g.stride + kx) as isize - g.pad as isize;
+                    if ix >= 0 && ix < g.w as isize {
+                        *d = src_row[ix as usize];
+                    }
+                }
+            }
+        }
+    });
+    cols
+}
+
+/// Scatter-adds columns `[K, B·N]` back into an input-shaped gradient.
+fn col2im<T: Float>(cols: &[T], g: &Geometry) -> Vec<T> {
+    let (n, bn) = (g.n(), g.batch * g.n());
+    let mut dx = vec![T::zero(); g.batch * g.c_in * g.h * g.w];
+    dx.par_chunks_mut(g.h * g.w).enumerate().for_each(|(plane_idx, plane)| {
+        let (b, c) = (plane_idx / g.c_in, plane_idx % g.c_in);
+        for ky in 0..g.kh {
+            for kx in 0..g.kw {
+                let row = (c * g.kh + ky) * g.kw + kx;
+                let src = &cols[row * bn + b * n..][..n];
+                for oy in 0..g.ho {
+                    let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue;
+                    }
+                    let dst_row = &mut plane[iy as usize * g.w..][..g.w];
+                    let src_row = &src[oy * g.wo..][..g.wo];
+                    for (ox, &v) in src_row.iter().enumerate() {
+                        let ix = (ox * g.stride + kx) as isize - g.pad as isize;
+                        if ix >= 0 && ix < g.w as isize {
+                            dst_row[ix as usize] += v;
+                        }
+                    }
+                }
+            }
+        }
+    });
+    dx
+}
+
+/// Moves between `[B, C, N]` and `[C, B, N]` (the latter read as the
+/// `[C, B·N]` matrix a batched GEMM works on).
+fn swap_batch_channel<T: Float>(src: &[T], batch: usize, channels: usize, n: usize, to_batch_major: bool) -> Vec<T> {
+    let mut dst = vec![T::zero(); src.len()];
+    dst.par_chunks_mut(n).enumerate().for_each(|(i, out)| {
+        let src_chunk = if to_batch_major {
+            let (b, c) = (i / channels, i % channels);
+            c * batch + b
+        } else {
+            let (c, b) = (i / batch, i % batch);
+            b * channels + c
+        };
+        out.copy_from_slice(&src[src_chunk * n..][..n]);
+    });
+    dst
+}
+
+fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
+    let (k, bn) = (g.k(), g.batch * g.n());
+    let mut y_cbn = vec![T::zero(); g.c_out * bn];
+    if g.pointwise() {
+        // Columns are the input: per sample, Y_b = W · X_b, written straight
+        // into [B, C_out, N].
+        let n = g.n();
+        let mut y = vec![T::zero(); g.batch * g.c_out * n];
+        for b in 0..g.batch {
+            gemm_into(
+                g.c_out,
+                n,
+                k,
+                &mut y[b * g.c_out * n..][..g.c_out * n],
+                (n as isize, 1),
+                w,
+                (k as isize, 1),
+                &x[b * k * n..][..k * n],
+                (n as isize, 1),
+            );
+        }
+        return y;
+    }
+    let cols = im2col(x, g);
+    gemm_into(g.c_out, bn, k, &mut y_cbn, (bn as isize, 1), w, (k as isize, 1), &cols, (bn as isize, 1));
+    swap_batch_channel(&y_cbn, g.batch, g.c_out, g.n(), true)
+}
+
+fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
+    let (k, bn) = (g.k(), g.batch * g.n());
+    let dy_cbn = swap_batch_channel(dy, g.batch, g.c_out, g.n(), false);
+    let cols = if g.pointwise() {
+        swap_batch_channel(x, g.batch, g.c_in, g.n(), false)
+    } else {
+        im2col(x, g)
+    };
+    let mut dw = vec![T::zero(); g.c_out * k];
+    // dW[c_out, k] = dY[c_out, bn] · colsᵀ[bn, k]: colsᵀ read by strides.
+    gemm_into(g.c_out, k, bn, &mut dw, (k as isize, 1), &dy_cbn, (bn as isize, 1), &cols, (1, bn as isize));
+    dw
+}
+
+fn input_grad_typed<T: Float>(dy: &[T], w: &[T], g: &Geometry) -> Vec<T> {
+    let (k, bn) = (g.k(), g.batch * g.n());
+    let dy_cbn = swap_batch_channel(dy, g.batch, g.c_out, g.n(), false);
+    let mut dcols = vec![T::zero(); k * bn];
+    // dcols[k, bn] = Wᵀ[k, c_out] · dY[c_out, bn]: Wᵀ read by strides.
+    gemm_into(k, bn, g.c_out, &mut dcols, (bn as isize, 1), w, (1, k as isize), &dy_cbn, (bn as isize, 1));
+    if g.pointwise() {
+        return swap_batch_channel(&dcols, g.batch, g.c_in, g.n(), true);
+    }
+    col2im(&dcols, g)
+}
+
+fn contiguous<'a, T>(s: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => candle_core::bail!("conv2d: {what} must be contiguous"),
+    }
+}
+
+/// Forward op: (input, kernel) → output.
+#[derive(Debug, Clone, Copy)]
+struct ConvForward(ConvConfig);
+
+impl CustomOp2 for ConvForward {
+    fn name(&self) -> &'static str {
+        "phytac-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = Geometry::new(l1.dims(), l2.dims(), self.0)?;
+        let shape = Shape::from((g.batch, g.c_out, g.ho, g.wo));
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => {
+                CpuStorage::F32(forward_typed(contiguous(x, l1, "input")?, contiguous(w, l2, "kernel")?, &g))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w)) => {
+                CpuStorage::F64(forward_typed(contiguous(x, l1, "input")?, contiguous(w, l2, "kernel")?, &g))
+            }
+            _ => candle_core::bail!("conv2d: input and kernel must both be f32 or both f64"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = grad.apply_op2_no_bwd(w, &ConvInputGrad(self.0, x.dims4()?))?;
+        let dw = grad.apply_op2_no_bwd(x, &ConvWeightGrad(self.0, w.dims4()?))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// (dY, kernel) → dX.
+#[derive(Debug, Clone, Copy)]
+struct ConvInputGrad(ConvConfig, (usize, usize, usize, usize));
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "phytac-conv2d-input-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = self.1;
+        let g = Geometry::new(&[b, c, h, w], l2.dims(), self.0)?;
+        let out = match (s1, s2) {
+            (CpuStorage::F32(dy), CpuStorage::F32(k)) => {
+                CpuStorage::F32(input_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(k, l2, "kernel")?, &g))
+            }
+            (CpuStorage::F64(dy), CpuStorage::F64(k)) => {
+                CpuStorage::F64(input_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(k, l2, "kernel")?, &g))
+            }
+            _ => candle_core::bail!("conv2d backward: mixed dtypes"),
+        };
+        Ok((out, Shape::from(self.1)))
+    }
+}
+
+/// (dY, input) → dW.
+#[derive(Debug, Clone, Copy)]
+struct ConvWeightGrad(ConvConfig, (usize, usize, usize, usize));
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "phytac-conv2d-weight-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (co, ci, kh, kw) = self.1;
+        let g = Geometry::new(l2.dims(), &[co, ci, kh, kw], self.0)?;
+        let out = match (s1, s2) {
+            (CpuStorage::F32(dy), CpuStorage::F32(x)) => {
+                CpuStorage::F32(weight_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(x, l2, "input")?, &g))
+            }
+            (CpuStorage::F64(dy), CpuStorage::F64(x)) => {
+                CpuStorage::F64(weight_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(x, l2, "input")?, &g))
+            }
+            _ => candle_core::bail!("conv2d backward: mixed dtypes"),
+        };
+        Ok((out, Shape::from(self.1)))
+    }
+}
+
+/// `conv2d(x, w)` with GEMM forward and backward. `x`: `[B, C_in, H, W]`,
+/// `w`: `[C_out, C_in, k, k]`, f32 or f64, on the CPU.
+pub fn conv2d(x: &Tensor, w: &Tensor, cfg: ConvConfig) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    x.apply_op2(&w, ConvForward(cfg))
+}
+
+/// Forward flops (2 per multiply-add) of `conv2d` on these shapes.
+pub fn conv2d_flops(x_dims: &[usize], w_dims: &[usize], cfg: ConvConfig) -> Result<f64> {
+    Ok(Geometry::new(x_dims, w_dims, cfg)?.flops())
+}
+
+/// A convolution layer on [`conv2d`]: the one convolution every phytac
+/// network uses. Weights `weight` `[C_out, C_in, k, k]` and `bias` `[C_out]`,
+/// initialised as candle-nn's Conv2d (Kaiming-uniform weights, uniform bias
+/// in ±1/√fan_in).
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: ConvConfig,
+}
+
+impl Conv2d {
+    /// Creates the layer's variables under `vb`.
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, kernel: usize, cfg: ConvConfig, bias: bool) -> Result<Self> {
+        let fan_in = (c_in * kernel * kernel) as f64;
+        let weight = vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", candle_nn::init::DEFAULT_KAIMING_UNIFORM)?;
+        let bias = if bias {
+            let bound = 1.0 / fan_in.sqrt();
+            Some(vb.get_with_hints(c_out, "bias", Init::Uniform { lo: -bound, up: bound })?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias, cfg })
+    }
+
+    /// The kernel tensor.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = conv2d(x, &self.weight, self.cfg)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            None => Ok(y),
+        }
+    }
+}

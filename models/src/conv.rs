@@ -108,9 +108,40 @@ impl Geometry {
 }
 
 /// The element types the kernels run on.
-trait Float: Copy + Send + Sync + 'static + num_traits::Zero + num_traits::One + std::ops::AddAssign {}
-impl Float for f32 {}
-impl Float for f64 {}
+trait Float:
+    Copy + Send + Sync + 'static + num_traits::Zero + num_traits::One + std::ops::AddAssign
+{
+    /// Runs `f` on this thread's scratch buffer of at least `len` elements
+    /// (contents unspecified). The buffer is kept between calls: a fresh
+    /// multi-megabyte column matrix per call costs its page faults, which
+    /// measured more than the GEMM itself at the U-Net's shapes.
+    fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+}
+
+macro_rules! float_with_scratch {
+    ($t:ty) => {
+        impl Float for $t {
+            fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                thread_local! {
+                    static SCRATCH: std::cell::RefCell<Vec<$t>> = const { std::cell::RefCell::new(Vec::new()) };
+                }
+                SCRATCH.with(|cell| {
+                    // Taken out while in use, so a nested call would get a
+                    // buffer of its own rather than a borrow panic.
+                    let mut buf = cell.take();
+                    if buf.len() < len {
+                        buf.resize(len, 0.0);
+                    }
+                    let out = f(&mut buf[..len]);
+                    cell.replace(buf);
+                    out
+                })
+            }
+        }
+    };
+}
+float_with_scratch!(f32);
+float_with_scratch!(f64);
 
 /// `dst[m×n] = lhs[m×k] · rhs[k×n]` with arbitrary strides (row, column).
 #[allow(clippy::too_many_arguments)]
@@ -192,35 +223,43 @@ fn im2col<T: Float>(x: &[T], g: &Geometry) -> Vec<T> {
 fn col2im<T: Float>(cols: &[T], g: &Geometry) -> Vec<T> {
     let (n, bn) = (g.n(), g.batch * g.n());
     let mut dx = vec![T::zero(); g.batch * g.c_in * g.h * g.w];
-    dx.par_chunks_mut(g.h * g.w).enumerate().for_each(|(plane_idx, plane)| {
-        let (b, c) = (plane_idx / g.c_in, plane_idx % g.c_in);
-        for ky in 0..g.kh {
-            for kx in 0..g.kw {
-                let row = (c * g.kh + ky) * g.kw + kx;
-                let src = &cols[row * bn + b * n..][..n];
-                for oy in 0..g.ho {
-                    let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                    if iy < 0 || iy >= g.h as isize {
-                        continue;
-                    }
-                    let dst_row = &mut plane[iy as usize * g.w..][..g.w];
-                    let src_row = &src[oy * g.wo..][..g.wo];
-                    for (ox, &v) in src_row.iter().enumerate() {
-                        let ix = (ox * g.stride + kx) as isize - g.pad as isize;
-                        if ix >= 0 && ix < g.w as isize {
-                            dst_row[ix as usize] += v;
+    dx.par_chunks_mut(g.h * g.w)
+        .enumerate()
+        .for_each(|(plane_idx, plane)| {
+            let (b, c) = (plane_idx / g.c_in, plane_idx % g.c_in);
+            for ky in 0..g.kh {
+                for kx in 0..g.kw {
+                    let row = (c * g.kh + ky) * g.kw + kx;
+                    let src = &cols[row * bn + b * n..][..n];
+                    for oy in 0..g.ho {
+                        let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                        if iy < 0 || iy >= g.h as isize {
+                            continue;
+                        }
+                        let dst_row = &mut plane[iy as usize * g.w..][..g.w];
+                        let src_row = &src[oy * g.wo..][..g.wo];
+                        for (ox, &v) in src_row.iter().enumerate() {
+                            let ix = (ox * g.stride + kx) as isize - g.pad as isize;
+                            if ix >= 0 && ix < g.w as isize {
+                                dst_row[ix as usize] += v;
+                            }
                         }
                     }
                 }
             }
-        }
-    });
+        });
     dx
 }
 
 /// Moves between `[B, C, N]` and `[C, B, N]` (the latter read as the
 /// `[C, B·N]` matrix a batched GEMM works on).
-fn swap_batch_channel<T: Float>(src: &[T], batch: usize, channels: usize, n: usize, to_batch_major: bool) -> Vec<T> {
+fn swap_batch_channel<T: Float>(
+    src: &[T],
+    batch: usize,
+    channels: usize,
+    n: usize,
+    to_batch_major: bool,
+) -> Vec<T> {
     let mut dst = vec![T::zero(); src.len()];
     dst.par_chunks_mut(n).enumerate().for_each(|(i, out)| {
         let src_chunk = if to_batch_major {
@@ -235,32 +274,82 @@ fn swap_batch_channel<T: Float>(src: &[T], batch: usize, channels: usize, n: usi
     dst
 }
 
+/// Patch-major columns `[B·N, K]`: one row of K = C_in·k_h·k_w values per
+/// output position. The forward GEMM wants this layout (its long m
+/// dimension contiguous): 155 against 60 GFLOP/s for `[K, B·N]` at the
+/// U-Net's 32→32 shape.
+fn im2col_patch_major<T: Float>(x: &[T], g: &Geometry, cols: &mut [T]) {
+    let k = g.k();
+    cols.par_chunks_mut(g.wo * k)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let (b, oy) = (row / g.ho, row % g.ho);
+            for c in 0..g.c_in {
+                let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
+                for ky in 0..g.kh {
+                    let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                    let base = (c * g.kh + ky) * g.kw;
+                    if iy < 0 || iy >= g.h as isize {
+                        for ox in 0..g.wo {
+                            out[ox * k + base..][..g.kw].fill(T::zero());
+                        }
+                        continue;
+                    }
+                    let src_row = &plane[iy as usize * g.w..][..g.w];
+                    for ox in 0..g.wo {
+                        let dst = &mut out[ox * k + base..][..g.kw];
+                        let x0 = (ox * g.stride) as isize - g.pad as isize;
+                        if x0 >= 0 && x0 as usize + g.kw <= g.w {
+                            dst.copy_from_slice(&src_row[x0 as usize..][..g.kw]);
+                        } else {
+                            for (kx, d) in dst.iter_mut().enumerate() {
+                                let ix = x0 + kx as isize;
+                                *d = if ix >= 0 && ix < g.w as isize {
+                                    src_row[ix as usize]
+                                } else {
+                                    T::zero()
+                                };
+                            }
+                        }
+                    }
+                }
+            }
+        });
+}
+
 fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
-    let (k, bn) = (g.k(), g.batch * g.n());
-    let mut y_cbn = vec![T::zero(); g.c_out * bn];
-    if g.pointwise() {
-        // Columns are the input: per sample, Y_b = W · X_b, written straight
-        // into [B, C_out, N].
-        let n = g.n();
-        let mut y = vec![T::zero(); g.batch * g.c_out * n];
-        for b in 0..g.batch {
-            gemm_into(
-                g.c_out,
-                n,
-                k,
-                &mut y[b * g.c_out * n..][..g.c_out * n],
-                (n as isize, 1),
-                w,
-                (k as isize, 1),
-                &x[b * k * n..][..k * n],
-                (n as isize, 1),
-            );
+    let (k, n, bn) = (g.k(), g.n(), g.batch * g.n());
+    // Wᵀ [K, C_out], contiguous: the GEMM's rhs runs fastest so.
+    let mut w_t = vec![T::zero(); k * g.c_out];
+    for c in 0..g.c_out {
+        for kk in 0..k {
+            w_t[kk * g.c_out + c] = w[c * k + kk];
         }
-        return y;
     }
-    let cols = im2col(x, g);
-    gemm_into(g.c_out, bn, k, &mut y_cbn, (bn as isize, 1), w, (k as isize, 1), &cols, (bn as isize, 1));
-    swap_batch_channel(&y_cbn, g.batch, g.c_out, g.n(), true)
+    let mut y_t = vec![T::zero(); bn * g.c_out];
+    T::with_scratch(bn * k, |cols: &mut [T]| {
+        im2col_patch_major(x, g, cols);
+        gemm_into(
+            bn,
+            g.c_out,
+            k,
+            &mut y_t,
+            (g.c_out as isize, 1),
+            cols,
+            (k as isize, 1),
+            &w_t,
+            (g.c_out as isize, 1),
+        );
+    });
+    // [B·N, C_out] → [B, C_out, N].
+    let mut y = vec![T::zero(); bn * g.c_out];
+    y.par_chunks_mut(n).enumerate().for_each(|(row, out)| {
+        let (b, c) = (row / g.c_out, row % g.c_out);
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = y_t[(b * n + i) * g.c_out + c];
+        }
+    });
+    y
 }
 
 fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
@@ -271,9 +360,27 @@ fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
     } else {
         im2col(x, g)
     };
+    // dWᵀ[k, c_out] = cols[k, bn] · dYᵀ[bn, c_out] (dY read by strides):
+    // the orientation that keeps the GEMM's lhs contiguous (115 GFLOP/s
+    // against 81 for dW = dY · colsᵀ at the U-Net's 32→32 shape).
+    let mut dw_t = vec![T::zero(); k * g.c_out];
+    gemm_into(
+        k,
+        g.c_out,
+        bn,
+        &mut dw_t,
+        (g.c_out as isize, 1),
+        &cols,
+        (bn as isize, 1),
+        &dy_cbn,
+        (1, bn as isize),
+    );
     let mut dw = vec![T::zero(); g.c_out * k];
-    // dW[c_out, k] = dY[c_out, bn] · colsᵀ[bn, k]: colsᵀ read by strides.
-    gemm_into(g.c_out, k, bn, &mut dw, (k as isize, 1), &dy_cbn, (bn as isize, 1), &cols, (1, bn as isize));
+    for c in 0..g.c_out {
+        for kk in 0..k {
+            dw[c * k + kk] = dw_t[kk * g.c_out + c];
+        }
+    }
     dw
 }
 
@@ -282,7 +389,17 @@ fn input_grad_typed<T: Float>(dy: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     let dy_cbn = swap_batch_channel(dy, g.batch, g.c_out, g.n(), false);
     let mut dcols = vec![T::zero(); k * bn];
     // dcols[k, bn] = Wᵀ[k, c_out] · dY[c_out, bn]: Wᵀ read by strides.
-    gemm_into(k, bn, g.c_out, &mut dcols, (bn as isize, 1), w, (1, k as isize), &dy_cbn, (bn as isize, 1));
+    gemm_into(
+        k,
+        bn,
+        g.c_out,
+        &mut dcols,
+        (bn as isize, 1),
+        w,
+        (1, k as isize),
+        &dy_cbn,
+        (bn as isize, 1),
+    );
     if g.pointwise() {
         return swap_batch_channel(&dcols, g.batch, g.c_in, g.n(), true);
     }
@@ -305,22 +422,38 @@ impl CustomOp2 for ConvForward {
         "phytac-conv2d"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = Geometry::new(l1.dims(), l2.dims(), self.0)?;
         let shape = Shape::from((g.batch, g.c_out, g.ho, g.wo));
         let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => {
-                CpuStorage::F32(forward_typed(contiguous(x, l1, "input")?, contiguous(w, l2, "kernel")?, &g))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w)) => {
-                CpuStorage::F64(forward_typed(contiguous(x, l1, "input")?, contiguous(w, l2, "kernel")?, &g))
-            }
+            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(forward_typed(
+                contiguous(x, l1, "input")?,
+                contiguous(w, l2, "kernel")?,
+                &g,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(w)) => CpuStorage::F64(forward_typed(
+                contiguous(x, l1, "input")?,
+                contiguous(w, l2, "kernel")?,
+                &g,
+            )),
             _ => candle_core::bail!("conv2d: input and kernel must both be f32 or both f64"),
         };
         Ok((out, shape))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
         let dx = grad.apply_op2_no_bwd(w, &ConvInputGrad(self.0, x.dims4()?))?;
         let dw = grad.apply_op2_no_bwd(x, &ConvWeightGrad(self.0, w.dims4()?))?;
@@ -337,16 +470,26 @@ impl CustomOp2 for ConvInputGrad {
         "phytac-conv2d-input-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = self.1;
         let g = Geometry::new(&[b, c, h, w], l2.dims(), self.0)?;
         let out = match (s1, s2) {
-            (CpuStorage::F32(dy), CpuStorage::F32(k)) => {
-                CpuStorage::F32(input_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(k, l2, "kernel")?, &g))
-            }
-            (CpuStorage::F64(dy), CpuStorage::F64(k)) => {
-                CpuStorage::F64(input_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(k, l2, "kernel")?, &g))
-            }
+            (CpuStorage::F32(dy), CpuStorage::F32(k)) => CpuStorage::F32(input_grad_typed(
+                contiguous(dy, l1, "gradient")?,
+                contiguous(k, l2, "kernel")?,
+                &g,
+            )),
+            (CpuStorage::F64(dy), CpuStorage::F64(k)) => CpuStorage::F64(input_grad_typed(
+                contiguous(dy, l1, "gradient")?,
+                contiguous(k, l2, "kernel")?,
+                &g,
+            )),
             _ => candle_core::bail!("conv2d backward: mixed dtypes"),
         };
         Ok((out, Shape::from(self.1)))
@@ -362,16 +505,26 @@ impl CustomOp2 for ConvWeightGrad {
         "phytac-conv2d-weight-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (co, ci, kh, kw) = self.1;
         let g = Geometry::new(l2.dims(), &[co, ci, kh, kw], self.0)?;
         let out = match (s1, s2) {
-            (CpuStorage::F32(dy), CpuStorage::F32(x)) => {
-                CpuStorage::F32(weight_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(x, l2, "input")?, &g))
-            }
-            (CpuStorage::F64(dy), CpuStorage::F64(x)) => {
-                CpuStorage::F64(weight_grad_typed(contiguous(dy, l1, "gradient")?, contiguous(x, l2, "input")?, &g))
-            }
+            (CpuStorage::F32(dy), CpuStorage::F32(x)) => CpuStorage::F32(weight_grad_typed(
+                contiguous(dy, l1, "gradient")?,
+                contiguous(x, l2, "input")?,
+                &g,
+            )),
+            (CpuStorage::F64(dy), CpuStorage::F64(x)) => CpuStorage::F64(weight_grad_typed(
+                contiguous(dy, l1, "gradient")?,
+                contiguous(x, l2, "input")?,
+                &g,
+            )),
             _ => candle_core::bail!("conv2d backward: mixed dtypes"),
         };
         Ok((out, Shape::from(self.1)))
@@ -404,12 +557,30 @@ pub struct Conv2d {
 
 impl Conv2d {
     /// Creates the layer's variables under `vb`.
-    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, kernel: usize, cfg: ConvConfig, bias: bool) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        cfg: ConvConfig,
+        bias: bool,
+    ) -> Result<Self> {
         let fan_in = (c_in * kernel * kernel) as f64;
-        let weight = vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", candle_nn::init::DEFAULT_KAIMING_UNIFORM)?;
+        let weight = vb.get_with_hints(
+            (c_out, c_in, kernel, kernel),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_UNIFORM,
+        )?;
         let bias = if bias {
             let bound = 1.0 / fan_in.sqrt();
-            Some(vb.get_with_hints(c_out, "bias", Init::Uniform { lo: -bound, up: bound })?)
+            Some(vb.get_with_hints(
+                c_out,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
         } else {
             None
         };

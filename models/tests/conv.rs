@@ -6,7 +6,9 @@ use candle_nn::{Optimizer, VarBuilder, VarMap};
 use phytac_models::conv::{conv2d, Conv2d, ConvConfig};
 
 /// (batch, c_in, h, w, c_out, kernel, stride, padding)
-const SHAPES: [(usize, usize, usize, usize, usize, usize, usize, usize); 8] = [
+type ConvShape = (usize, usize, usize, usize, usize, usize, usize, usize);
+
+const SHAPES: [ConvShape; 8] = [
     (1, 3, 7, 9, 4, 3, 1, 1),
     (2, 5, 8, 8, 6, 1, 1, 0),
     (3, 4, 9, 7, 5, 3, 2, 1),
@@ -18,7 +20,10 @@ const SHAPES: [(usize, usize, usize, usize, usize, usize, usize, usize); 8] = [
 ];
 
 fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    let diff = (a - b).and_then(|d| d.abs()).and_then(|d| d.flatten_all()).and_then(|d| d.max(0));
+    let diff = (a - b)
+        .and_then(|d| d.abs())
+        .and_then(|d| d.flatten_all())
+        .and_then(|d| d.max(0));
     let scale = b.abs().and_then(|d| d.flatten_all()).and_then(|d| d.max(0));
     let d = diff.and_then(|d| d.to_scalar::<f32>()).expect("diff");
     let s = scale.and_then(|d| d.to_scalar::<f32>()).expect("scale");
@@ -31,11 +36,22 @@ fn forward_and_both_gradients_match_candle_conv2d() -> candle_core::Result<()> {
     for &(b, ci, h, w, co, k, s, p) in &SHAPES {
         let x = Var::randn(0f32, 1.0, (b, ci, h, w), &dev)?;
         let wt = Var::randn(0f32, 1.0, (co, ci, k, k), &dev)?;
-        let ours = conv2d(x.as_tensor(), wt.as_tensor(), ConvConfig { stride: s, padding: p })?;
+        let ours = conv2d(
+            x.as_tensor(),
+            wt.as_tensor(),
+            ConvConfig {
+                stride: s,
+                padding: p,
+            },
+        )?;
         let theirs = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1)?;
         assert_eq!(ours.dims(), theirs.dims());
         let e = rel_err(&ours, &theirs);
-        assert!(e < 1e-4, "{:?}: forward rel err {e}", (b, ci, h, w, co, k, s, p));
+        assert!(
+            e < 1e-4,
+            "{:?}: forward rel err {e}",
+            (b, ci, h, w, co, k, s, p)
+        );
 
         // A random linear functional of the output, so every output element
         // carries a distinct gradient.
@@ -53,7 +69,11 @@ fn forward_and_both_gradients_match_candle_conv2d() -> candle_core::Result<()> {
             let a = g_ours.get(v).expect("our gradient");
             let bb = g_theirs.get(v).expect("candle's gradient");
             let e = rel_err(a, bb);
-            assert!(e < 1e-4, "{:?}: {name} gradient rel err {e}", (b, ci, h, w, co, k, s, p));
+            assert!(
+                e < 1e-4,
+                "{:?}: {name} gradient rel err {e}",
+                (b, ci, h, w, co, k, s, p)
+            );
         }
     }
     Ok(())
@@ -63,15 +83,22 @@ fn forward_and_both_gradients_match_candle_conv2d() -> candle_core::Result<()> {
 fn gradients_pass_a_finite_difference_check() -> candle_core::Result<()> {
     // f64, so central differences with h = 1e-5 are accurate to ~1e-9.
     let dev = Device::Cpu;
-    let cfg = ConvConfig { stride: 2, padding: 1 };
+    let cfg = ConvConfig {
+        stride: 2,
+        padding: 1,
+    };
     let x0 = Tensor::randn(0f64, 1.0, (2, 3, 5, 6), &dev)?;
     let w0 = Tensor::randn(0f64, 1.0, (4, 3, 3, 3), &dev)?;
     let y_dims = conv2d(&x0, &w0, cfg)?.dims().to_vec();
     let r = Tensor::randn(0f64, 1.0, y_dims, &dev)?;
-    let loss = |x: &Tensor, w: &Tensor| -> candle_core::Result<f64> { (conv2d(x, w, cfg)? * &r)?.sum_all()?.to_scalar::<f64>() };
+    let loss = |x: &Tensor, w: &Tensor| -> candle_core::Result<f64> {
+        (conv2d(x, w, cfg)? * &r)?.sum_all()?.to_scalar::<f64>()
+    };
     let x = Var::from_tensor(&x0)?;
     let w = Var::from_tensor(&w0)?;
-    let grads = (conv2d(x.as_tensor(), w.as_tensor(), cfg)? * &r)?.sum_all()?.backward()?;
+    let grads = (conv2d(x.as_tensor(), w.as_tensor(), cfg)? * &r)?
+        .sum_all()?
+        .backward()?;
     let h = 1e-5;
     for (t0, var, other, is_x) in [(&x0, &x, &w0, true), (&w0, &w, &x0, false)] {
         let analytic: Vec<f64> = grads.get(var).expect("gradient").flatten_all()?.to_vec1()?;
@@ -102,10 +129,16 @@ fn gradients_pass_a_finite_difference_check() -> candle_core::Result<()> {
 /// Trains conv(3→8, 3×3) → ReLU → conv(8→1, 3×3) to regress a fixed target,
 /// from the given initial weights, with either convolution.
 fn train(init: &[Tensor], x: &Tensor, ours: bool, steps: usize) -> candle_core::Result<Vec<f32>> {
-    let vars: Vec<Var> = init.iter().map(Var::from_tensor).collect::<candle_core::Result<_>>()?;
+    let vars: Vec<Var> = init
+        .iter()
+        .map(Var::from_tensor)
+        .collect::<candle_core::Result<_>>()?;
     let target = (x.sum_keepdim(1)?.tanh()? * 0.5)?;
     let mut opt = candle_nn::SGD::new(vars.clone(), 0.05)?;
-    let pad1 = ConvConfig { stride: 1, padding: 1 };
+    let pad1 = ConvConfig {
+        stride: 1,
+        padding: 1,
+    };
     let bias = |v: &Var| v.as_tensor().reshape((1, v.dim(0)?, 1, 1));
     let mut losses = Vec::new();
     for _ in 0..steps {
@@ -139,7 +172,10 @@ fn training_with_the_new_ops_follows_candles_loss_curve() -> candle_core::Result
     let b = train(&init, &x, false, 60)?;
     assert!(a[59] < 0.5 * a[0], "loss must fall: {} → {}", a[0], a[59]);
     for (i, (la, lb)) in a.iter().zip(&b).enumerate() {
-        assert!((la - lb).abs() <= 1e-3 * lb.abs().max(1e-6), "step {i}: {la} vs {lb}");
+        assert!(
+            (la - lb).abs() <= 1e-3 * lb.abs().max(1e-6),
+            "step {i}: {la} vs {lb}"
+        );
     }
     Ok(())
 }
@@ -148,7 +184,17 @@ fn training_with_the_new_ops_follows_candles_loss_curve() -> candle_core::Result
 fn conv2d_layer_adds_its_bias_and_every_variable_gets_a_gradient() -> candle_core::Result<()> {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    let layer = Conv2d::new(vb.pp("c"), 4, 6, 3, ConvConfig { stride: 2, padding: 1 }, true)?;
+    let layer = Conv2d::new(
+        vb.pp("c"),
+        4,
+        6,
+        3,
+        ConvConfig {
+            stride: 2,
+            padding: 1,
+        },
+        true,
+    )?;
     let x = Tensor::randn(0f32, 1.0, (2, 4, 9, 9), &Device::Cpu)?;
     let y = layer.forward(&x)?;
     assert_eq!(y.dims(), &[2, 6, 5, 5]);

@@ -126,10 +126,10 @@ fn an_off_centre_grasp_needs_more_force_as_the_torsional_limit_says() {
     let sensor = SensorParams::default();
     let spec = object("Cylinder", cylinder(15.0, 40.0), Relief::Smooth, 0.5);
     let (scene, centred) = contact_of(spec.clone(), &sensor, Point3::origin());
-    let off = Point3::new(0.0, 0.0, 0.0);
+    // The same grasp through the axis; only the centre of mass moves.
     let mut off_spec = spec;
     off_spec.center_of_mass = Point3::new(0.0, 12.0, 0.0);
-    let (off_scene, off_contact) = contact_of(off_spec, &sensor, off);
+    let (off_scene, off_contact) = contact_of(off_spec, &sensor, Point3::origin());
     let g = scene
         .open_grasp(Point3::origin(), Vector3::x(), -Vector3::z())
         .expect("grasp");

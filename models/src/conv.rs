@@ -406,6 +406,30 @@ fn input_grad_typed<T: Float>(dy: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     col2im(&dcols, g)
 }
 
+/// Runs a kernel on two CPU storages of one float type (f32 or f64),
+/// each required contiguous.
+macro_rules! run_typed {
+    ($kernel:ident, $s1:expr, $l1:expr, $what1:expr, $s2:expr, $l2:expr, $what2:expr, $g:expr) => {
+        match ($s1, $s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => CpuStorage::F32($kernel(
+                contiguous(a, $l1, $what1)?,
+                contiguous(b, $l2, $what2)?,
+                $g,
+            )),
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => CpuStorage::F64($kernel(
+                contiguous(a, $l1, $what1)?,
+                contiguous(b, $l2, $what2)?,
+                $g,
+            )),
+            _ => candle_core::bail!(
+                "conv2d: {} and {} must both be f32 or both f64",
+                $what1,
+                $what2
+            ),
+        }
+    };
+}
+
 fn contiguous<'a, T>(s: &'a [T], l: &Layout, what: &str) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
@@ -431,19 +455,7 @@ impl CustomOp2 for ConvForward {
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geometry::new(l1.dims(), l2.dims(), self.0)?;
         let shape = Shape::from((g.batch, g.c_out, g.ho, g.wo));
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => CpuStorage::F32(forward_typed(
-                contiguous(x, l1, "input")?,
-                contiguous(w, l2, "kernel")?,
-                &g,
-            )),
-            (CpuStorage::F64(x), CpuStorage::F64(w)) => CpuStorage::F64(forward_typed(
-                contiguous(x, l1, "input")?,
-                contiguous(w, l2, "kernel")?,
-                &g,
-            )),
-            _ => candle_core::bail!("conv2d: input and kernel must both be f32 or both f64"),
-        };
+        let out = run_typed!(forward_typed, s1, l1, "input", s2, l2, "kernel", &g);
         Ok((out, shape))
     }
 
@@ -479,19 +491,7 @@ impl CustomOp2 for ConvInputGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = self.1;
         let g = Geometry::new(&[b, c, h, w], l2.dims(), self.0)?;
-        let out = match (s1, s2) {
-            (CpuStorage::F32(dy), CpuStorage::F32(k)) => CpuStorage::F32(input_grad_typed(
-                contiguous(dy, l1, "gradient")?,
-                contiguous(k, l2, "kernel")?,
-                &g,
-            )),
-            (CpuStorage::F64(dy), CpuStorage::F64(k)) => CpuStorage::F64(input_grad_typed(
-                contiguous(dy, l1, "gradient")?,
-                contiguous(k, l2, "kernel")?,
-                &g,
-            )),
-            _ => candle_core::bail!("conv2d backward: mixed dtypes"),
-        };
+        let out = run_typed!(input_grad_typed, s1, l1, "gradient", s2, l2, "kernel", &g);
         Ok((out, Shape::from(self.1)))
     }
 }
@@ -514,19 +514,7 @@ impl CustomOp2 for ConvWeightGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let (co, ci, kh, kw) = self.1;
         let g = Geometry::new(l2.dims(), &[co, ci, kh, kw], self.0)?;
-        let out = match (s1, s2) {
-            (CpuStorage::F32(dy), CpuStorage::F32(x)) => CpuStorage::F32(weight_grad_typed(
-                contiguous(dy, l1, "gradient")?,
-                contiguous(x, l2, "input")?,
-                &g,
-            )),
-            (CpuStorage::F64(dy), CpuStorage::F64(x)) => CpuStorage::F64(weight_grad_typed(
-                contiguous(dy, l1, "gradient")?,
-                contiguous(x, l2, "input")?,
-                &g,
-            )),
-            _ => candle_core::bail!("conv2d backward: mixed dtypes"),
-        };
+        let out = run_typed!(weight_grad_typed, s1, l1, "gradient", s2, l2, "input", &g);
         Ok((out, Shape::from(self.1)))
     }
 }

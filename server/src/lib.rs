@@ -171,6 +171,3 @@ pub async fn termination_signal() {
 pub async fn bind(config: &Config) -> std::io::Result<TcpListener> {
     TcpListener::bind(config.listen).await
 }
-
-/// How long a test or embedding caller should wait for the server to accept.
-pub const STARTUP_HINT: Duration = Duration::from_secs(5);

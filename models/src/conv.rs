@@ -143,9 +143,44 @@ macro_rules! float_with_scratch {
 float_with_scratch!(f32);
 float_with_scratch!(f64);
 
-/// `dst[m×n] = lhs[m×k] · rhs[k×n]` with arbitrary strides (row, column).
+/// `dst[m×n] = lhs[m×k] · rhs[k×n]` with arbitrary strides (row, column),
+/// on candle's thread count.
 #[allow(clippy::too_many_arguments)]
 fn gemm_into<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    dst_strides: (isize, isize),
+    lhs: &[T],
+    lhs_strides: (isize, isize),
+    rhs: &[T],
+    rhs_strides: (isize, isize),
+) {
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    gemm_with(
+        parallelism,
+        m,
+        n,
+        k,
+        dst,
+        dst_strides,
+        lhs,
+        lhs_strides,
+        rhs,
+        rhs_strides,
+    );
+}
+
+/// [`gemm_into`] with an explicit parallelism.
+#[allow(clippy::too_many_arguments)]
+fn gemm_with<T: Float>(
+    parallelism: gemm::Parallelism,
     m: usize,
     n: usize,
     k: usize,
@@ -156,12 +191,6 @@ fn gemm_into<T: Float>(
     rhs: &[T],
     (rhs_rs, rhs_cs): (isize, isize),
 ) {
-    let threads = candle_core::utils::get_num_threads();
-    let parallelism = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
     // SAFETY: the callers size `dst`, `lhs` and `rhs` to hold every element
     // the (m, n, k) extents and strides address; the buffers do not alias.
     unsafe {
@@ -274,48 +303,51 @@ fn swap_batch_channel<T: Float>(
     dst
 }
 
-/// Patch-major columns `[B·N, K]`: one row of K = C_in·k_h·k_w values per
-/// output position. The forward GEMM wants this layout (its long m
+/// Patch-major columns for output positions `first..first + count` (over
+/// the whole batch, position j = b·N + oy·W_o + ox): `count` rows of
+/// K = C_in·k_h·k_w values. The forward GEMM wants this layout (its long m
 /// dimension contiguous): 155 against 60 GFLOP/s for `[K, B·N]` at the
 /// U-Net's 32→32 shape.
-fn im2col_patch_major<T: Float>(x: &[T], g: &Geometry, cols: &mut [T]) {
-    let k = g.k();
-    cols.par_chunks_mut(g.wo * k)
-        .enumerate()
-        .for_each(|(row, out)| {
-            let (b, oy) = (row / g.ho, row % g.ho);
-            for c in 0..g.c_in {
-                let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
-                for ky in 0..g.kh {
-                    let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                    let base = (c * g.kh + ky) * g.kw;
-                    if iy < 0 || iy >= g.h as isize {
-                        for ox in 0..g.wo {
-                            out[ox * k + base..][..g.kw].fill(T::zero());
-                        }
-                        continue;
-                    }
-                    let src_row = &plane[iy as usize * g.w..][..g.w];
-                    for ox in 0..g.wo {
-                        let dst = &mut out[ox * k + base..][..g.kw];
-                        let x0 = (ox * g.stride) as isize - g.pad as isize;
-                        if x0 >= 0 && x0 as usize + g.kw <= g.w {
-                            dst.copy_from_slice(&src_row[x0 as usize..][..g.kw]);
+fn im2col_rows<T: Float>(x: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
+    let (k, n) = (g.k(), g.n());
+    for (r, patch) in cols.chunks_exact_mut(k).enumerate() {
+        let j = first + r;
+        let (b, pos) = (j / n, j % n);
+        let (oy, ox) = (pos / g.wo, pos % g.wo);
+        let sample = &x[b * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w];
+        let x0 = (ox * g.stride) as isize - g.pad as isize;
+        let inside_x = x0 >= 0 && x0 as usize + g.kw <= g.w;
+        for (c, plane_patch) in patch.chunks_exact_mut(g.kh * g.kw).enumerate() {
+            let plane = &sample[c * g.h * g.w..][..g.h * g.w];
+            for (ky, dst) in plane_patch.chunks_exact_mut(g.kw).enumerate() {
+                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                if iy < 0 || iy >= g.h as isize {
+                    dst.fill(T::zero());
+                    continue;
+                }
+                let src_row = &plane[iy as usize * g.w..][..g.w];
+                if inside_x {
+                    dst.copy_from_slice(&src_row[x0 as usize..][..g.kw]);
+                } else {
+                    for (kx, d) in dst.iter_mut().enumerate() {
+                        let ix = x0 + kx as isize;
+                        *d = if ix >= 0 && ix < g.w as isize {
+                            src_row[ix as usize]
                         } else {
-                            for (kx, d) in dst.iter_mut().enumerate() {
-                                let ix = x0 + kx as isize;
-                                *d = if ix >= 0 && ix < g.w as isize {
-                                    src_row[ix as usize]
-                                } else {
-                                    T::zero()
-                                };
-                            }
-                        }
+                            T::zero()
+                        };
                     }
                 }
             }
-        });
+        }
+    }
 }
+
+/// Output positions per block of the forward pass: the block's columns
+/// (`BLOCK · K` floats, 590 kB at K = 288) stay in the core's L2 cache
+/// between im2col writing them and the GEMM reading them, so the 9×
+/// expanded matrix never travels to memory.
+const BLOCK: usize = 512;
 
 fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     let (k, n, bn) = (g.k(), g.n(), g.batch * g.n());
@@ -327,20 +359,27 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         }
     }
     let mut y_t = vec![T::zero(); bn * g.c_out];
-    T::with_scratch(bn * k, |cols: &mut [T]| {
-        im2col_patch_major(x, g, cols);
-        gemm_into(
-            bn,
-            g.c_out,
-            k,
-            &mut y_t,
-            (g.c_out as isize, 1),
-            cols,
-            (k as isize, 1),
-            &w_t,
-            (g.c_out as isize, 1),
-        );
-    });
+    // Blocks in parallel, each im2col + a single-threaded GEMM on one core.
+    y_t.par_chunks_mut(BLOCK * g.c_out)
+        .enumerate()
+        .for_each(|(blk, y_blk)| {
+            let rows = y_blk.len() / g.c_out;
+            T::with_scratch(rows * k, |cols: &mut [T]| {
+                im2col_rows(x, g, blk * BLOCK, cols);
+                gemm_with(
+                    gemm::Parallelism::None,
+                    rows,
+                    g.c_out,
+                    k,
+                    y_blk,
+                    (g.c_out as isize, 1),
+                    cols,
+                    (k as isize, 1),
+                    &w_t,
+                    (g.c_out as isize, 1),
+                );
+            });
+        });
     // [B·N, C_out] → [B, C_out, N].
     let mut y = vec![T::zero(); bn * g.c_out];
     y.par_chunks_mut(n).enumerate().for_each(|(row, out)| {

@@ -26,7 +26,7 @@ fn bench(c: &mut Criterion) {
         let grasp = scene
             .open_grasp(scene.spec.center_of_mass, Vector3::x(), -Vector3::z())
             .expect("grasp");
-        let (contact, _) = scene.contact(&grasp, &sensor);
+        let contact = scene.contact(&grasp, &sensor);
         // Mid-squeeze: about 2 N per pad.
         let closure = contact.closure_for_force(2.0);
         let mut noise = SensorNoise::new(&sensor, 1);

@@ -146,7 +146,7 @@ pub fn compare(out: &Path, sample: &Path) -> anyhow::Result<()> {
     let grasp = scene
         .open_grasp(com, closing, approach)
         .context("no grasp")?;
-    let (contact, _) = scene.contact(&grasp, &sensor);
+    let contact = scene.contact(&grasp, &sensor);
     let load = scene.load(&grasp, scene.spec.friction);
     let (_, f_slip) = crate::sim::grasp_physics::slip_force(&contact, &load, 0.0, 15.0)
         .context("no stable grasp")?;

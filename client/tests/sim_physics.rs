@@ -53,7 +53,7 @@ fn contact_of(
     let grasp = scene
         .open_grasp(center, Vector3::x(), -Vector3::z())
         .expect("grasp");
-    let (contact, _) = scene.contact(&grasp, sensor);
+    let contact = scene.contact(&grasp, sensor);
     (scene, contact)
 }
 

@@ -5,8 +5,9 @@
 //! through an even slower `conv_transpose2d`. Here every pass is one large
 //! GEMM on the same `gemm` crate candle's matmul uses:
 //!
-//! - forward: `cols = im2col(x)` as a `[C_in·k_h·k_w, B·H_o·W_o]` matrix for
-//!   the whole batch, `Y = W · cols`, then a permutation to `[B, C_out, H_o, W_o]`;
+//! - forward: patch-major columns `[B·H_o·W_o, C_in·k_h·k_w]` built and
+//!   multiplied by `Wᵀ` block by block (each block in cache, one GEMM per
+//!   block per core), then a permutation to `[B, C_out, H_o, W_o]`;
 //! - weight gradient: `dW = dY · colsᵀ` (one GEMM over the whole batch);
 //! - input gradient: `dcols = Wᵀ · dY`, scattered back by `col2im`.
 //!

@@ -223,7 +223,7 @@ fn generate_object(
             stats.rejected += 1;
             continue;
         };
-        let (contact, _) = scene.contact(&plan.actual, &config.sensor);
+        let contact = scene.contact(&plan.actual, &config.sensor);
         let Some(result) = run_protocol(&scene, &contact, &plan, config.gripper) else {
             stats.rejected += 1;
             continue;

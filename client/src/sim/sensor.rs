@@ -145,8 +145,7 @@ pub struct HeightField {
 impl HeightField {
     /// Casts one ray per pixel from the pad plane along the closing
     /// direction against the mesh (parry's BVH; about 1 µs a ray), up to
-    /// `max_distance`. Also returns the surface normals at the hits (pad
-    /// frame), for rendering checks.
+    /// `max_distance`.
     pub fn cast(
         mesh: &TriMesh,
         frame: &FingerFrame,

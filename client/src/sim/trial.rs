@@ -91,17 +91,15 @@ impl Scene {
         Grasp::new(center, closing, approach, width, 1.0).ok()
     }
 
-    /// Both pads' height fields and contact models for a grasp.
-    pub fn contact(
-        &self,
-        grasp: &Grasp,
-        sensor: &SensorParams,
-    ) -> (GraspContact, [HeightField; 2]) {
-        let fields = [Finger::Left, Finger::Right]
-            .map(|f| HeightField::cast(&self.trimesh, &grasp.finger_frame(f), sensor, grasp.width));
-        let pads = [0, 1].map(|i| PadContact::new(&fields[i], sensor, self.spec.stiffness));
-        let [l, r] = pads;
-        (GraspContact::new(l, r, grasp.width), fields)
+    /// Both pads' contact models for a grasp (one height field per pad, by
+    /// ray casting).
+    pub fn contact(&self, grasp: &Grasp, sensor: &SensorParams) -> GraspContact {
+        let [left, right] = [Finger::Left, Finger::Right].map(|f| {
+            let field =
+                HeightField::cast(&self.trimesh, &grasp.finger_frame(f), sensor, grasp.width);
+            PadContact::new(&field, sensor, self.spec.stiffness)
+        });
+        GraspContact::new(left, right, grasp.width)
     }
 
     /// The load of this object for a grasp and a trial's friction.

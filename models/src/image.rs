@@ -123,6 +123,90 @@ impl RgbImage {
     }
 }
 
+impl RgbImage {
+    /// Resamples to `width × height`: an area average (box filter with
+    /// fractional coverage) along an axis that shrinks, bilinear with
+    /// half-pixel centres along one that grows. Separable, O(pixels ×
+    /// footprint). Returns a clone for equal sizes.
+    pub fn resize(&self, width: u32, height: u32) -> Result<RgbImage, ImageError> {
+        if width == 0 || height == 0 {
+            return Err(ImageError::Shape(format!(
+                "cannot resize to {width}×{height}"
+            )));
+        }
+        if width == self.width && height == self.height {
+            return Ok(self.clone());
+        }
+        let (sw, sh) = (self.width as usize, self.height as usize);
+        let (dw, dh) = (width as usize, height as usize);
+        let wx = resample_weights(sw, dw);
+        let wy = resample_weights(sh, dh);
+        // Rows first (width), in f32.
+        let mut tmp = vec![0f32; sh * dw * 3];
+        for y in 0..sh {
+            for (x, taps) in wx.iter().enumerate() {
+                let mut acc = [0f32; 3];
+                for &(i, wgt) in taps {
+                    let p = (y * sw + i) * 3;
+                    for c in 0..3 {
+                        acc[c] += wgt * f32::from(self.data[p + c]);
+                    }
+                }
+                tmp[(y * dw + x) * 3..(y * dw + x) * 3 + 3].copy_from_slice(&acc);
+            }
+        }
+        let mut out = vec![0u8; dh * dw * 3];
+        for (y, taps) in wy.iter().enumerate() {
+            for x in 0..dw {
+                let mut acc = [0f32; 3];
+                for &(i, wgt) in taps {
+                    let p = (i * dw + x) * 3;
+                    for c in 0..3 {
+                        acc[c] += wgt * tmp[p + c];
+                    }
+                }
+                for c in 0..3 {
+                    out[(y * dw + x) * 3 + c] = acc[c].round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        RgbImage::new(width, height, out)
+    }
+}
+
+/// Per output index, the (input index, weight) taps of a 1-D resampling
+/// from `src` to `dst` samples; weights sum to 1.
+fn resample_weights(src: usize, dst: usize) -> Vec<Vec<(usize, f32)>> {
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|o| {
+            if dst < src {
+                let (lo, hi) = (o as f64 * scale, (o + 1) as f64 * scale);
+                let mut taps = Vec::new();
+                let mut i = lo.floor() as usize;
+                while (i as f64) < hi && i < src {
+                    let cover = (hi.min(i as f64 + 1.0) - lo.max(i as f64)).max(0.0);
+                    if cover > 0.0 {
+                        taps.push((i, (cover / scale) as f32));
+                    }
+                    i += 1;
+                }
+                taps
+            } else {
+                let c = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (src - 1) as f64);
+                let i0 = c.floor() as usize;
+                let i1 = (i0 + 1).min(src - 1);
+                let f = (c - i0 as f64) as f32;
+                if i1 == i0 {
+                    vec![(i0, 1.0)]
+                } else {
+                    vec![(i0, 1.0 - f), (i1, f)]
+                }
+            }
+        })
+        .collect()
+}
+
 /// The viridis colour map at `t ∈ [0, 1]` (clamped), as 8-bit RGB, from a
 /// 1024-entry table built once (O(1), a few ns).
 pub fn viridis(t: f64) -> [u8; 3] {

@@ -1,12 +1,29 @@
-//! Networks, image codecs and dataset reading of phytac.
+//! Networks, training, metrics, image codecs and dataset reading of phytac.
 //!
-//! This crate grows into the home of every learned model (tactile VAE,
-//! Phy-LDM U-Net, control encoder). For now it owns the image plumbing the
-//! rest of the system shares: PNG encoding and decoding of RGB8 images and the
-//! colour map the real data set uses for contact-depth images.
+//! - [`vae`], [`unet`], [`nn`]: the tactile VAE and the physics-conditioned
+//!   U-Net of Phy-LDM, in candle-nn style, on the GEMM convolution of
+//!   [`conv`];
+//! - [`ddim`]: the cosine noise schedule and deterministic DDIM sampling;
+//! - [`phy_ldm`]: the loadable model (weights folder, config, batched goal
+//!   prediction);
+//! - [`train`], [`optim`]: resumable training with AdamW and EMA;
+//! - [`metrics`]: MAE, RMSE, PSNR and scikit-image-compatible SSIM;
+//! - [`dataset`], [`tensors`], [`image`]: the on-disk data set format (real
+//!   and simulated), its in-memory form at model resolution, PNG coding and
+//!   resizing.
 
 pub mod conv;
 pub mod dataset;
+pub mod ddim;
+pub mod eval;
 pub mod image;
+pub mod metrics;
+pub mod nn;
+pub mod optim;
+pub mod phy_ldm;
+pub mod tensors;
+pub mod train;
+pub mod unet;
+pub mod vae;
 
 pub use image::{ImageError, RgbImage};

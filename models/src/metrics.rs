@@ -1,0 +1,261 @@
+//! Image metrics of DESIGN §9 on [0, 1] images: MAE, RMSE, PSNR (peak 1)
+//! and SSIM exactly as scikit-image's
+//! `structural_similarity(a, b, channel_axis=2, data_range=1,
+//! gaussian_weights=True, sigma=1.5, use_sample_covariance=False)`
+//! computes it: an 11-tap Gaussian window (σ 1.5, truncate 3.5) applied
+//! separably with `reflect` borders, K1 = 0.01, K2 = 0.03, the SSIM map
+//! averaged after cropping 5 pixels from every border, then over channels.
+//! LPIPS needs pretrained network weights that are not available here and is
+//! not computed.
+
+/// A planar float image: `channels` planes of `height × width`, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanarImage {
+    /// Channel count.
+    pub channels: usize,
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// `channels · height · width` values.
+    pub data: Vec<f32>,
+}
+
+impl PlanarImage {
+    /// RGB8 interleaved to planar floats in [0, 1].
+    pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> Self {
+        let plane = width * height;
+        let mut data = vec![0.0; 3 * plane];
+        for (i, px) in rgb.chunks_exact(3).enumerate().take(plane) {
+            for c in 0..3 {
+                data[c * plane + i] = f32::from(px[c]) / 255.0;
+            }
+        }
+        Self {
+            channels: 3,
+            height,
+            width,
+            data,
+        }
+    }
+
+    fn plane(&self, c: usize) -> &[f32] {
+        let n = self.height * self.width;
+        &self.data[c * n..(c + 1) * n]
+    }
+}
+
+/// The metrics of one prediction against its truth.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ImageMetrics {
+    /// Mean absolute error.
+    pub mae: f64,
+    /// Root mean squared error.
+    pub rmse: f64,
+    /// 10·log10(1/MSE), dB; capped at 100 dB for identical images.
+    pub psnr: f64,
+    /// Structural similarity.
+    pub ssim: f64,
+}
+
+/// PSNR of a mean squared error against peak 1, capped at 100 dB.
+pub fn psnr_from_mse(mse: f64) -> f64 {
+    if mse <= 1e-10 {
+        100.0
+    } else {
+        -10.0 * mse.log10()
+    }
+}
+
+/// All four metrics. Panics never; images of different shapes compare over
+/// nothing and give NaN, so callers must pass equal shapes.
+pub fn image_metrics(pred: &PlanarImage, truth: &PlanarImage) -> ImageMetrics {
+    if pred.data.len() != truth.data.len() || pred.data.is_empty() {
+        return ImageMetrics {
+            mae: f64::NAN,
+            rmse: f64::NAN,
+            psnr: f64::NAN,
+            ssim: f64::NAN,
+        };
+    }
+    let n = pred.data.len() as f64;
+    let (mut abs, mut sq) = (0.0f64, 0.0f64);
+    for (&p, &t) in pred.data.iter().zip(&truth.data) {
+        let d = f64::from(p) - f64::from(t);
+        abs += d.abs();
+        sq += d * d;
+    }
+    let mse = sq / n;
+    ImageMetrics {
+        mae: abs / n,
+        rmse: mse.sqrt(),
+        psnr: psnr_from_mse(mse),
+        ssim: ssim(pred, truth),
+    }
+}
+
+/// Metrics restricted to a mask of pixels (`height × width`, shared by all
+/// channels): MAE, RMSE and PSNR over the masked pixels, SSIM as the mean of
+/// the SSIM map there. `None` when the mask is empty.
+pub fn masked_metrics(
+    pred: &PlanarImage,
+    truth: &PlanarImage,
+    mask: &[bool],
+) -> Option<ImageMetrics> {
+    let plane = pred.height * pred.width;
+    if mask.len() != plane || pred.data.len() != truth.data.len() || !mask.iter().any(|&m| m) {
+        return None;
+    }
+    let (mut abs, mut sq, mut n) = (0.0f64, 0.0f64, 0usize);
+    for c in 0..pred.channels {
+        for (i, _) in mask.iter().enumerate().filter(|(_, &m)| m) {
+            let d = f64::from(pred.data[c * plane + i]) - f64::from(truth.data[c * plane + i]);
+            abs += d.abs();
+            sq += d * d;
+            n += 1;
+        }
+    }
+    let mut ssim_sum = 0.0;
+    let mut ssim_n = 0usize;
+    for c in 0..pred.channels {
+        let map = ssim_map(pred.plane(c), truth.plane(c), pred.height, pred.width);
+        for (i, v) in map.iter().enumerate() {
+            if mask[i] {
+                ssim_sum += v;
+                ssim_n += 1;
+            }
+        }
+    }
+    let mse = sq / n as f64;
+    Some(ImageMetrics {
+        mae: abs / n as f64,
+        rmse: mse.sqrt(),
+        psnr: psnr_from_mse(mse),
+        ssim: ssim_sum / ssim_n.max(1) as f64,
+    })
+}
+
+/// Mean SSIM over channels (scikit-image's Gaussian-window SSIM).
+pub fn ssim(a: &PlanarImage, b: &PlanarImage) -> f64 {
+    const PAD: usize = 5;
+    let (h, w) = (a.height, a.width);
+    let mut total = 0.0;
+    for c in 0..a.channels {
+        let map = ssim_map(a.plane(c), b.plane(c), h, w);
+        let (mut s, mut n) = (0.0, 0usize);
+        for y in PAD..h.saturating_sub(PAD) {
+            for x in PAD..w.saturating_sub(PAD) {
+                s += map[y * w + x];
+                n += 1;
+            }
+        }
+        total += if n > 0 { s / n as f64 } else { f64::NAN };
+    }
+    total / a.channels as f64
+}
+
+/// The 11 normalised weights of scipy's `gaussian_filter1d(σ = 1.5,
+/// truncate = 3.5)`.
+fn gaussian_taps() -> [f64; 11] {
+    let sigma = 1.5f64;
+    let mut k = [0.0; 11];
+    for (i, v) in k.iter_mut().enumerate() {
+        let x = i as f64 - 5.0;
+        *v = (-0.5 * x * x / (sigma * sigma)).exp();
+    }
+    let s: f64 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= s);
+    k
+}
+
+/// scipy's `reflect` border: `d c b a | a b c d | d c b a`.
+fn reflect(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * n;
+    let mut j = i.rem_euclid(period);
+    if j >= n {
+        j = period - 1 - j;
+    }
+    j as usize
+}
+
+/// Separable Gaussian filter of a plane.
+fn gaussian_filter(src: &[f64], h: usize, w: usize) -> Vec<f64> {
+    let k = gaussian_taps();
+    let mut tmp = vec![0.0; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            for (i, kv) in k.iter().enumerate() {
+                s += kv * src[y * w + reflect(x as isize + i as isize - 5, w)];
+            }
+            tmp[y * w + x] = s;
+        }
+    }
+    let mut out = vec![0.0; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            for (i, kv) in k.iter().enumerate() {
+                s += kv * tmp[reflect(y as isize + i as isize - 5, h) * w + x];
+            }
+            out[y * w + x] = s;
+        }
+    }
+    out
+}
+
+/// The per-pixel SSIM map of two planes (data range 1).
+fn ssim_map(a: &[f32], b: &[f32], h: usize, w: usize) -> Vec<f64> {
+    let (c1, c2) = ((0.01f64).powi(2), (0.03f64).powi(2));
+    let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
+    let b: Vec<f64> = b.iter().map(|&v| f64::from(v)).collect();
+    let prod = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).collect::<Vec<_>>();
+    let ux = gaussian_filter(&a, h, w);
+    let uy = gaussian_filter(&b, h, w);
+    let uxx = gaussian_filter(&prod(&a, &a), h, w);
+    let uyy = gaussian_filter(&prod(&b, &b), h, w);
+    let uxy = gaussian_filter(&prod(&a, &b), h, w);
+    (0..h * w)
+        .map(|i| {
+            let vx = uxx[i] - ux[i] * ux[i];
+            let vy = uyy[i] - uy[i] * uy[i];
+            let vxy = uxy[i] - ux[i] * uy[i];
+            let num = (2.0 * ux[i] * uy[i] + c1) * (2.0 * vxy + c2);
+            let den = (ux[i] * ux[i] + uy[i] * uy[i] + c1) * (vx + vy + c2);
+            num / den
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reflect_matches_scipy_convention() {
+        // scipy 'reflect' on [a b c d]: index -1 → a (0), -2 → b (1), 4 → d (3), 5 → c (2).
+        assert_eq!(reflect(-1, 4), 0);
+        assert_eq!(reflect(-2, 4), 1);
+        assert_eq!(reflect(4, 4), 3);
+        assert_eq!(reflect(5, 4), 2);
+        assert_eq!(reflect(2, 4), 2);
+    }
+
+    #[test]
+    fn identical_images_have_ssim_one_and_capped_psnr() {
+        let img = PlanarImage {
+            channels: 1,
+            height: 16,
+            width: 16,
+            data: (0..256).map(|i| (i % 7) as f32 / 7.0).collect(),
+        };
+        let m = image_metrics(&img, &img);
+        assert!((m.ssim - 1.0).abs() < 1e-12);
+        assert_eq!(m.mae, 0.0);
+        assert_eq!(m.psnr, 100.0);
+    }
+}

@@ -1,0 +1,292 @@
+//! Building blocks shared by the VAE and the U-Net: residual blocks,
+//! attention with a backward through every op, resampling, time embedding.
+//!
+//! Every block is built only from ops that record a backward in candle
+//! (`ops::softmax`, `layer_norm_slow`, group norm from primitive ops, the
+//! GEMM convolution of [`crate::conv`]): candle's fused `softmax_last_dim`
+//! and fast layer norm silently drop gradients.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{GroupNorm, Init, Linear, VarBuilder};
+
+use crate::conv::{Conv2d, ConvConfig};
+
+/// Groups of every group norm: 8 divides every channel count used (16–256)
+/// and keeps at least two channels per group.
+pub const NORM_GROUPS: usize = 8;
+
+/// Group norm `[B, C, …]` with learned scale (init 1) and shift (init 0).
+pub fn group_norm(channels: usize, vb: VarBuilder) -> Result<GroupNorm> {
+    let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
+    let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
+    GroupNorm::new(weight, bias, channels, NORM_GROUPS.min(channels), 1e-6)
+}
+
+/// A linear layer initialised as candle-nn's (uniform ±1/√fan_in).
+pub fn linear(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Linear> {
+    candle_nn::linear(c_in, c_out, vb)
+}
+
+/// Layer norm over the last dimension through `layer_norm_slow`, whose ops
+/// all have a backward.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    /// Scale (init 1) and shift (init 0) of `dim` features.
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+    }
+}
+
+/// Pre-activation residual block (GroupNorm, SiLU, 3×3 conv, twice), with an
+/// optional per-sample embedding added between the convolutions (the
+/// diffusion timestep) and a 1×1 skip when the channel count changes.
+/// Cost: two 3×3 convolutions at the input's resolution.
+#[derive(Debug, Clone)]
+pub struct ResBlock {
+    norm1: GroupNorm,
+    conv1: Conv2d,
+    emb: Option<Linear>,
+    norm2: GroupNorm,
+    conv2: Conv2d,
+    skip: Option<Conv2d>,
+}
+
+impl ResBlock {
+    /// `c_in → c_out`; `emb_dim` is the width of the embedding added after
+    /// the first convolution, if any.
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize, emb_dim: Option<usize>) -> Result<Self> {
+        let same = ConvConfig {
+            stride: 1,
+            padding: 1,
+        };
+        Ok(Self {
+            norm1: group_norm(c_in, vb.pp("norm1"))?,
+            conv1: Conv2d::new(vb.pp("conv1"), c_in, c_out, 3, same, true)?,
+            emb: emb_dim
+                .map(|d| linear(d, c_out, vb.pp("emb")))
+                .transpose()?,
+            norm2: group_norm(c_out, vb.pp("norm2"))?,
+            conv2: Conv2d::new(vb.pp("conv2"), c_out, c_out, 3, same, true)?,
+            skip: (c_in != c_out)
+                .then(|| Conv2d::new(vb.pp("skip"), c_in, c_out, 1, ConvConfig::default(), true))
+                .transpose()?,
+        })
+    }
+
+    /// `x`: `[B, C_in, H, W]`; `emb`: `[B, emb_dim]` when the block has one.
+    pub fn forward(&self, x: &Tensor, emb: Option<&Tensor>) -> Result<Tensor> {
+        let h = self.conv1.forward(&silu(&self.norm1.forward(x)?)?)?;
+        let h = match (&self.emb, emb) {
+            (Some(proj), Some(e)) => {
+                let e = proj.forward(&silu(e)?)?;
+                h.broadcast_add(&e.unsqueeze(2)?.unsqueeze(3)?)?
+            }
+            _ => h,
+        };
+        let h = self.conv2.forward(&silu(&self.norm2.forward(&h)?)?)?;
+        let skip = match &self.skip {
+            Some(s) => s.forward(x)?,
+            None => x.clone(),
+        };
+        h + skip
+    }
+}
+
+/// SiLU, `x·σ(x)`.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::silu(x)
+}
+
+/// Stride-2 3×3 convolution: halves H and W (rounding up).
+#[derive(Debug, Clone)]
+pub struct Downsample(Conv2d);
+
+impl Downsample {
+    /// Keeps the channel count.
+    pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
+        let cfg = ConvConfig {
+            stride: 2,
+            padding: 1,
+        };
+        Ok(Self(Conv2d::new(
+            vb.pp("conv"),
+            channels,
+            channels,
+            3,
+            cfg,
+            true,
+        )?))
+    }
+}
+
+impl Module for Downsample {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.0.forward(x)
+    }
+}
+
+/// Nearest ×2 upsampling followed by a 3×3 convolution.
+#[derive(Debug, Clone)]
+pub struct Upsample(Conv2d);
+
+impl Upsample {
+    /// Keeps the channel count.
+    pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
+        let cfg = ConvConfig {
+            stride: 1,
+            padding: 1,
+        };
+        Ok(Self(Conv2d::new(
+            vb.pp("conv"),
+            channels,
+            channels,
+            3,
+            cfg,
+            true,
+        )?))
+    }
+
+    /// Upsamples to exactly `(h, w)` (twice the size it came from).
+    pub fn forward_to(&self, x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+        self.0.forward(&x.upsample_nearest2d(h, w)?)
+    }
+}
+
+/// Multi-head attention of `x` `[B, N, C]` over a context `[B, M, C_ctx]`
+/// (itself when no context is given). Cost O(B·N·M·C).
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    /// `dim` query features split over `heads`; keys and values from
+    /// `ctx_dim` features.
+    pub fn new(vb: VarBuilder, dim: usize, ctx_dim: usize, heads: usize) -> Result<Self> {
+        if dim % heads != 0 {
+            candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
+        }
+        Ok(Self {
+            q: candle_nn::linear_no_bias(dim, dim, vb.pp("q"))?,
+            k: candle_nn::linear_no_bias(ctx_dim, dim, vb.pp("k"))?,
+            v: candle_nn::linear_no_bias(ctx_dim, dim, vb.pp("v"))?,
+            out: linear(dim, dim, vb.pp("out"))?,
+            heads,
+        })
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        x.reshape((b, n, self.heads, c / self.heads))?
+            .transpose(1, 2)?
+            .reshape((b * self.heads, n, c / self.heads))?
+            .contiguous()
+    }
+
+    /// Attends `x` to `ctx` (or to itself).
+    pub fn forward(&self, x: &Tensor, ctx: Option<&Tensor>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let ctx = ctx.unwrap_or(x);
+        let q = self.split_heads(&self.q.forward(x)?)?;
+        let k = self.split_heads(&self.k.forward(ctx)?)?;
+        let v = self.split_heads(&self.v.forward(ctx)?)?;
+        let scale = 1.0 / ((c / self.heads) as f64).sqrt();
+        let att = (q.matmul(&k.t()?)? * scale)?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let y = att.matmul(&v)?;
+        let y = y
+            .reshape((b, self.heads, n, c / self.heads))?
+            .transpose(1, 2)?
+            .reshape((b, n, c))?;
+        self.out.forward(&y)
+    }
+}
+
+/// A transformer block on a feature map (Stable Diffusion's spatial
+/// transformer, one layer): self-attention over positions, cross-attention
+/// to the condition tokens, a GELU feed-forward, each pre-normed and
+/// residual, between 1×1 projections.
+#[derive(Debug, Clone)]
+pub struct SpatialTransformer {
+    norm: GroupNorm,
+    proj_in: Linear,
+    ln1: LayerNorm,
+    self_attn: Attention,
+    ln2: LayerNorm,
+    cross_attn: Attention,
+    ln3: LayerNorm,
+    ff1: Linear,
+    ff2: Linear,
+    proj_out: Linear,
+}
+
+impl SpatialTransformer {
+    /// On `channels` features, attending to tokens of `ctx_dim`.
+    pub fn new(vb: VarBuilder, channels: usize, ctx_dim: usize, heads: usize) -> Result<Self> {
+        Ok(Self {
+            norm: group_norm(channels, vb.pp("norm"))?,
+            proj_in: linear(channels, channels, vb.pp("proj_in"))?,
+            ln1: LayerNorm::new(channels, vb.pp("ln1"))?,
+            self_attn: Attention::new(vb.pp("self_attn"), channels, channels, heads)?,
+            ln2: LayerNorm::new(channels, vb.pp("ln2"))?,
+            cross_attn: Attention::new(vb.pp("cross_attn"), channels, ctx_dim, heads)?,
+            ln3: LayerNorm::new(channels, vb.pp("ln3"))?,
+            ff1: linear(channels, 4 * channels, vb.pp("ff1"))?,
+            ff2: linear(4 * channels, channels, vb.pp("ff2"))?,
+            proj_out: linear(channels, channels, vb.pp("proj_out"))?,
+        })
+    }
+
+    /// `x`: `[B, C, H, W]`; `ctx`: `[B, M, ctx_dim]`.
+    pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let t = self
+            .norm
+            .forward(x)?
+            .reshape((b, c, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let t = self.proj_in.forward(&t)?;
+        let t = (&t + self.self_attn.forward(&self.ln1.forward(&t)?, None)?)?;
+        let t = (&t + self.cross_attn.forward(&self.ln2.forward(&t)?, Some(ctx))?)?;
+        let ff = self
+            .ff2
+            .forward(&self.ff1.forward(&self.ln3.forward(&t)?)?.gelu_erf()?)?;
+        let t = self.proj_out.forward(&(t + ff)?)?;
+        let t = t.transpose(1, 2)?.reshape((b, c, h, w))?;
+        x + t
+    }
+}
+
+/// Sinusoidal embedding of per-sample timesteps `t` `[B]` into `dim`
+/// features (`dim` even): `[sin(t·f_i), cos(t·f_i)]`, `f_i = 10000^(−i/(dim/2))`.
+pub fn timestep_embedding(t: &Tensor, dim: usize, device: &Device) -> Result<Tensor> {
+    let half = dim / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() as f32)
+        .collect();
+    let freqs = Tensor::from_vec(freqs, (1, half), device)?;
+    let args = t
+        .to_dtype(DType::F32)?
+        .unsqueeze(1)?
+        .broadcast_mul(&freqs)?;
+    Tensor::cat(&[args.sin()?, args.cos()?], 1)
+}

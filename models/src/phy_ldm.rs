@@ -1,0 +1,416 @@
+//! Phy-LDM as one loadable model: the VAE, the conditioned U-Net, the noise
+//! schedule and the config that ties them to an image resolution; weight
+//! files on disk; batched goal prediction.
+//!
+//! A weights folder holds `phy_ldm.json` ([`ModelConfig`]),
+//! `vae.safetensors` and `unet.safetensors` (the U-Net's EMA weights with
+//! its condition embedder).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::ddim::Schedule;
+use crate::image::RgbImage;
+use crate::tensors::{rgb_batch_to_tensor, tensor_to_rgb_batch};
+use crate::unet::{Condition, UNet, UNetConfig};
+use crate::vae::{Vae, VaeConfig};
+
+/// The config file's name in a weights folder.
+pub const CONFIG_FILE: &str = "phy_ldm.json";
+/// The VAE's weight file.
+pub const VAE_FILE: &str = "vae.safetensors";
+/// The U-Net's weight file.
+pub const UNET_FILE: &str = "unet.safetensors";
+/// The version of the folder layout and config this code reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Everything needed to rebuild the networks and use them, saved beside the
+/// weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// [`FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// Model image width (across the pad), pixels.
+    pub image_width: usize,
+    /// Model image height (along the pad), pixels.
+    pub image_height: usize,
+    /// VAE architecture.
+    pub vae: VaeConfig,
+    /// U-Net architecture and texture vocabulary.
+    pub unet: UNetConfig,
+    /// Diffusion runs on `latent_scale · E(x)` (unit variance on training
+    /// data), as Stable Diffusion's scale factor.
+    pub latent_scale: f64,
+    /// Training timesteps T of the cosine schedule.
+    pub timesteps: usize,
+    /// Training data, settings, losses, measured metrics, times.
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+impl ModelConfig {
+    /// Latent shape `[C_z, h, w]`.
+    pub fn latent_shape(&self) -> [usize; 3] {
+        let f = self.vae.downsampling();
+        [
+            self.vae.latent_channels,
+            self.image_height / f,
+            self.image_width / f,
+        ]
+    }
+}
+
+/// Errors of loading weights or predicting.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// A weight or config file is not there.
+    #[error("{}: missing ({source})", path.display())]
+    Missing {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A file is there but cannot be parsed.
+    #[error("{}: corrupt: {message}", path.display())]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What the parser said.
+        message: String,
+    },
+    /// The file parses but does not fit the config (a tensor missing or of
+    /// the wrong shape, an unsupported format version).
+    #[error("{}: does not match the config: {message}", path.display())]
+    Mismatch {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A caller's input cannot be used.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A tensor operation failed.
+    #[error("tensor operation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// One goal query at model resolution.
+#[derive(Debug, Clone)]
+pub struct GoalInput {
+    /// x_c, model resolution.
+    pub first_contact: RgbImage,
+    /// The finger's contact-depth image, model resolution.
+    pub contact_depth: RgbImage,
+    /// Object mass, g (finite, > 0).
+    pub mass_g: f32,
+    /// Material label (unknown → `<unk>`).
+    pub texture: String,
+    /// Gripper command at x_c, mm.
+    pub command_mm: Option<f32>,
+    /// Seed of the initial noise: equal seeds give equal goals, alone or in
+    /// a batch.
+    pub seed: u64,
+}
+
+/// One predicted goal.
+#[derive(Debug, Clone)]
+pub struct GoalOutput {
+    /// x̂_s, model resolution.
+    pub image: RgbImage,
+    /// z_g (unscaled VAE latent), `[C_z, h, w]` row-major.
+    pub latent: Vec<f32>,
+}
+
+/// A weight file's identity, for model metadata.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WeightFileInfo {
+    /// File name in the folder.
+    pub name: String,
+    /// SHA-256, hex.
+    pub sha256: String,
+    /// Size in bytes.
+    pub bytes: u64,
+}
+
+/// The loaded model. Immutable after loading: share it behind an `Arc` and
+/// call [`PhyLdm::predict`] from any thread.
+#[derive(Debug)]
+pub struct PhyLdm {
+    /// The config it was built from.
+    pub config: ModelConfig,
+    /// The VAE.
+    pub vae: Vae,
+    /// The U-Net.
+    pub unet: UNet,
+    /// The noise schedule.
+    pub schedule: Schedule,
+    /// Identities of the files loaded.
+    pub files: Vec<WeightFileInfo>,
+    device: Device,
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, ModelError> {
+    std::fs::read(path).map_err(|source| ModelError::Missing {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+fn file_info(name: &str, bytes: &[u8]) -> WeightFileInfo {
+    let digest = Sha256::digest(bytes);
+    WeightFileInfo {
+        name: name.to_string(),
+        sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        bytes: bytes.len() as u64,
+    }
+}
+
+/// Parses a safetensors file's bytes into tensors on `device`.
+fn load_tensors(
+    path: &Path,
+    bytes: &[u8],
+    device: &Device,
+) -> Result<HashMap<String, Tensor>, ModelError> {
+    candle_core::safetensors::load_buffer(bytes, device).map_err(|e| ModelError::Corrupt {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Reads and checks a weights folder's config.
+pub fn read_config(dir: &Path) -> Result<ModelConfig, ModelError> {
+    let path = dir.join(CONFIG_FILE);
+    let bytes = read_file(&path)?;
+    let config: ModelConfig = serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    if config.format_version != FORMAT_VERSION {
+        return Err(ModelError::Mismatch {
+            path,
+            message: format!(
+                "format version {} (this build reads {FORMAT_VERSION})",
+                config.format_version
+            ),
+        });
+    }
+    let f = config.vae.downsampling();
+    if config.image_width == 0
+        || config.image_height == 0
+        || config.image_width % (2 * f) != 0
+        || config.image_height % (2 * f) != 0
+    {
+        return Err(ModelError::Mismatch {
+            path,
+            message: format!(
+                "image {}×{} is not a positive multiple of {} (twice the VAE's downsampling)",
+                config.image_width,
+                config.image_height,
+                2 * f
+            ),
+        });
+    }
+    Ok(config)
+}
+
+/// Box–Muller normals from a seeded ChaCha stream.
+pub fn normal_vec(rng: &mut rand_chacha::ChaCha8Rng, n: usize) -> Vec<f32> {
+    use rand::Rng;
+    let mut out = Vec::with_capacity(n + 1);
+    while out.len() < n {
+        let u1: f64 = rng.random::<f64>().max(1e-12);
+        let u2: f64 = rng.random();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let th = 2.0 * std::f64::consts::PI * u2;
+        out.push((r * th.cos()) as f32);
+        out.push((r * th.sin()) as f32);
+    }
+    out.truncate(n);
+    out
+}
+
+impl PhyLdm {
+    /// Loads a weights folder onto `device`. Every failure names the file:
+    /// missing, corrupt (not JSON / not safetensors) or mismatched (a tensor
+    /// absent or of the wrong shape for the config). Reads and hashes each
+    /// file once (a few MB).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
+        let config = read_config(dir)?;
+        let config_bytes = read_file(&dir.join(CONFIG_FILE))?;
+        let vae_path = dir.join(VAE_FILE);
+        let unet_path = dir.join(UNET_FILE);
+        let vae_bytes = read_file(&vae_path)?;
+        let unet_bytes = read_file(&unet_path)?;
+        let vae_tensors = load_tensors(&vae_path, &vae_bytes, device)?;
+        let unet_tensors = load_tensors(&unet_path, &unet_bytes, device)?;
+        let mismatch = |path: &Path| {
+            let path = path.to_path_buf();
+            move |e: candle_core::Error| ModelError::Mismatch {
+                path,
+                message: e.to_string(),
+            }
+        };
+        let vae = Vae::new(
+            VarBuilder::from_tensors(vae_tensors, DType::F32, device),
+            config.vae.clone(),
+        )
+        .map_err(mismatch(&vae_path))?;
+        let unet = UNet::new(
+            VarBuilder::from_tensors(unet_tensors, DType::F32, device),
+            config.unet.clone(),
+        )
+        .map_err(mismatch(&unet_path))?;
+        if config.unet.latent_channels != config.vae.latent_channels {
+            return Err(ModelError::Mismatch {
+                path: dir.join(CONFIG_FILE),
+                message: "U-Net and VAE latent channels differ".into(),
+            });
+        }
+        let files = vec![
+            file_info(CONFIG_FILE, &config_bytes),
+            file_info(VAE_FILE, &vae_bytes),
+            file_info(UNET_FILE, &unet_bytes),
+        ];
+        Ok(Self {
+            schedule: Schedule::cosine(config.timesteps),
+            config,
+            vae,
+            unet,
+            files,
+            device: device.clone(),
+        })
+    }
+
+    /// Builds from networks in memory (training and tests).
+    pub fn from_parts(config: ModelConfig, vae: Vae, unet: UNet, device: &Device) -> Self {
+        Self {
+            schedule: Schedule::cosine(config.timesteps),
+            config,
+            vae,
+            unet,
+            files: Vec::new(),
+            device: device.clone(),
+        }
+    }
+
+    /// The device the weights live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Scaled latents `latent_scale · E(x)` of model-resolution images.
+    pub fn encode_scaled(&self, images: &[&RgbImage]) -> Result<Tensor, ModelError> {
+        let (w, h) = (self.config.image_width, self.config.image_height);
+        for (i, img) in images.iter().enumerate() {
+            if img.width as usize != w || img.height as usize != h {
+                return Err(ModelError::Input(format!(
+                    "image {i} is {}×{}, the model takes {w}×{h}",
+                    img.width, img.height
+                )));
+            }
+        }
+        let data: Vec<&[u8]> = images.iter().map(|i| i.data.as_slice()).collect();
+        let x = rgb_batch_to_tensor(&data, w, h, &self.device)?;
+        Ok((self.vae.encode(&x)? * self.config.latent_scale)?)
+    }
+
+    /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
+    /// encode of 2B images, `steps` U-Net passes at batch B, one decode
+    /// (about 5–10 ms per step at batch 1 on two cores for the default
+    /// config).
+    pub fn predict(
+        &self,
+        inputs: &[GoalInput],
+        steps: usize,
+    ) -> Result<Vec<GoalOutput>, ModelError> {
+        if inputs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let b = inputs.len();
+        for (i, g) in inputs.iter().enumerate() {
+            if !(g.mass_g.is_finite() && g.mass_g > 0.0) {
+                return Err(ModelError::Input(format!("input {i}: mass {} g", g.mass_g)));
+            }
+        }
+        let mut imgs: Vec<&RgbImage> = inputs.iter().map(|g| &g.first_contact).collect();
+        imgs.extend(inputs.iter().map(|g| &g.contact_depth));
+        let z = self.encode_scaled(&imgs)?;
+        let z_in = z.narrow(0, 0, b)?;
+        let z_cdp = z.narrow(0, b, b)?;
+        let cond = self.condition(inputs)?;
+        let ctx = self.unet.embedder.forward(&cond)?;
+        let [c, h, w] = self.config.latent_shape();
+        let mut noise = Vec::with_capacity(b * c * h * w);
+        for g in inputs {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(g.seed);
+            noise.extend(normal_vec(&mut rng, c * h * w));
+        }
+        let z_t = Tensor::from_vec(noise, (b, c, h, w), &self.device)?;
+        let z0 = self.schedule.sample(&z_t, steps, |z, t| {
+            self.unet.forward(z, t, &z_in, &z_cdp, &ctx)
+        })?;
+        let latent = (z0 / self.config.latent_scale)?;
+        let images = tensor_to_rgb_batch(&self.vae.decode(&latent)?)?;
+        let flat = latent.flatten_from(1)?.to_vec2::<f32>()?;
+        Ok(images
+            .into_iter()
+            .zip(flat)
+            .map(|(image, latent)| GoalOutput { image, latent })
+            .collect())
+    }
+
+    /// The condition tensors of a batch.
+    fn condition(&self, inputs: &[GoalInput]) -> Result<Condition, ModelError> {
+        let b = inputs.len();
+        let mass: Vec<f32> = inputs.iter().map(|g| g.mass_g).collect();
+        let tex: Vec<u32> = inputs
+            .iter()
+            .map(|g| self.config.unet.texture_index(&g.texture))
+            .collect();
+        let cmd: Vec<f32> = inputs.iter().map(|g| g.command_mm.unwrap_or(0.0)).collect();
+        let present: Vec<f32> = inputs
+            .iter()
+            .map(|g| if g.command_mm.is_some() { 1.0 } else { 0.0 })
+            .collect();
+        Ok(Condition {
+            mass_g: Tensor::from_vec(mass, b, &self.device)?,
+            texture: Tensor::from_vec(tex, b, &self.device)?,
+            command: Some((
+                Tensor::from_vec(cmd, b, &self.device)?,
+                Tensor::from_vec(present, b, &self.device)?,
+            )),
+        })
+    }
+}
+
+/// Writes a weights folder: the config and two safetensors files.
+pub fn save_weights(
+    dir: &Path,
+    config: &ModelConfig,
+    vae: &HashMap<String, Tensor>,
+    unet: &HashMap<String, Tensor>,
+) -> Result<(), ModelError> {
+    std::fs::create_dir_all(dir).map_err(|source| ModelError::Missing {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    candle_core::safetensors::save(vae, dir.join(VAE_FILE))?;
+    candle_core::safetensors::save(unet, dir.join(UNET_FILE))?;
+    let json = serde_json::to_vec_pretty(config).map_err(|e| ModelError::Corrupt {
+        path: dir.join(CONFIG_FILE),
+        message: e.to_string(),
+    })?;
+    std::fs::write(dir.join(CONFIG_FILE), json).map_err(|source| ModelError::Missing {
+        path: dir.join(CONFIG_FILE),
+        source,
+    })?;
+    Ok(())
+}

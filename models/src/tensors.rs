@@ -1,0 +1,215 @@
+//! A data set's pairs decoded once into memory at model resolution, and the
+//! conversions between RGB8 images and network tensors (pixels in [-1, 1],
+//! DESIGN §3).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Result as CandleResult, Tensor};
+use rayon::prelude::*;
+
+use crate::dataset::{Dataset, DatasetError};
+use crate::image::{ImageError, RgbImage};
+
+/// Largest image a data-set file may hold (a 4K frame).
+const MAX_FILE_PIXELS: u64 = 4096 * 4096;
+
+/// Errors of loading a data set into memory.
+#[derive(Debug, thiserror::Error)]
+pub enum TensorSetError {
+    /// The index could not be read.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// An image file could not be read or decoded.
+    #[error("{path}: {source}")]
+    Image {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: ImageError,
+    },
+    /// An image file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// One (x_c, x_s) pair as indices into [`TensorSet::images`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairRef {
+    /// Trial index in the data set.
+    pub trial: usize,
+    /// Finger index within the trial.
+    pub finger: usize,
+    /// Frame number of x_c.
+    pub frame: u32,
+    /// x_c.
+    pub x_c: usize,
+    /// x_s (the best frame).
+    pub x_s: usize,
+    /// The finger's contact-depth image.
+    pub depth: usize,
+    /// Object mass, g.
+    pub mass_g: f32,
+    /// Material label.
+    pub texture: String,
+    /// Gripper command at x_c, mm.
+    pub command_mm: Option<f32>,
+    /// Category of the object.
+    pub category: String,
+    /// Object name.
+    pub object: String,
+}
+
+/// Every image the pairs of some trials use, resized to `width × height`.
+#[derive(Debug, Clone)]
+pub struct TensorSet {
+    /// Model width.
+    pub width: usize,
+    /// Model height.
+    pub height: usize,
+    /// Distinct images, RGB8 interleaved, `height · width · 3` bytes each.
+    pub images: Vec<Vec<u8>>,
+    /// Which images are contact-depth images (the rest are tactile frames).
+    pub is_depth: Vec<bool>,
+    /// The pairs.
+    pub pairs: Vec<PairRef>,
+}
+
+/// Reads a PNG file and resizes it.
+pub fn load_resized(path: &Path, width: u32, height: u32) -> Result<RgbImage, TensorSetError> {
+    let bytes = std::fs::read(path).map_err(|source| TensorSetError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    RgbImage::from_png(&bytes, MAX_FILE_PIXELS)
+        .and_then(|img| img.resize(width, height))
+        .map_err(|source| TensorSetError::Image {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
+impl TensorSet {
+    /// Decodes the pairs of `trials` (indices into `ds.trials`) at
+    /// `width × height`, in parallel. Each distinct file is decoded once.
+    pub fn load(
+        ds: &Dataset,
+        trials: &[usize],
+        width: usize,
+        height: usize,
+    ) -> Result<Self, TensorSetError> {
+        let keep: std::collections::HashSet<usize> = trials.iter().copied().collect();
+        let mut index: HashMap<PathBuf, usize> = HashMap::new();
+        let mut files: Vec<(PathBuf, bool)> = Vec::new();
+        let mut intern = |p: &Path, depth: bool, files: &mut Vec<(PathBuf, bool)>| {
+            *index.entry(p.to_path_buf()).or_insert_with(|| {
+                files.push((p.to_path_buf(), depth));
+                files.len() - 1
+            })
+        };
+        let mut pairs = Vec::new();
+        for p in ds.pairs().into_iter().filter(|p| keep.contains(&p.trial)) {
+            let t = &ds.trials[p.trial];
+            let x_c = intern(&p.x_c, false, &mut files);
+            let x_s = intern(&p.x_s, false, &mut files);
+            let depth = intern(&p.contact_depth, true, &mut files);
+            pairs.push(PairRef {
+                trial: p.trial,
+                finger: p.finger,
+                frame: p.frame,
+                x_c,
+                x_s,
+                depth,
+                mass_g: p.mass_g as f32,
+                texture: p.texture,
+                command_mm: p.command_mm.map(|c| c as f32),
+                category: t.category.clone(),
+                object: t.object.clone(),
+            });
+        }
+        let images = files
+            .par_iter()
+            .map(|(path, _)| load_resized(path, width as u32, height as u32).map(|i| i.data))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            width,
+            height,
+            images,
+            is_depth: files.iter().map(|(_, d)| *d).collect(),
+            pairs,
+        })
+    }
+
+    /// Distinct texture labels of the pairs, sorted.
+    pub fn textures(&self) -> Vec<String> {
+        let mut t: Vec<String> = self.pairs.iter().map(|p| p.texture.clone()).collect();
+        t.sort();
+        t.dedup();
+        t
+    }
+
+    /// Images `idx` as a `[B, 3, H, W]` tensor in [-1, 1].
+    pub fn batch(&self, idx: &[usize], device: &Device) -> CandleResult<Tensor> {
+        let imgs: Vec<&[u8]> = idx.iter().map(|&i| self.images[i].as_slice()).collect();
+        rgb_batch_to_tensor(&imgs, self.width, self.height, device)
+    }
+}
+
+/// Interleaved RGB8 images of `width × height` → `[B, 3, H, W]` in [-1, 1].
+pub fn rgb_batch_to_tensor(
+    images: &[&[u8]],
+    width: usize,
+    height: usize,
+    device: &Device,
+) -> CandleResult<Tensor> {
+    let plane = width * height;
+    let mut data = vec![0f32; images.len() * 3 * plane];
+    for (b, img) in images.iter().enumerate() {
+        if img.len() != 3 * plane {
+            candle_core::bail!(
+                "image {b} has {} bytes, {width}×{height} RGB needs {}",
+                img.len(),
+                3 * plane
+            );
+        }
+        let out = &mut data[b * 3 * plane..(b + 1) * 3 * plane];
+        for (i, px) in img.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                out[c * plane + i] = f32::from(px[c]) / 127.5 - 1.0;
+            }
+        }
+    }
+    Tensor::from_vec(data, (images.len(), 3, height, width), device)
+}
+
+/// `[B, 3, H, W]` in [-1, 1] → interleaved RGB8 images (clamped, rounded).
+pub fn tensor_to_rgb_batch(t: &Tensor) -> CandleResult<Vec<RgbImage>> {
+    let (b, c, h, w) = t.dims4()?;
+    if c != 3 {
+        candle_core::bail!("expected 3 channels, got {c}");
+    }
+    let data = t
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let plane = h * w;
+    (0..b)
+        .map(|bi| {
+            let src = &data[bi * 3 * plane..(bi + 1) * 3 * plane];
+            let mut out = vec![0u8; 3 * plane];
+            for i in 0..plane {
+                for ch in 0..3 {
+                    let v = (src[ch * plane + i] + 1.0) * 127.5;
+                    out[i * 3 + ch] = v.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+            RgbImage::new(w as u32, h as u32, out)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        })
+        .collect()
+}

@@ -1,0 +1,507 @@
+//! Training of the VAE (L1 + KL with the linear warm-up of Eq. 3) and of the
+//! Phy-LDM U-Net (ε-prediction, Eq. 6) on the frozen VAE: AdamW, EMA,
+//! warm-up + cosine learning rate, checkpoints every few hundred steps with
+//! exact resume (weights, EMA, optimiser moments, step; the batch stream is a
+//! function of (seed, step)), a CSV log of losses.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use indicatif::ProgressBar;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::ddim::Schedule;
+use crate::optim::{learning_rate, AdamW, Ema};
+use crate::phy_ldm::{normal_vec, ModelError};
+use crate::tensors::TensorSet;
+use crate::unet::{Condition, UNet, UNetConfig};
+use crate::vae::{Vae, VaeConfig};
+
+/// Settings of one training run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainOptions {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Warm-up steps of the learning rate.
+    pub warmup: usize,
+    /// Seed of batches, noise and initialisation order.
+    pub seed: u64,
+    /// EMA decay.
+    pub ema_decay: f64,
+    /// Checkpoint every this many steps.
+    pub checkpoint_every: usize,
+    /// λ_KL of Eq. 3 (VAE only).
+    pub kl_weight: f64,
+    /// E_warm of Eq. 3 in epochs (VAE only).
+    pub kl_warmup_epochs: f64,
+    /// Probability of replacing the texture by `<unk>` (U-Net only), so the
+    /// unknown token is learned.
+    pub texture_dropout: f64,
+    /// Probability of hiding the command token (U-Net only), so requests
+    /// without a command are served.
+    pub command_dropout: f64,
+}
+
+impl TrainOptions {
+    /// Defaults for the VAE.
+    pub fn vae() -> Self {
+        Self {
+            steps: 3000,
+            batch: 16,
+            lr: 1e-3,
+            warmup: 100,
+            seed: 7,
+            ema_decay: 0.999,
+            checkpoint_every: 250,
+            kl_weight: 1e-4,
+            kl_warmup_epochs: 0.5,
+            texture_dropout: 0.0,
+            command_dropout: 0.0,
+        }
+    }
+
+    /// Defaults for the U-Net.
+    pub fn ldm() -> Self {
+        Self {
+            steps: 6000,
+            batch: 32,
+            lr: 1e-3,
+            warmup: 200,
+            seed: 11,
+            ema_decay: 0.999,
+            checkpoint_every: 500,
+            kl_weight: 0.0,
+            kl_warmup_epochs: 0.0,
+            texture_dropout: 0.1,
+            command_dropout: 0.3,
+        }
+    }
+}
+
+/// What a run measured.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Steps run by this process (after a resume, fewer than the total).
+    pub steps_run: usize,
+    /// Total steps of the model.
+    pub steps_total: usize,
+    /// Samples per second of the steps run.
+    pub samples_per_second: f64,
+    /// Seconds of training in this process.
+    pub seconds: f64,
+    /// Mean loss over the last 100 steps.
+    pub final_loss: f64,
+    /// Mean loss over the first 100 steps (of this process).
+    pub first_loss: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct CheckpointState {
+    step: usize,
+    options: TrainOptions,
+}
+
+/// Where one model's checkpoint lives.
+struct Checkpoint {
+    dir: PathBuf,
+}
+
+impl Checkpoint {
+    fn weights(&self) -> PathBuf {
+        self.dir.join("model.safetensors")
+    }
+    fn ema(&self) -> PathBuf {
+        self.dir.join("ema.safetensors")
+    }
+    fn adam(&self) -> PathBuf {
+        self.dir.join("adam.safetensors")
+    }
+    fn state(&self) -> PathBuf {
+        self.dir.join("state.json")
+    }
+    fn log(&self) -> PathBuf {
+        self.dir.join("losses.csv")
+    }
+
+    fn create(&self) -> Result<(), ModelError> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| ModelError::Missing {
+            path: self.dir.clone(),
+            source,
+        })
+    }
+
+    fn save(
+        &self,
+        varmap: &VarMap,
+        ema: &Ema,
+        adam: &AdamW,
+        state: &CheckpointState,
+    ) -> Result<(), ModelError> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| ModelError::Missing {
+            path: self.dir.clone(),
+            source,
+        })?;
+        varmap.save(self.weights())?;
+        candle_core::safetensors::save(&ema.tensors(), self.ema())?;
+        adam.save(&self.adam())?;
+        let json = serde_json::to_vec_pretty(state).map_err(|e| ModelError::Corrupt {
+            path: self.state(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(self.state(), json).map_err(|source| ModelError::Missing {
+            path: self.state(),
+            source,
+        })
+    }
+
+    /// Restores a checkpoint if there is one; returns the step to resume at.
+    fn restore(
+        &self,
+        varmap: &mut VarMap,
+        ema: &mut Ema,
+        adam: &mut AdamW,
+    ) -> Result<usize, ModelError> {
+        let Ok(bytes) = std::fs::read(self.state()) else {
+            return Ok(0);
+        };
+        let state: CheckpointState =
+            serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
+                path: self.state(),
+                message: e.to_string(),
+            })?;
+        varmap.load(self.weights())?;
+        ema.load(&self.ema())?;
+        adam.load(&self.adam())?;
+        Ok(state.step)
+    }
+}
+
+fn append_log(path: &Path, header: &str, line: &str) -> Result<(), ModelError> {
+    let new = !path.exists();
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|source| ModelError::Missing {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let io = |source| ModelError::Missing {
+        path: path.to_path_buf(),
+        source,
+    };
+    if new {
+        writeln!(f, "{header}").map_err(io)?;
+    }
+    writeln!(f, "{line}").map_err(io)
+}
+
+fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64)
+}
+
+fn randn(rng: &mut ChaCha8Rng, dims: &[usize], device: &Device) -> Result<Tensor, ModelError> {
+    let n = dims.iter().product();
+    Ok(Tensor::from_vec(normal_vec(rng, n), dims, device)?)
+}
+
+/// Trains the VAE on every image of `set` (tactile frames and contact-depth
+/// images alike: both are encoded at inference). Checkpoints go to
+/// `ckpt_dir/vae`; an existing checkpoint there is resumed.
+pub fn train_vae(
+    set: &TensorSet,
+    config: VaeConfig,
+    opts: &TrainOptions,
+    ckpt_dir: &Path,
+    progress: &ProgressBar,
+) -> Result<(Vae, VarMap, Ema, TrainReport), ModelError> {
+    let device = Device::Cpu;
+    let mut varmap = VarMap::new();
+    let vae = Vae::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &device),
+        config,
+    )?;
+    let mut adam = AdamW::new(&varmap, 0.0)?;
+    let mut ema = Ema::new(&varmap, opts.ema_decay)?;
+    let ckpt = Checkpoint {
+        dir: ckpt_dir.join("vae"),
+    };
+    ckpt.create()?;
+    let start = ckpt.restore(&mut varmap, &mut ema, &mut adam)?;
+    let n_images = set.images.len().max(1);
+    progress.set_length(opts.steps as u64);
+    progress.set_position(start as u64);
+    let t0 = Instant::now();
+    let mut losses = Vec::new();
+    let [c, h, w] = {
+        let f = vae.config.downsampling();
+        [vae.config.latent_channels, set.height / f, set.width / f]
+    };
+    for step in start..opts.steps {
+        let mut rng = step_rng(opts.seed, step);
+        let idx: Vec<usize> = (0..opts.batch)
+            .map(|_| rng.random_range(0..n_images))
+            .collect();
+        let x = set.batch(&idx, &device)?;
+        let eps = randn(&mut rng, &[opts.batch, c, h, w], &device)?;
+        let out = vae.forward_train(&x, &eps)?;
+        let l1 = (out.reconstruction - &x)?.abs()?.mean_all()?;
+        let epoch = (step * opts.batch) as f64 / n_images as f64;
+        let w_kl = if opts.kl_warmup_epochs > 0.0 {
+            (epoch / opts.kl_warmup_epochs).min(1.0) * opts.kl_weight
+        } else {
+            opts.kl_weight
+        };
+        let loss = (&l1 + (&out.kl * w_kl)?)?;
+        let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
+        adam.backward_step(&loss, lr)?;
+        ema.update(step)?;
+        let (l1v, klv, lv) = (
+            l1.to_scalar::<f32>()?,
+            out.kl.to_scalar::<f32>()?,
+            loss.to_scalar::<f32>()?,
+        );
+        losses.push(f64::from(lv));
+        append_log(
+            &ckpt.log(),
+            "step,loss,l1,kl,kl_weight,lr",
+            &format!("{step},{lv},{l1v},{klv},{w_kl},{lr}"),
+        )?;
+        progress.set_message(format!("L1 {l1v:.4} KL {klv:.3}"));
+        progress.inc(1);
+        if (step + 1) % opts.checkpoint_every == 0 || step + 1 == opts.steps {
+            ckpt.save(
+                &varmap,
+                &ema,
+                &adam,
+                &CheckpointState {
+                    step: step + 1,
+                    options: opts.clone(),
+                },
+            )?;
+        }
+    }
+    let report = report(&losses, opts, t0);
+    Ok((vae, varmap, ema, report))
+}
+
+fn report(losses: &[f64], opts: &TrainOptions, t0: Instant) -> TrainReport {
+    let seconds = t0.elapsed().as_secs_f64();
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+    let k = losses.len().min(100);
+    TrainReport {
+        steps_run: losses.len(),
+        steps_total: opts.steps,
+        samples_per_second: (losses.len() * opts.batch) as f64 / seconds.max(1e-9),
+        seconds,
+        final_loss: mean(&losses[losses.len() - k..]),
+        first_loss: mean(&losses[..k]),
+    }
+}
+
+/// Latents of every image of a set through a frozen VAE (scaled by
+/// `latent_scale`), `[N, C_z, h, w]`, in batches of 64.
+pub fn encode_set(
+    vae: &Vae,
+    set: &TensorSet,
+    latent_scale: f64,
+    progress: &ProgressBar,
+) -> Result<Tensor, ModelError> {
+    let device = Device::Cpu;
+    let n = set.images.len();
+    progress.set_length(n as u64);
+    let mut parts = Vec::new();
+    let mut i = 0;
+    while i < n {
+        let idx: Vec<usize> = (i..(i + 64).min(n)).collect();
+        let z = vae.encode(&set.batch(&idx, &device)?)?.detach();
+        parts.push((z * latent_scale)?);
+        progress.inc(idx.len() as u64);
+        i += idx.len();
+    }
+    Ok(Tensor::cat(&parts, 0)?)
+}
+
+/// `1 / std` of the latents of a sample of a set's images: the scale that
+/// gives the diffusion unit-variance data.
+pub fn latent_scale(vae: &Vae, set: &TensorSet) -> Result<f64, ModelError> {
+    let device = Device::Cpu;
+    let n = set.images.len();
+    let stride = (n / 512).max(1);
+    let idx: Vec<usize> = (0..n).step_by(stride).collect();
+    let mut sum = 0.0f64;
+    let mut sq = 0.0f64;
+    let mut count = 0usize;
+    for chunk in idx.chunks(64) {
+        let z = vae.encode(&set.batch(chunk, &device)?)?;
+        let v = z.flatten_all()?.to_vec1::<f32>()?;
+        for x in v {
+            sum += f64::from(x);
+            sq += f64::from(x) * f64::from(x);
+            count += 1;
+        }
+    }
+    let mean = sum / count.max(1) as f64;
+    let var = (sq / count.max(1) as f64 - mean * mean).max(1e-12);
+    Ok(1.0 / var.sqrt())
+}
+
+/// Condition tensors of a batch of pairs, with the training dropouts.
+pub fn pair_condition(
+    set: &TensorSet,
+    pairs: &[usize],
+    config: &UNetConfig,
+    rng: &mut ChaCha8Rng,
+    opts: &TrainOptions,
+    device: &Device,
+) -> Result<Condition, ModelError> {
+    let b = pairs.len();
+    let mut mass = Vec::with_capacity(b);
+    let mut tex = Vec::with_capacity(b);
+    let mut cmd = Vec::with_capacity(b);
+    let mut present = Vec::with_capacity(b);
+    for &p in pairs {
+        let pr = &set.pairs[p];
+        mass.push(pr.mass_g);
+        tex.push(if rng.random::<f64>() < opts.texture_dropout {
+            0
+        } else {
+            config.texture_index(&pr.texture)
+        });
+        let keep = rng.random::<f64>() >= opts.command_dropout;
+        match pr.command_mm.filter(|_| keep) {
+            Some(c) => {
+                cmd.push(c);
+                present.push(1.0f32);
+            }
+            None => {
+                cmd.push(0.0);
+                present.push(0.0);
+            }
+        }
+    }
+    Ok(Condition {
+        mass_g: Tensor::from_vec(mass, b, device)?,
+        texture: Tensor::from_vec(tex, b, device)?,
+        command: Some((
+            Tensor::from_vec(cmd, b, device)?,
+            Tensor::from_vec(present, b, device)?,
+        )),
+    })
+}
+
+/// Trains the U-Net and its condition embedder with ε-prediction (Eq. 6) on
+/// precomputed scaled latents (`latents[i]` of `set.images[i]`), uniform
+/// per-sample timesteps. Checkpoints go to `ckpt_dir/ldm`.
+pub fn train_ldm(
+    set: &TensorSet,
+    latents: &Tensor,
+    config: UNetConfig,
+    schedule: &Schedule,
+    opts: &TrainOptions,
+    ckpt_dir: &Path,
+    progress: &ProgressBar,
+) -> Result<(UNet, VarMap, Ema, TrainReport), ModelError> {
+    let device = Device::Cpu;
+    let mut varmap = VarMap::new();
+    let unet = UNet::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &device),
+        config,
+    )?;
+    let mut adam = AdamW::new(&varmap, 1e-4)?;
+    let mut ema = Ema::new(&varmap, opts.ema_decay)?;
+    let ckpt = Checkpoint {
+        dir: ckpt_dir.join("ldm"),
+    };
+    ckpt.create()?;
+    let start = ckpt.restore(&mut varmap, &mut ema, &mut adam)?;
+    let n_pairs = set.pairs.len();
+    if n_pairs == 0 {
+        return Err(ModelError::Input("no training pairs".into()));
+    }
+    progress.set_length(opts.steps as u64);
+    progress.set_position(start as u64);
+    let t0 = Instant::now();
+    let mut losses = Vec::new();
+    let dims = latents.dims().to_vec();
+    for step in start..opts.steps {
+        let mut rng = step_rng(opts.seed, step);
+        let pairs: Vec<usize> = (0..opts.batch)
+            .map(|_| rng.random_range(0..n_pairs))
+            .collect();
+        let gather = |f: &dyn Fn(usize) -> usize| -> Result<Tensor, ModelError> {
+            let idx: Vec<u32> = pairs.iter().map(|&p| f(p) as u32).collect();
+            let idx = Tensor::from_vec(idx, pairs.len(), &device)?;
+            Ok(latents.index_select(&idx, 0)?)
+        };
+        let z0 = gather(&|p| set.pairs[p].x_s)?;
+        let z_in = gather(&|p| set.pairs[p].x_c)?;
+        let z_cdp = gather(&|p| set.pairs[p].depth)?;
+        let ts: Vec<usize> = (0..opts.batch)
+            .map(|_| rng.random_range(0..schedule.len()))
+            .collect();
+        let mut shape = dims.clone();
+        shape[0] = opts.batch;
+        let eps = randn(&mut rng, &shape, &device)?;
+        let z_t = schedule.add_noise(&z0, &eps, &ts)?;
+        let cond = pair_condition(set, &pairs, &unet.config, &mut rng, opts, &device)?;
+        let ctx = unet.embedder.forward(&cond)?;
+        let t = Tensor::from_vec(
+            ts.iter().map(|&t| t as f32).collect::<Vec<_>>(),
+            opts.batch,
+            &device,
+        )?;
+        let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+        let loss = (pred - &eps)?.sqr()?.mean_all()?;
+        let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
+        adam.backward_step(&loss, lr)?;
+        ema.update(step)?;
+        let lv = loss.to_scalar::<f32>()?;
+        losses.push(f64::from(lv));
+        append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
+        progress.set_message(format!("ε-MSE {lv:.4}"));
+        progress.inc(1);
+        if (step + 1) % opts.checkpoint_every == 0 || step + 1 == opts.steps {
+            ckpt.save(
+                &varmap,
+                &ema,
+                &adam,
+                &CheckpointState {
+                    step: step + 1,
+                    options: opts.clone(),
+                },
+            )?;
+        }
+    }
+    let report = report(&losses, opts, t0);
+    Ok((unet, varmap, ema, report))
+}
+
+/// Rebuilds a network from EMA tensors (detached: sampling keeps no graph).
+pub fn vae_from_tensors(t: HashMap<String, Tensor>, config: VaeConfig) -> Result<Vae, ModelError> {
+    Ok(Vae::new(
+        VarBuilder::from_tensors(t, DType::F32, &Device::Cpu),
+        config,
+    )?)
+}
+
+/// Rebuilds the U-Net from EMA tensors.
+pub fn unet_from_tensors(
+    t: HashMap<String, Tensor>,
+    config: UNetConfig,
+) -> Result<UNet, ModelError> {
+    Ok(UNet::new(
+        VarBuilder::from_tensors(t, DType::F32, &Device::Cpu),
+        config,
+    )?)
+}

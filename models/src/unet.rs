@@ -1,0 +1,283 @@
+//! The Phy-LDM denoiser: a U-Net on `[z_t, z_in, z_cdp]` with a timestep
+//! embedding and cross-attention to the physics tokens `C = [e_M, e_T, e_u]`.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Embedding, GroupNorm, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::conv::{Conv2d, ConvConfig};
+use crate::nn::{
+    group_norm, linear, silu, timestep_embedding, Downsample, ResBlock, SpatialTransformer,
+    Upsample,
+};
+
+/// Architecture of the U-Net and its condition embedders, saved beside the
+/// weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UNetConfig {
+    /// Latent channels C_z (the U-Net sees `3·C_z` in, predicts `C_z`).
+    pub latent_channels: usize,
+    /// Feature channels per level.
+    pub channels: Vec<usize>,
+    /// Width of the condition tokens.
+    pub context_dim: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Width of the sinusoidal timestep features.
+    pub time_dim: usize,
+    /// Texture vocabulary; index 0 is `<unk>`.
+    pub textures: Vec<String>,
+    /// Scale of the command token's input: u_c / command_scale_mm.
+    pub command_scale_mm: f64,
+}
+
+/// The label every texture outside the vocabulary maps to.
+pub const UNKNOWN_TEXTURE: &str = "<unk>";
+
+impl UNetConfig {
+    /// A config for a vocabulary of training textures (`<unk>` is added in
+    /// front).
+    pub fn with_textures(textures: &[String]) -> Self {
+        let mut vocab = vec![UNKNOWN_TEXTURE.to_string()];
+        for t in textures {
+            if !vocab.contains(t) {
+                vocab.push(t.clone());
+            }
+        }
+        Self {
+            latent_channels: 4,
+            channels: vec![64, 128],
+            context_dim: 64,
+            heads: 4,
+            time_dim: 64,
+            textures: vocab,
+            command_scale_mm: 100.0,
+        }
+    }
+
+    /// The vocabulary index of a texture label, 0 (`<unk>`) when unknown.
+    /// O(vocabulary).
+    pub fn texture_index(&self, label: &str) -> u32 {
+        self.textures
+            .iter()
+            .position(|t| t == label)
+            .map_or(0, |i| i as u32)
+    }
+}
+
+/// The physics condition of one batch.
+#[derive(Debug, Clone)]
+pub struct Condition {
+    /// `[B]` f32 object masses in grams.
+    pub mass_g: Tensor,
+    /// `[B]` u32 texture indices.
+    pub texture: Tensor,
+    /// `[B]` f32 gripper commands in mm, with `[B]` f32 presence flags
+    /// (1 present, 0 absent: the learned "no command" token is used).
+    pub command: Option<(Tensor, Tensor)>,
+}
+
+/// Turns (M, T, u_c) into context tokens: mass through log1p and a 2-layer
+/// MLP, texture through an embedding table, the command through an MLP or a
+/// learned absent token. Cost: negligible next to the U-Net.
+#[derive(Debug, Clone)]
+pub struct ConditionEmbedder {
+    mass1: Linear,
+    mass2: Linear,
+    texture: Embedding,
+    cmd1: Linear,
+    cmd2: Linear,
+    no_command: Tensor,
+    command_scale_mm: f64,
+}
+
+impl ConditionEmbedder {
+    /// Variables under `vb`.
+    pub fn new(vb: VarBuilder, cfg: &UNetConfig) -> Result<Self> {
+        let d = cfg.context_dim;
+        let texture = vb.pp("texture").get_with_hints(
+            (cfg.textures.len(), d),
+            "weight",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 1.0,
+            },
+        )?;
+        Ok(Self {
+            mass1: linear(1, d, vb.pp("mass1"))?,
+            mass2: linear(d, d, vb.pp("mass2"))?,
+            texture: Embedding::new(texture, d),
+            cmd1: linear(1, d, vb.pp("cmd1"))?,
+            cmd2: linear(d, d, vb.pp("cmd2"))?,
+            no_command: vb.get_with_hints(
+                (1, d),
+                "no_command",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            )?,
+            command_scale_mm: cfg.command_scale_mm,
+        })
+    }
+
+    /// `[B, 3, context_dim]` tokens.
+    pub fn forward(&self, c: &Condition) -> Result<Tensor> {
+        let b = c.mass_g.dim(0)?;
+        let m = (c.mass_g.to_dtype(DType::F32)? + 1.0)?
+            .log()?
+            .unsqueeze(1)?;
+        let e_m = self.mass2.forward(&silu(&self.mass1.forward(&m)?)?)?;
+        let e_t = self.texture.forward(&c.texture)?;
+        let absent = self.no_command.broadcast_as((b, self.no_command.dim(1)?))?;
+        let e_u = match &c.command {
+            Some((u, present)) => {
+                let u = (u.to_dtype(DType::F32)? / self.command_scale_mm)?.unsqueeze(1)?;
+                let e = self.cmd2.forward(&silu(&self.cmd1.forward(&u)?)?)?;
+                let p = present.to_dtype(DType::F32)?.unsqueeze(1)?;
+                (e.broadcast_mul(&p)? + absent.broadcast_mul(&(1.0 - p)?)?)?
+            }
+            None => absent.contiguous()?,
+        };
+        Tensor::stack(&[e_m, e_t, e_u], 1)
+    }
+}
+
+const SAME: ConvConfig = ConvConfig {
+    stride: 1,
+    padding: 1,
+};
+
+/// ε_θ(z_t, t, z_in, z_cdp, C).
+#[derive(Debug, Clone)]
+pub struct UNet {
+    time1: Linear,
+    time2: Linear,
+    conv_in: Conv2d,
+    down_blocks: Vec<(ResBlock, SpatialTransformer)>,
+    downs: Vec<Downsample>,
+    mid1: ResBlock,
+    mid_attn: SpatialTransformer,
+    mid2: ResBlock,
+    up_blocks: Vec<(ResBlock, SpatialTransformer)>,
+    ups: Vec<Upsample>,
+    norm_out: GroupNorm,
+    conv_out: Conv2d,
+    /// The condition embedder (trained with the U-Net).
+    pub embedder: ConditionEmbedder,
+    /// The architecture.
+    pub config: UNetConfig,
+}
+
+impl UNet {
+    /// Variables under `vb` (`embedder.*` for the condition embedder).
+    pub fn new(vb: VarBuilder, config: UNetConfig) -> Result<Self> {
+        let ch = config.channels.clone();
+        let Some(&first) = ch.first() else {
+            candle_core::bail!("U-Net config has no levels");
+        };
+        let temb = 4 * config.time_dim;
+        let ctx = config.context_dim;
+        let heads = config.heads;
+        let conv_in = Conv2d::new(
+            vb.pp("conv_in"),
+            3 * config.latent_channels,
+            first,
+            3,
+            SAME,
+            true,
+        )?;
+        let mut down_blocks = Vec::new();
+        let mut downs = Vec::new();
+        let mut skips = Vec::new();
+        let mut c = first;
+        for (i, &co) in ch.iter().enumerate() {
+            let vbl = vb.pp(format!("down{i}"));
+            down_blocks.push((
+                ResBlock::new(vbl.pp("res"), c, co, Some(temb))?,
+                SpatialTransformer::new(vbl.pp("attn"), co, ctx, heads)?,
+            ));
+            c = co;
+            skips.push(c);
+            if i + 1 < ch.len() {
+                downs.push(Downsample::new(vbl.pp("down"), c)?);
+            }
+        }
+        let mid1 = ResBlock::new(vb.pp("mid1"), c, c, Some(temb))?;
+        let mid_attn = SpatialTransformer::new(vb.pp("mid_attn"), c, ctx, heads)?;
+        let mid2 = ResBlock::new(vb.pp("mid2"), c, c, Some(temb))?;
+        let mut up_blocks = Vec::new();
+        let mut ups = Vec::new();
+        for (i, &co) in ch.iter().rev().enumerate() {
+            let vbl = vb.pp(format!("up{i}"));
+            let skip = skips.pop().unwrap_or(co);
+            up_blocks.push((
+                ResBlock::new(vbl.pp("res"), c + skip, co, Some(temb))?,
+                SpatialTransformer::new(vbl.pp("attn"), co, ctx, heads)?,
+            ));
+            c = co;
+            if i + 1 < ch.len() {
+                ups.push(Upsample::new(vbl.pp("up"), c)?);
+            }
+        }
+        Ok(Self {
+            time1: linear(config.time_dim, temb, vb.pp("time1"))?,
+            time2: linear(temb, temb, vb.pp("time2"))?,
+            conv_in,
+            down_blocks,
+            downs,
+            mid1,
+            mid_attn,
+            mid2,
+            up_blocks,
+            ups,
+            norm_out: group_norm(c, vb.pp("norm_out"))?,
+            conv_out: Conv2d::new(vb.pp("conv_out"), c, config.latent_channels, 3, SAME, true)?,
+            embedder: ConditionEmbedder::new(vb.pp("embedder"), &config)?,
+            config,
+        })
+    }
+
+    /// Predicts ε. `z_t`, `z_in`, `z_cdp`: `[B, C_z, h, w]`; `t`: `[B]`
+    /// timesteps (any float values, one per sample); `ctx`: the tokens from
+    /// [`ConditionEmbedder::forward`].
+    pub fn forward(
+        &self,
+        z_t: &Tensor,
+        t: &Tensor,
+        z_in: &Tensor,
+        z_cdp: &Tensor,
+        ctx: &Tensor,
+    ) -> Result<Tensor> {
+        let device: &Device = z_t.device();
+        let temb = timestep_embedding(t, self.config.time_dim, device)?;
+        let temb = self.time2.forward(&silu(&self.time1.forward(&temb)?)?)?;
+        let x = Tensor::cat(&[z_t, z_in, z_cdp], 1)?;
+        let mut h = self.conv_in.forward(&x)?;
+        let mut skips = Vec::new();
+        for (i, (res, attn)) in self.down_blocks.iter().enumerate() {
+            h = res.forward(&h, Some(&temb))?;
+            h = attn.forward(&h, ctx)?;
+            skips.push(h.clone());
+            if let Some(d) = self.downs.get(i) {
+                h = d.forward(&h)?;
+            }
+        }
+        h = self.mid1.forward(&h, Some(&temb))?;
+        h = self.mid_attn.forward(&h, ctx)?;
+        h = self.mid2.forward(&h, Some(&temb))?;
+        for (i, (res, attn)) in self.up_blocks.iter().enumerate() {
+            let Some(skip) = skips.pop() else {
+                candle_core::bail!("U-Net skip stack underflow");
+            };
+            h = Tensor::cat(&[&h, &skip], 1)?;
+            h = res.forward(&h, Some(&temb))?;
+            h = attn.forward(&h, ctx)?;
+            if let (Some(u), Some(next)) = (self.ups.get(i), skips.last()) {
+                let (_, _, hh, ww) = next.dims4()?;
+                h = u.forward_to(&h, hh, ww)?;
+            }
+        }
+        self.conv_out.forward(&silu(&self.norm_out.forward(&h)?)?)
+    }
+}

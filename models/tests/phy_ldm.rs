@@ -1,0 +1,377 @@
+//! Phy-LDM networks, DDIM, metrics and weight files, checked against
+//! closed forms and independently computed references.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use phytac_models::ddim::{cosine_alpha_bar, Schedule};
+use phytac_models::metrics::{image_metrics, PlanarImage};
+use phytac_models::phy_ldm::{
+    save_weights, GoalInput, ModelConfig, ModelError, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
+};
+use phytac_models::unet::{Condition, UNet, UNetConfig};
+use phytac_models::vae::{Vae, VaeConfig};
+use phytac_models::RgbImage;
+
+/// The images of `tests/reference/ssim_reference.py`.
+fn reference_images(h: usize, w: usize) -> (PlanarImage, PlanarImage) {
+    let mut a = vec![0f32; 3 * h * w];
+    let mut b = vec![0f32; 3 * h * w];
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf, cf) = (x as f64, y as f64, c as f64);
+                let av = 0.5 + 0.4 * (0.3 * xf + 0.2 * yf + cf).sin();
+                let m = ((x * 7 + y * 3 + c) % 5) as f64 - 2.0;
+                let bv = (av + 0.1 * (0.7 * xf - 0.5 * yf + 2.0 * cf).cos() + 0.05 * m / 2.0)
+                    .clamp(0.0, 1.0);
+                a[c * h * w + y * w + x] = av as f32;
+                b[c * h * w + y * w + x] = bv as f32;
+            }
+        }
+    }
+    let img = |data| PlanarImage {
+        channels: 3,
+        height: h,
+        width: w,
+        data,
+    };
+    (img(a), img(b))
+}
+
+#[test]
+fn ssim_and_psnr_match_scikit_image() {
+    // Values printed by `python3 models/tests/reference/ssim_reference.py`
+    // (scikit-image 0.26.0).
+    for (h, w, ssim, psnr) in [
+        (56, 32, 0.8478779197, 22.1210531972),
+        (23, 17, 0.8442550302, 22.1015229981),
+    ] {
+        let (a, b) = reference_images(h, w);
+        let m = image_metrics(&b, &a);
+        assert!(
+            (m.ssim - ssim).abs() < 1e-4,
+            "{h}x{w}: SSIM {} vs {ssim}",
+            m.ssim
+        );
+        assert!(
+            (m.psnr - psnr).abs() < 1e-4,
+            "{h}x{w}: PSNR {} vs {psnr}",
+            m.psnr
+        );
+    }
+}
+
+#[test]
+fn mae_and_rmse_of_a_constant_offset() {
+    let (a, _) = reference_images(10, 10);
+    let mut b = a.clone();
+    b.data.iter_mut().for_each(|v| *v += 0.02);
+    let m = image_metrics(&b, &a);
+    assert!((m.mae - 0.02).abs() < 1e-6);
+    assert!((m.rmse - 0.02).abs() < 1e-6);
+    assert!((m.psnr - (-10.0 * 0.0004f64.log10())).abs() < 1e-3);
+}
+
+#[test]
+fn cosine_schedule_matches_its_closed_form() {
+    let s = Schedule::cosine(1000);
+    assert_eq!(s.len(), 1000);
+    let mut prev = 1.0;
+    for t in 0..1000 {
+        let closed = cosine_alpha_bar(t as f64 + 1.0, 1000);
+        if s.betas[t] < 0.999 {
+            assert!(
+                (s.alpha_bars[t] - closed).abs() < 1e-9 * closed.max(1e-3),
+                "t={t}: {} vs {closed}",
+                s.alpha_bars[t]
+            );
+        }
+        assert!(s.alpha_bars[t] < prev, "ᾱ must fall strictly");
+        prev = s.alpha_bars[t];
+    }
+    // ᾱ at the first step is close to 1, at the last close to 0.
+    assert!(s.alpha_bars[0] > 0.9999);
+    assert!(s.alpha_bars[999] < 1e-4);
+}
+
+#[test]
+fn ddim_with_an_oracle_predictor_returns_z0() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let s = Schedule::cosine(1000);
+    let z0 = Tensor::from_vec(
+        (0..64)
+            .map(|i| ((i as f64) * 0.37).sin())
+            .collect::<Vec<_>>(),
+        (2, 2, 4, 4),
+        &dev,
+    )?;
+    let eps0 = Tensor::from_vec(
+        (0..64)
+            .map(|i| ((i as f64) * 1.13).cos())
+            .collect::<Vec<_>>(),
+        (2, 2, 4, 4),
+        &dev,
+    )?;
+    for steps in [1, 7, 20, 1000] {
+        let t_max = *s.ddim_timesteps(steps).first().unwrap_or(&999);
+        let z_start = s.add_noise(&z0, &eps0, &[t_max, t_max])?;
+        // The exact noise of the current iterate: ε = (z_t − √ᾱ_t z0)/√(1−ᾱ_t).
+        let out = s.sample(&z_start, steps, |z, t| {
+            let ti = t.to_vec1::<f32>()?[0] as usize;
+            let ab = s.alpha_bars[ti];
+            (z - (&z0 * ab.sqrt())?)? / (1.0 - ab).sqrt()
+        })?;
+        let err = (out - &z0)?.abs()?.max_all()?.to_scalar::<f64>()?;
+        assert!(err < 1e-9, "{steps} steps: |z − z0| = {err}");
+    }
+    // Timesteps descend from T−1 and are distinct.
+    let ts = s.ddim_timesteps(20);
+    assert_eq!(ts[0], 999);
+    assert!(ts.windows(2).all(|w| w[0] > w[1]));
+    Ok(())
+}
+
+fn small_vae_config() -> VaeConfig {
+    VaeConfig {
+        in_channels: 3,
+        latent_channels: 4,
+        channels: vec![8, 16, 16],
+    }
+}
+
+fn small_unet_config() -> UNetConfig {
+    let mut c = UNetConfig::with_textures(&["PLA".into(), "Peel".into()]);
+    c.channels = vec![16, 32];
+    c.context_dim = 16;
+    c.heads = 2;
+    c.time_dim = 16;
+    c
+}
+
+fn assert_all_grads(varmap: &VarMap, grads: &candle_core::backprop::GradStore, what: &str) {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut missing = Vec::new();
+    for (name, var) in data.iter() {
+        let v: &Var = var;
+        match grads.get(v) {
+            Some(g) => {
+                let s = g
+                    .abs()
+                    .and_then(|a| a.sum_all())
+                    .and_then(|s| s.to_scalar::<f32>());
+                if !matches!(s, Ok(x) if x > 0.0) {
+                    missing.push(format!("{name} (zero)"));
+                }
+            }
+            None => missing.push(format!("{name} (none)")),
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "{what}: variables without gradient: {missing:?}"
+    );
+    assert!(data.len() > 20, "{what}: only {} variables", data.len());
+}
+
+#[test]
+fn every_vae_variable_gets_a_gradient() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let vae = Vae::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+        small_vae_config(),
+    )?;
+    let x = Tensor::randn(0f32, 0.5, (2, 3, 16, 8), &dev)?;
+    let eps = Tensor::randn(0f32, 1.0, (2, 4, 4, 2), &dev)?;
+    let out = vae.forward_train(&x, &eps)?;
+    let loss = ((out.reconstruction - &x)?.abs()?.mean_all()? + (out.kl * 0.1)?)?;
+    assert_all_grads(&varmap, &loss.backward()?, "VAE");
+    Ok(())
+}
+
+#[test]
+fn every_unet_variable_gets_a_gradient() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let unet = UNet::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+        small_unet_config(),
+    )?;
+    let b = 4;
+    let z = |s: f32| Tensor::randn(0f32, s, (b, 4, 8, 14), &dev);
+    let (z_t, z_in, z_cdp) = (z(1.0)?, z(1.0)?, z(1.0)?);
+    // Every texture index (including <unk>) and both command states occur.
+    let cond = Condition {
+        mass_g: Tensor::new(&[16.7f32, 120.0, 300.0, 5.0], &dev)?,
+        texture: Tensor::new(&[0u32, 1, 2, 1], &dev)?,
+        command: Some((
+            Tensor::new(&[80.0f32, 60.0, 70.0, 75.0], &dev)?,
+            Tensor::new(&[1.0f32, 0.0, 1.0, 0.0], &dev)?,
+        )),
+    };
+    let ctx = unet.embedder.forward(&cond)?;
+    let t = Tensor::new(&[10f32, 500.0, 999.0, 0.0], &dev)?;
+    let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+    assert_eq!(pred.dims(), &[b, 4, 8, 14]);
+    let loss = (pred - &z_t)?.sqr()?.mean_all()?;
+    assert_all_grads(&varmap, &loss.backward()?, "U-Net");
+    Ok(())
+}
+
+fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let _vae = Vae::new(
+        VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        small_vae_config(),
+    )
+    .expect("vae");
+    let um = VarMap::new();
+    let _unet = UNet::new(
+        VarBuilder::from_varmap(&um, DType::F32, &dev),
+        small_unet_config(),
+    )
+    .expect("unet");
+    let tensors = |m: &VarMap| -> HashMap<String, Tensor> {
+        m.data()
+            .lock()
+            .expect("lock")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
+    };
+    let config = ModelConfig {
+        format_version: FORMAT_VERSION,
+        image_width: 16,
+        image_height: 32,
+        vae: small_vae_config(),
+        unet: small_unet_config(),
+        latent_scale: 1.0,
+        timesteps: 100,
+        training: serde_json::json!({"note": "test"}),
+    };
+    save_weights(dir, &config, &tensors(&vm), &tensors(&um)).expect("save");
+    config
+}
+
+fn grey(w: u32, h: u32, v: u8) -> RgbImage {
+    RgbImage {
+        width: w,
+        height: h,
+        data: vec![v; (w * h * 3) as usize],
+    }
+}
+
+#[test]
+fn weights_round_trip_and_batching_does_not_change_a_goal() {
+    let dir = std::env::temp_dir().join(format!("phytac-ldm-rt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = tiny_model_dir(&dir);
+    let model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
+    assert_eq!(model.config, config);
+    assert_eq!(model.files.len(), 3);
+    assert!(model
+        .files
+        .iter()
+        .all(|f| f.sha256.len() == 64 && f.bytes > 0));
+    let input = |seed, v| GoalInput {
+        first_contact: grey(16, 32, v),
+        contact_depth: grey(16, 32, 0),
+        mass_g: 20.0,
+        texture: "PLA".into(),
+        command_mm: None,
+        seed,
+    };
+    let alone = model.predict(&[input(3, 100)], 5).expect("predict");
+    let batch = model
+        .predict(&[input(9, 140), input(3, 100), input(5, 90)], 5)
+        .expect("predict batch");
+    assert_eq!(alone[0].latent.len(), 4 * 8 * 4);
+    // Equal up to f32 summation order (GEMM blocking depends on the batch),
+    // which the first DDIM step amplifies by 1/√ᾱ_T.
+    let diff = alone[0]
+        .latent
+        .iter()
+        .zip(&batch[1].latent)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let scale = alone[0].latent.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    assert!(
+        diff < 1e-3 * scale,
+        "batched goal differs by {diff} (scale {scale})"
+    );
+    assert_ne!(
+        batch[0].latent, batch[1].latent,
+        "different inputs, same goal"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_weight_files_are_named() {
+    let dir = std::env::temp_dir().join(format!("phytac-ldm-bad-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    tiny_model_dir(&dir);
+    // Corrupt: not a safetensors file.
+    std::fs::write(dir.join(VAE_FILE), b"not a tensor file").expect("write");
+    match PhyLdm::load(&dir, &Device::Cpu) {
+        Err(ModelError::Corrupt { path, .. }) => assert!(path.ends_with(VAE_FILE)),
+        other => panic!("expected Corrupt, got {other:?}"),
+    }
+    // Mismatched: a valid file with the wrong tensors.
+    let mut wrong = HashMap::new();
+    wrong.insert(
+        "x".to_string(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).expect("zeros"),
+    );
+    candle_core::safetensors::save(&wrong, dir.join(UNET_FILE)).expect("save");
+    tiny_model_dir(&dir);
+    candle_core::safetensors::save(&wrong, dir.join(UNET_FILE)).expect("save");
+    match PhyLdm::load(&dir, &Device::Cpu) {
+        Err(ModelError::Mismatch { path, .. }) => assert!(path.ends_with(UNET_FILE)),
+        other => panic!("expected Mismatch, got {other:?}"),
+    }
+    // Missing.
+    std::fs::remove_file(dir.join(UNET_FILE)).expect("rm");
+    match PhyLdm::load(&dir, &Device::Cpu) {
+        Err(ModelError::Missing { path, .. }) => assert!(path.ends_with(UNET_FILE)),
+        other => panic!("expected Missing, got {other:?}"),
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn resize_averages_areas_and_keeps_constants() {
+    // 4×2 → 2×1: each output pixel is the mean of a 2×2 block.
+    let data: Vec<u8> = [10u8, 20, 30, 40, 50, 60, 70, 80]
+        .iter()
+        .flat_map(|&v| [v, v, v])
+        .collect();
+    let img = RgbImage::new(4, 2, data).expect("image");
+    let small = img.resize(2, 1).expect("resize");
+    assert_eq!(small.data, vec![35, 35, 35, 55, 55, 55]);
+    // Non-integer factors keep a constant image constant, up and down.
+    let c = grey(100, 175, 109);
+    assert!(c
+        .resize(32, 56)
+        .expect("down")
+        .data
+        .iter()
+        .all(|&v| v == 109));
+    assert!(c
+        .resize(400, 700)
+        .expect("up")
+        .data
+        .iter()
+        .all(|&v| v == 109));
+    // Area averaging preserves the mean of a ramp within rounding.
+    let ramp: Vec<u8> = (0..100 * 175)
+        .flat_map(|i| [((i % 100) * 2) as u8; 3])
+        .collect();
+    let r = RgbImage::new(100, 175, ramp).expect("ramp");
+    let mean = |d: &[u8]| d.iter().map(|&v| f64::from(v)).sum::<f64>() / d.len() as f64;
+    let s = r.resize(32, 56).expect("resize");
+    assert!((mean(&s.data) - mean(&r.data)).abs() < 0.6);
+}

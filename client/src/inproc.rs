@@ -17,12 +17,18 @@ pub struct InProcessServer {
 impl InProcessServer {
     /// Binds 127.0.0.1 on a free port and serves with `config` (its `listen`
     /// is ignored).
-    pub async fn start(config: Config) -> std::io::Result<Self> {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-        let addr = listener.local_addr()?;
+    /// Fails when the goal model's weights cannot be loaded.
+    pub async fn start(config: Config) -> Result<Self, phytac_server::ServeError> {
+        let service = phytac_server::build_service(&config)?;
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .map_err(phytac_server::ServeError::Bind)?;
+        let addr = listener
+            .local_addr()
+            .map_err(phytac_server::ServeError::Bind)?;
         let (tx, rx) = oneshot::channel::<()>();
         let task = tokio::spawn(async move {
-            phytac_server::serve(&config, listener, async {
+            phytac_server::serve_with(service, &config, listener, async {
                 let _ = rx.await;
             })
             .await
@@ -35,7 +41,7 @@ impl InProcessServer {
     }
 
     /// Starts with the default configuration.
-    pub async fn start_default() -> std::io::Result<Self> {
+    pub async fn start_default() -> Result<Self, phytac_server::ServeError> {
         Self::start(Config::with_listen(SocketAddr::from(([127, 0, 0, 1], 0)))).await
     }
 

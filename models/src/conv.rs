@@ -641,9 +641,23 @@ impl Conv2d {
     }
 }
 
+/// When set, [`Conv2d`] runs candle's own conv2d instead of the GEMM path:
+/// for side-by-side benchmarks of whole networks only.
+static REFERENCE_BACKEND: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Switches every [`Conv2d`] in the process to candle's conv2d (`true`) or
+/// back to the GEMM path (`false`). For benchmarks; not thread-scoped.
+pub fn use_candle_reference(on: bool) {
+    REFERENCE_BACKEND.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = conv2d(x, &self.weight, self.cfg)?;
+        let y = if REFERENCE_BACKEND.load(std::sync::atomic::Ordering::Relaxed) {
+            x.conv2d(&self.weight, self.cfg.padding, self.cfg.stride, 1, 1)?
+        } else {
+            conv2d(x, &self.weight, self.cfg)?
+        };
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
             None => Ok(y),

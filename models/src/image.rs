@@ -174,6 +174,52 @@ impl RgbImage {
     }
 }
 
+impl RgbImage {
+    /// Decodes a PNG or a JPEG (by its signature) into RGB8; grey JPEGs are
+    /// replicated, CMYK ones refused. Refuses images over `max_pixels`
+    /// before allocating their buffer.
+    pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Self, ImageError> {
+        const PNG_SIGNATURE: &[u8] = &[0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
+        if bytes.starts_with(PNG_SIGNATURE) {
+            return Self::from_png(bytes, max_pixels);
+        }
+        if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
+            return Err(ImageError::Decode(
+                "neither a PNG nor a JPEG (unknown file signature)".into(),
+            ));
+        }
+        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+        dec.read_info()
+            .map_err(|e| ImageError::Decode(format!("JPEG: {e}")))?;
+        let info = dec
+            .info()
+            .ok_or_else(|| ImageError::Decode("JPEG: no header".into()))?;
+        let (width, height) = (u32::from(info.width), u32::from(info.height));
+        if u64::from(width) * u64::from(height) > max_pixels {
+            return Err(ImageError::TooLarge {
+                width,
+                height,
+                limit: max_pixels,
+            });
+        }
+        let pixels = dec
+            .decode()
+            .map_err(|e| ImageError::Decode(format!("JPEG: {e}")))?;
+        let data = match info.pixel_format {
+            jpeg_decoder::PixelFormat::RGB24 => pixels,
+            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
+            jpeg_decoder::PixelFormat::L16 => pixels
+                .chunks_exact(2)
+                .flat_map(|v| [v[0], v[0], v[0]])
+                .collect(),
+            jpeg_decoder::PixelFormat::CMYK32 => {
+                return Err(ImageError::Decode("JPEG: CMYK is not supported".into()))
+            }
+        };
+        RgbImage::new(width, height, data)
+    }
+}
+
 /// Per output index, the (input index, weight) taps of a 1-D resampling
 /// from `src` to `dst` samples; weights sum to 1.
 fn resample_weights(src: usize, dst: usize) -> Vec<Vec<(usize, f32)>> {

@@ -269,7 +269,7 @@ impl SpatialTransformer {
         let t = (&t + self.cross_attn.forward(&self.ln2.forward(&t)?, Some(ctx))?)?;
         let ff = self
             .ff2
-            .forward(&self.ff1.forward(&self.ln3.forward(&t)?)?.gelu_erf()?)?;
+            .forward(&self.ff1.forward(&self.ln3.forward(&t)?)?.gelu()?)?;
         let t = self.proj_out.forward(&(t + ff)?)?;
         let t = t.transpose(1, 2)?.reshape((b, c, h, w))?;
         x + t

@@ -186,6 +186,17 @@ impl Checkpoint {
     }
 }
 
+/// Overwrites every variable with the tensor of the same name in `init`.
+fn load_init(varmap: &mut VarMap, init: Option<&Path>) -> Result<(), ModelError> {
+    if let Some(path) = init {
+        varmap.load(path).map_err(|e| ModelError::Mismatch {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    }
+    Ok(())
+}
+
 fn append_log(path: &Path, header: &str, line: &str) -> Result<(), ModelError> {
     let new = !path.exists();
     let mut f = std::fs::OpenOptions::new()
@@ -218,11 +229,15 @@ fn randn(rng: &mut ChaCha8Rng, dims: &[usize], device: &Device) -> Result<Tensor
 /// Trains the VAE on every image of `set` (tactile frames and contact-depth
 /// images alike: both are encoded at inference). Checkpoints go to
 /// `ckpt_dir/vae`; an existing checkpoint there is resumed.
+///
+/// `init`, when given, is a safetensors file of the same architecture to
+/// start from (fine-tuning) instead of a random initialisation.
 pub fn train_vae(
     set: &TensorSet,
     config: VaeConfig,
     opts: &TrainOptions,
     ckpt_dir: &Path,
+    init: Option<&Path>,
     progress: &ProgressBar,
 ) -> Result<(Vae, VarMap, Ema, TrainReport), ModelError> {
     let device = Device::Cpu;
@@ -231,6 +246,7 @@ pub fn train_vae(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
+    load_init(&mut varmap, init)?;
     let mut adam = AdamW::new(&varmap, 0.0)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -403,6 +419,8 @@ pub fn pair_condition(
 /// Trains the U-Net and its condition embedder with ε-prediction (Eq. 6) on
 /// precomputed scaled latents (`latents[i]` of `set.images[i]`), uniform
 /// per-sample timesteps. Checkpoints go to `ckpt_dir/ldm`.
+/// `init` as for [`train_vae`].
+#[allow(clippy::too_many_arguments)]
 pub fn train_ldm(
     set: &TensorSet,
     latents: &Tensor,
@@ -410,6 +428,7 @@ pub fn train_ldm(
     schedule: &Schedule,
     opts: &TrainOptions,
     ckpt_dir: &Path,
+    init: Option<&Path>,
     progress: &ProgressBar,
 ) -> Result<(UNet, VarMap, Ema, TrainReport), ModelError> {
     let device = Device::Cpu;
@@ -418,6 +437,7 @@ pub fn train_ldm(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
+    load_init(&mut varmap, init)?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {

@@ -46,7 +46,7 @@ impl UNetConfig {
         }
         Self {
             latent_channels: 4,
-            channels: vec![64, 128],
+            channels: vec![32, 64],
             context_dim: 64,
             heads: 4,
             time_dim: 64,

@@ -13,9 +13,33 @@ pub struct Config {
     /// Address to listen on.
     #[arg(long, env = "PHYTAC_LISTEN", default_value = "0.0.0.0:50051")]
     pub listen: SocketAddr,
-    /// Directory of the model weights (safetensors + JSON config).
-    #[arg(long, env = "PHYTAC_WEIGHTS_DIR", default_value = "models/weights")]
+    /// Directory of the Phy-LDM weights (`phy_ldm.json`, `vae.safetensors`,
+    /// `unet.safetensors`). Defaults to the weights shipped in this source
+    /// tree. A missing, corrupt or mismatched file stops the start.
+    #[arg(long, env = "PHYTAC_WEIGHTS_DIR", default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights"))]
     pub weights_dir: PathBuf,
+    /// Serve without the goal model (RankGrasps only; PredictTactileGoal
+    /// answers FAILED_PRECONDITION).
+    #[arg(long, env = "PHYTAC_NO_MODEL")]
+    pub no_model: bool,
+    /// Most PredictTactileGoal requests run as one batch.
+    #[arg(long, env = "PHYTAC_MAX_BATCH", default_value_t = 8)]
+    pub max_batch: usize,
+    /// Longest a goal batch waits for more requests after its first, ms.
+    #[arg(long, env = "PHYTAC_MAX_BATCH_WAIT_MS", default_value_t = 4.0)]
+    pub max_batch_wait_ms: f64,
+    /// Goal requests that may wait for a batch; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_GOAL_QUEUE", default_value_t = 64)]
+    pub goal_queue: usize,
+    /// Largest DDIM step count a request may ask for (at most 1000).
+    #[arg(long, env = "PHYTAC_MAX_DDIM_STEPS", default_value_t = 1000)]
+    pub max_ddim_steps: u32,
+    /// Most live servo sessions; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_MAX_SESSIONS", default_value_t = 1024)]
+    pub max_sessions: usize,
+    /// A session idle (no frame, no call) this long is evicted, seconds.
+    #[arg(long, env = "PHYTAC_SESSION_TTL_S", default_value_t = 300.0)]
+    pub session_ttl_s: f64,
     /// Largest request or response message, bytes. Larger ones are refused
     /// with RESOURCE_EXHAUSTED.
     #[arg(long, env = "PHYTAC_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
@@ -44,6 +68,20 @@ impl Config {
     /// Drain time at shutdown.
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_s.max(0.0))
+    }
+
+    /// Goal batching limits.
+    pub fn batch(&self) -> crate::goal::BatchConfig {
+        crate::goal::BatchConfig {
+            max_batch: self.max_batch.max(1),
+            max_wait: Duration::from_secs_f64(self.max_batch_wait_ms.max(0.0) / 1e3),
+            queue: self.goal_queue.max(1),
+        }
+    }
+
+    /// Idle TTL of sessions.
+    pub fn session_ttl(&self) -> Duration {
+        Duration::from_secs_f64(self.session_ttl_s.max(0.001))
     }
 
     /// A configuration with every default, listening on `listen`.

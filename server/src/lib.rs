@@ -9,8 +9,10 @@
 //! modules the handlers call.
 
 pub mod config;
+pub mod goal;
 pub mod ranking;
 pub mod service;
+pub mod sessions;
 pub mod wire;
 
 use std::{future::Future, time::Duration};
@@ -33,6 +35,59 @@ pub enum ServeError {
     /// The transport failed (accepting connections, HTTP/2).
     #[error("serving: {0}")]
     Transport(#[from] tonic::transport::Error),
+    /// The listening socket could not be set up.
+    #[error("binding: {0}")]
+    Bind(std::io::Error),
+    /// The goal model's weights could not be loaded.
+    #[error("loading the goal model from {dir}: {source} (pass --weights-dir, or --no-model to serve ranking only)")]
+    Model {
+        /// The weights folder.
+        dir: std::path::PathBuf,
+        /// What failed, naming the file.
+        source: phytac_models::phy_ldm::ModelError,
+    },
+}
+
+/// Loads the goal model named by the config (none with `--no-model`) and
+/// builds the service around it. Reads and hashes the weight files once
+/// (a few MB, tens of ms). Must run inside a tokio runtime: it starts the
+/// goal batcher and the session sweeper.
+pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
+    let goal = if config.no_model {
+        None
+    } else {
+        let model =
+            phytac_models::phy_ldm::PhyLdm::load(&config.weights_dir, &candle_core::Device::Cpu)
+                .map_err(|source| ServeError::Model {
+                    dir: config.weights_dir.clone(),
+                    source,
+                })?;
+        tracing::info!(
+            dir = %config.weights_dir.display(),
+            width = model.config.image_width,
+            height = model.config.image_height,
+            "goal model loaded"
+        );
+        Some(goal::GoalModel::start(model, config.batch()))
+    };
+    let sessions = std::sync::Arc::new(sessions::SessionStore::new(
+        config.max_sessions,
+        config.session_ttl(),
+    ));
+    let sweep = std::sync::Arc::downgrade(&sessions);
+    let period = (config.session_ttl() / 4).max(Duration::from_millis(10));
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tick.tick().await;
+            let Some(store) = sweep.upgrade() else { return };
+            let n = store.evict_idle(std::time::Instant::now());
+            if n > 0 {
+                tracing::info!(evicted = n, live = store.len(), "idle sessions evicted");
+            }
+        }
+    });
+    Ok(PhytacService::new(goal, sessions, config.max_ddim_steps))
 }
 
 /// Serves phytac on `listener` until `shutdown` completes, then reports
@@ -40,6 +95,18 @@ pub enum ServeError {
 /// in-flight calls and streams drain for up to `config.shutdown_grace()`, and
 /// returns.
 pub async fn serve(
+    config: &Config,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let service = build_service(config)?;
+    serve_with(service, config, listener, shutdown).await
+}
+
+/// [`serve`] with a service already built by [`build_service`] (so a caller
+/// can report a weights error before it spawns the server).
+pub async fn serve_with(
+    service: PhytacService,
     config: &Config,
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
@@ -57,7 +124,7 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
-    let phytac = PhytacServer::new(PhytacService::new())
+    let phytac = PhytacServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
 

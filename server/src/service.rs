@@ -2,25 +2,96 @@
 //! types, run the work on the blocking pool and map errors to status codes.
 
 use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Duration;
+
+use phytac_models::phy_ldm::PhyLdm;
 
 use phytac_proto::v1::{self as pb, phytac_server::Phytac};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{
+    goal::{GoalError, GoalModel},
     ranking::{self, sampler, RankError},
+    sessions::{Goal, SessionError, SessionStore},
     wire,
 };
 
 /// Shared state of the service (cheap to clone: everything is behind `Arc`s
 /// or is plain configuration).
-#[derive(Clone, Default)]
-pub struct PhytacService {}
+#[derive(Clone)]
+pub struct PhytacService {
+    goal: Option<GoalModel>,
+    sessions: Arc<SessionStore>,
+    max_ddim_steps: u32,
+}
+
+impl Default for PhytacService {
+    fn default() -> Self {
+        Self::new(
+            None,
+            Arc::new(SessionStore::new(1024, Duration::from_secs(300))),
+            1000,
+        )
+    }
+}
 
 impl PhytacService {
-    /// A service with no goal model loaded.
-    pub fn new() -> Self {
-        Self {}
+    /// A service around a goal model (or none: RankGrasps only) and a
+    /// session table.
+    pub fn new(goal: Option<GoalModel>, sessions: Arc<SessionStore>, max_ddim_steps: u32) -> Self {
+        Self {
+            goal,
+            sessions,
+            max_ddim_steps: max_ddim_steps.clamp(1, 1000),
+        }
+    }
+
+    /// The session table.
+    pub fn sessions(&self) -> &Arc<SessionStore> {
+        &self.sessions
+    }
+}
+
+impl From<SessionError> for Status {
+    fn from(e: SessionError) -> Self {
+        match e {
+            SessionError::Full(_) => Status::resource_exhausted(e.to_string()),
+            SessionError::NotFound(_) => Status::not_found(e.to_string()),
+        }
+    }
+}
+
+impl From<GoalError> for Status {
+    fn from(e: GoalError) -> Self {
+        match e {
+            GoalError::QueueFull(_) => Status::resource_exhausted(e.to_string()),
+            GoalError::Stopped => Status::unavailable(e.to_string()),
+            GoalError::Failed(_) => Status::internal(e.to_string()),
+        }
+    }
+}
+
+/// GetModelInfo's answer for a loaded model.
+pub fn model_info(model: &PhyLdm) -> pb::ModelInfo {
+    let c = &model.config;
+    pb::ModelInfo {
+        loaded: true,
+        image_width: c.image_width as u32,
+        image_height: c.image_height as u32,
+        latent_shape: c.latent_shape().iter().map(|&d| d as u32).collect(),
+        weights: model
+            .files
+            .iter()
+            .map(|f| pb::WeightFile {
+                name: f.name.clone(),
+                sha256: f.sha256.clone(),
+                bytes: f.bytes,
+            })
+            .collect(),
+        training_metadata_json: c.training.to_string(),
+        server_version: env!("CARGO_PKG_VERSION").to_string(),
     }
 }
 
@@ -85,14 +156,49 @@ impl Phytac for PhytacService {
         result.map(Response::new)
     }
 
+    #[tracing::instrument(skip_all)]
     async fn predict_tactile_goal(
         &self,
-        _request: Request<pb::PredictTactileGoalRequest>,
+        request: Request<pb::PredictTactileGoalRequest>,
     ) -> Result<Response<pb::PredictTactileGoalResponse>, Status> {
-        Err(Status::unimplemented(
-            "PredictTactileGoal is not served by this build: the Phy-LDM goal model is not \
-             implemented yet",
-        ))
+        let Some(goal) = self.goal.clone() else {
+            return Err(Status::failed_precondition(
+                "this server runs without goal-model weights (--no-model)",
+            ));
+        };
+        let req = request.into_inner();
+        let (w, h) = {
+            let c = &goal.model().config;
+            (c.image_width as u32, c.image_height as u32)
+        };
+        let max_steps = self.max_ddim_steps;
+        let checked =
+            tokio::task::spawn_blocking(move || wire::goal_request(&req, w, h, max_steps))
+                .await
+                .map_err(|e| Status::internal(format!("decoding task failed: {e}")))?
+                .inspect_err(
+                    |s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"),
+                )?;
+        let out = goal.predict(checked.input, checked.steps).await?;
+        let shape = goal.model().config.latent_shape();
+        let session_id = match checked.session {
+            Some(options) => self.sessions.open(
+                Goal {
+                    image: out.image.clone(),
+                    latent: out.latent.clone(),
+                },
+                options,
+            )?,
+            None => String::new(),
+        };
+        Ok(Response::new(pb::PredictTactileGoalResponse {
+            goal: Some(wire::raw_image_to_pb(&out.image)),
+            goal_latent: Some(pb::Latent {
+                shape: shape.iter().map(|&d| d as u32).collect(),
+                values: out.latent,
+            }),
+            session_id,
+        }))
     }
 
     type ServoStepStream = ServoStream;
@@ -110,19 +216,25 @@ impl Phytac for PhytacService {
         &self,
         _request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        Ok(Response::new(pb::ModelInfo {
-            loaded: false,
-            server_version: env!("CARGO_PKG_VERSION").to_string(),
-            ..Default::default()
+        Ok(Response::new(match &self.goal {
+            Some(g) => model_info(g.model()),
+            None => pb::ModelInfo {
+                loaded: false,
+                server_version: env!("CARGO_PKG_VERSION").to_string(),
+                ..Default::default()
+            },
         }))
     }
 
     async fn close_session(
         &self,
-        _request: Request<pb::CloseSessionRequest>,
+        request: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
-        Err(Status::unimplemented(
-            "CloseSession is not served by this build: servo sessions are not implemented yet",
-        ))
+        let id = request.into_inner().session_id;
+        if id.is_empty() {
+            return Err(Status::invalid_argument("session_id: required"));
+        }
+        let frames = self.sessions.close(&id)?;
+        Ok(Response::new(pb::CloseSessionResponse { frames }))
     }
 }

@@ -4,7 +4,12 @@
 //! checks live in the constructors this module calls.
 
 use nalgebra::{Point3, Vector3};
+use phytac_models::phy_ldm::GoalInput;
+use phytac_models::RgbImage;
 use phytac_proto::v1 as pb;
+use tonic::Status;
+
+use crate::sessions::SessionOptions;
 
 use crate::ranking::{
     grasp::{Grasp, Pad},
@@ -258,5 +263,240 @@ pub fn ranked_to_pb(r: &RankedCandidate) -> pb::RankedGrasp {
         left: Some(finger_to_pb(&r.fingers[0])),
         right: Some(finger_to_pb(&r.fingers[1])),
         in_contact: r.in_contact,
+    }
+}
+
+// ---------------------------------------------------------------- goal
+
+/// Largest image a caller may send, pixels (a 4K frame; the native sensor
+/// is 400 × 700).
+pub const MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+
+/// Decodes a wire image (raw RGB8, PNG or JPEG) and resizes it to
+/// `width × height`. Errors name `field`.
+pub fn image_from_pb(
+    img: Option<&pb::Image>,
+    field: &str,
+    width: u32,
+    height: u32,
+) -> Result<RgbImage, Status> {
+    let bad = |msg: String| Status::invalid_argument(format!("{field}: {msg}"));
+    let decoded = match img.and_then(|i| i.data.as_ref()) {
+        None => return Err(bad("required".into())),
+        Some(pb::image::Data::Raw(raw)) => {
+            if raw.channels != 3 {
+                return Err(bad(format!(
+                    "raw.channels is {}; only 3 (RGB8) is accepted",
+                    raw.channels
+                )));
+            }
+            if raw.width == 0 || raw.height == 0 {
+                return Err(bad(format!("raw image is {}×{}", raw.width, raw.height)));
+            }
+            let pixels = u64::from(raw.width) * u64::from(raw.height);
+            if pixels > MAX_IMAGE_PIXELS {
+                return Err(bad(format!(
+                    "raw image of {}×{} exceeds {MAX_IMAGE_PIXELS} pixels",
+                    raw.width, raw.height
+                )));
+            }
+            if raw.data.len() as u64 != pixels * 3 {
+                return Err(bad(format!(
+                    "raw.data has {} bytes; {}×{} RGB8 needs {}",
+                    raw.data.len(),
+                    raw.width,
+                    raw.height,
+                    pixels * 3
+                )));
+            }
+            RgbImage::new(raw.width, raw.height, raw.data.clone())
+                .map_err(|e| bad(e.to_string()))?
+        }
+        Some(pb::image::Data::Encoded(bytes)) => {
+            if bytes.is_empty() {
+                return Err(bad("encoded image is empty".into()));
+            }
+            RgbImage::decode(bytes, MAX_IMAGE_PIXELS).map_err(|e| bad(e.to_string()))?
+        }
+    };
+    decoded
+        .resize(width, height)
+        .map_err(|e| bad(e.to_string()))
+}
+
+/// The contact-depth condition of a goal request: `contact_depth`, or
+/// `contact_depth_map` (its PNG, else its `gap_mm` rendered as the data set
+/// encodes depth).
+fn contact_depth(
+    req: &pb::PredictTactileGoalRequest,
+    width: u32,
+    height: u32,
+) -> Result<RgbImage, Status> {
+    match (&req.contact_depth, &req.contact_depth_map) {
+        (Some(_), Some(_)) => Err(Status::invalid_argument(
+            "contact_depth and contact_depth_map are both set; send one",
+        )),
+        (Some(img), None) => image_from_pb(Some(img), "contact_depth", width, height),
+        (None, Some(map)) if !map.png.is_empty() => {
+            let img = pb::Image {
+                data: Some(pb::image::Data::Encoded(map.png.clone())),
+            };
+            image_from_pb(Some(&img), "contact_depth_map.png", width, height)
+        }
+        (None, Some(map)) => {
+            let n = u64::from(map.width) * u64::from(map.height);
+            if n == 0 || n > MAX_IMAGE_PIXELS || map.gap_mm.len() as u64 != n {
+                return Err(Status::invalid_argument(format!(
+                    "contact_depth_map: {}×{} with {} gap_mm values",
+                    map.width,
+                    map.height,
+                    map.gap_mm.len()
+                )));
+            }
+            if map.gap_mm.iter().any(|g| !g.is_finite()) {
+                return Err(Status::invalid_argument(
+                    "contact_depth_map.gap_mm: non-finite value",
+                ));
+            }
+            let band = or_default(req.depth_band_mm, 3.0);
+            if !(band.is_finite() && band > 0.0) {
+                return Err(Status::invalid_argument(format!(
+                    "depth_band_mm: {band} (must be finite and > 0)"
+                )));
+            }
+            let depth = DepthMap {
+                width: map.width,
+                height: map.height,
+                pixel_width: map.pixel_width_mm,
+                pixel_height: map.pixel_height_mm,
+                depth_band: band,
+                gap: map.gap_mm.clone(),
+            };
+            depth
+                .to_rgb()
+                .resize(width, height)
+                .map_err(|e| Status::invalid_argument(format!("contact_depth_map: {e}")))
+        }
+        (None, None) => Err(Status::invalid_argument(
+            "contact_depth: required (or contact_depth_map)",
+        )),
+    }
+}
+
+/// Session options from the wire, defaults for unset fields.
+pub fn session_options(
+    o: Option<&pb::ServoOptions>,
+    field: &str,
+) -> Result<SessionOptions, Status> {
+    let d = SessionOptions::default();
+    let Some(o) = o else { return Ok(d) };
+    let positive = |v: Option<f64>, name: &str, default: f64| -> Result<f64, Status> {
+        match v {
+            None => Ok(default),
+            Some(x) if x.is_finite() && x > 0.0 => Ok(x),
+            Some(x) => Err(Status::invalid_argument(format!(
+                "{field}.{name}: {x} (must be finite and > 0)"
+            ))),
+        }
+    };
+    let hold_window = match o.hold_window {
+        None => d.hold_window,
+        Some(w) if (1..=10_000).contains(&w) => w,
+        Some(w) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.hold_window: {w} (must be 1..=10000 frames)"
+            )))
+        }
+    };
+    Ok(SessionOptions {
+        hold_threshold: positive(o.hold_threshold, "hold_threshold", d.hold_threshold)?,
+        hold_window,
+        max_step_mm: positive(o.max_step_mm, "max_step_mm", d.max_step_mm)?,
+        max_closure_mm: positive(o.max_closure_mm, "max_closure_mm", d.max_closure_mm)?,
+    })
+}
+
+/// A checked goal request.
+pub struct GoalRequest {
+    /// The model's input at model resolution.
+    pub input: GoalInput,
+    /// DDIM steps.
+    pub steps: usize,
+    /// Options of the session to open, if one was asked for.
+    pub session: Option<SessionOptions>,
+}
+
+/// Default DDIM steps of PredictTactileGoal.
+pub const DEFAULT_DDIM_STEPS: u32 = 20;
+
+/// Checks a PredictTactileGoal request and decodes its images to the
+/// model's `width × height`. CPU: one image decode and resize each.
+pub fn goal_request(
+    req: &pb::PredictTactileGoalRequest,
+    width: u32,
+    height: u32,
+    max_steps: u32,
+) -> Result<GoalRequest, Status> {
+    if !(req.mass_g.is_finite() && req.mass_g > 0.0 && req.mass_g <= 1.0e6) {
+        return Err(Status::invalid_argument(format!(
+            "mass_g: {} (must be finite, > 0 and at most 1e6 g)",
+            req.mass_g
+        )));
+    }
+    let steps = req.ddim_steps.unwrap_or(DEFAULT_DDIM_STEPS);
+    if steps == 0 || steps > max_steps {
+        return Err(Status::invalid_argument(format!(
+            "ddim_steps: {steps} (must be 1..={max_steps}; unset means {DEFAULT_DDIM_STEPS})"
+        )));
+    }
+    if let Some(c) = req.command_mm {
+        if !c.is_finite() {
+            return Err(Status::invalid_argument(format!(
+                "command_mm: {c} (must be finite)"
+            )));
+        }
+    }
+    if req.texture.len() > 256 {
+        return Err(Status::invalid_argument(format!(
+            "texture: {} bytes (at most 256)",
+            req.texture.len()
+        )));
+    }
+    let first_contact = image_from_pb(req.first_contact.as_ref(), "first_contact", width, height)?;
+    let contact_depth = contact_depth(req, width, height)?;
+    let session = if req.open_session {
+        Some(session_options(
+            req.session_options.as_ref(),
+            "session_options",
+        )?)
+    } else {
+        if req.session_options.is_some() {
+            return Err(Status::invalid_argument(
+                "session_options: set without open_session",
+            ));
+        }
+        None
+    };
+    Ok(GoalRequest {
+        input: GoalInput {
+            first_contact,
+            contact_depth,
+            mass_g: req.mass_g as f32,
+            texture: req.texture.trim().to_string(),
+            command_mm: req.command_mm.map(|c| c as f32),
+            seed: req.seed,
+        },
+        steps: steps as usize,
+        session,
+    })
+}
+
+/// RGB8 image on the wire.
+pub fn raw_image_to_pb(img: &RgbImage) -> pb::RawImage {
+    pb::RawImage {
+        width: img.width,
+        height: img.height,
+        channels: 3,
+        data: img.data.clone(),
     }
 }

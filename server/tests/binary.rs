@@ -87,3 +87,37 @@ async fn serves_health_and_exits_zero_on_sigterm() -> anyhow::Result<()> {
     assert!(code.success(), "exit status {code:?}");
     Ok(())
 }
+
+#[test]
+fn a_missing_or_corrupt_weights_file_stops_the_start_naming_it() -> anyhow::Result<()> {
+    let dir = std::env::temp_dir().join(format!("phytac-bad-weights-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let run = |dir: &std::path::Path| -> anyhow::Result<(bool, String)> {
+        let out = Command::new(env!("CARGO_BIN_EXE_phytac-server"))
+            .env("PHYTAC_LISTEN", format!("127.0.0.1:{}", free_port()))
+            .env("PHYTAC_WEIGHTS_DIR", dir)
+            .output()?;
+        Ok((
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        ))
+    };
+    // Empty folder: the config file is missing.
+    let (ok, err) = run(&dir)?;
+    assert!(!ok, "started without weights");
+    assert!(
+        err.contains("phy_ldm.json") && err.contains("missing"),
+        "{err}"
+    );
+    // A config that is not JSON.
+    std::fs::write(dir.join("phy_ldm.json"), b"{ not json")?;
+    let (ok, err) = run(&dir)?;
+    assert!(!ok);
+    assert!(
+        err.contains("phy_ldm.json") && err.contains("corrupt"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}

@@ -18,7 +18,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
 use phytac_models::eval::{evaluate, grid_image, markdown, mean_target};
-use phytac_models::phy_ldm::{save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION};
+use phytac_models::phy_ldm::{
+    read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
+};
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
     encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors, vae_from_tensors,
@@ -107,6 +109,10 @@ enum Command {
         /// Evaluate every n-th test pair after training (all).
         #[arg(long, default_value_t = 4)]
         eval_stride: usize,
+        /// Start from this weights folder (fine-tuning): its architecture,
+        /// texture vocabulary and latent scale are kept.
+        #[arg(long)]
+        init: Option<PathBuf>,
     },
     /// Predict one goal image.
     Predict {
@@ -232,8 +238,10 @@ fn main() -> Result<()> {
             ldm_steps,
             ldm_batch,
             eval_stride,
+            init,
         } => {
             let t_all = Instant::now();
+            let init_config = init.as_deref().map(read_config).transpose()?;
             let (w, h) = parse_resolution(&resolution)?;
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
             let (train_idx, test_idx, split_desc) = split(&ds, &split_args)?;
@@ -252,13 +260,33 @@ fn main() -> Result<()> {
                 train.pairs.len(),
                 t.elapsed().as_secs_f64()
             );
-            let vae_cfg = VaeConfig::default();
+            let vae_cfg = init_config
+                .as_ref()
+                .map_or_else(VaeConfig::default, |c| c.vae.clone());
+            if let Some(c) = &init_config {
+                if (c.image_width, c.image_height) != (w, h) {
+                    bail!(
+                        "--init weights are {}x{}, --resolution is {w}x{h}",
+                        c.image_width,
+                        c.image_height
+                    );
+                }
+            }
+            let vae_init = init.as_ref().map(|d| d.join(VAE_FILE));
+            let unet_init = init.as_ref().map(|d| d.join(UNET_FILE));
             let mut vae_opts = TrainOptions::vae();
             vae_opts.steps = vae_steps;
             vae_opts.batch = vae_batch;
             let (vae, _vm, vae_ema, vae_report) = if matches!(stage, Stage::Vae | Stage::All) {
                 let pb = bar("VAE");
-                let r = train_vae(&train, vae_cfg.clone(), &vae_opts, &ckpt, &pb)?;
+                let r = train_vae(
+                    &train,
+                    vae_cfg.clone(),
+                    &vae_opts,
+                    &ckpt,
+                    vae_init.as_deref(),
+                    &pb,
+                )?;
                 pb.finish();
                 println!(
                     "VAE: {} steps in {:.0} s, {:.1} samples/s, loss {:.4} → {:.4}",
@@ -276,6 +304,7 @@ fn main() -> Result<()> {
                     vae_cfg.clone(),
                     &vae_opts,
                     &ckpt,
+                    vae_init.as_deref(),
                     &ProgressBar::hidden(),
                 )?
             };
@@ -285,12 +314,18 @@ fn main() -> Result<()> {
             }
             let vae_tensors = vae_ema.tensors();
             let frozen = vae_from_tensors(vae_tensors.clone(), vae_cfg.clone())?;
-            let scale = latent_scale(&frozen, &train)?;
+            let scale = match &init_config {
+                Some(c) => c.latent_scale,
+                None => latent_scale(&frozen, &train)?,
+            };
             println!("latent scale {scale:.4}");
             let pb = bar("encode");
             let latents = encode_set(&frozen, &train, scale, &pb)?;
             pb.finish();
-            let unet_cfg = UNetConfig::with_textures(&train.textures());
+            let unet_cfg = init_config.as_ref().map_or_else(
+                || UNetConfig::with_textures(&train.textures()),
+                |c| c.unet.clone(),
+            );
             let timesteps = 1000;
             let schedule = Schedule::cosine(timesteps);
             let mut ldm_opts = TrainOptions::ldm();
@@ -304,6 +339,7 @@ fn main() -> Result<()> {
                 &schedule,
                 &ldm_opts,
                 &ckpt,
+                unet_init.as_deref(),
                 &pb,
             )?;
             pb.finish();
@@ -336,6 +372,7 @@ fn main() -> Result<()> {
                     "ldm_options": ldm_opts,
                     "ldm_report": ldm_report,
                     "machine": format!("{} threads", rayon::current_num_threads()),
+                    "init": init.as_ref().map(|p| p.display().to_string()),
                 }),
             };
             let unet = unet_from_tensors(unet_tensors.clone(), unet_cfg)?;

@@ -1,0 +1,243 @@
+//! Whole-network timings of the shipped Phy-LDM architecture (default
+//! configs: VAE 3×56×32 → 4×14×8, U-Net 64/128 channels), old (candle's
+//! conv2d) and new (the GEMM convolution) side by side in one process, and
+//! goal prediction end to end at 10, 20 and 50 DDIM steps, batch 1 and 8.
+//! Prints medians in ms; training rows also in samples/s.
+//!
+//! Run: `cargo bench -p phytac-models --bench networks` (add `-- quick` for
+//! fewer repetitions).
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use phytac_models::conv::use_candle_reference;
+use phytac_models::phy_ldm::{GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION};
+use phytac_models::unet::{Condition, UNet, UNetConfig};
+use phytac_models::vae::{Vae, VaeConfig};
+use phytac_models::RgbImage;
+
+fn median_ms(
+    mut f: impl FnMut() -> candle_core::Result<()>,
+    reps: usize,
+) -> candle_core::Result<f64> {
+    f()?;
+    let mut t = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+fn main() -> candle_core::Result<()> {
+    let quick = std::env::args().any(|a| a == "quick");
+    let reps = if quick { 3 } else { 9 };
+    let dev = Device::Cpu;
+    let (w, h) = (32usize, 56usize);
+    let vae_map = VarMap::new();
+    let vae = Vae::new(
+        VarBuilder::from_varmap(&vae_map, DType::F32, &dev),
+        VaeConfig::default(),
+    )?;
+    let textures: Vec<String> = ["PLA", "Peel", "Steel"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut unet_cfg = UNetConfig::with_textures(&textures);
+    // Architecture probes: PHYTAC_UNET_CHANNELS=32,64.
+    if let Ok(ch) = std::env::var("PHYTAC_UNET_CHANNELS") {
+        unet_cfg.channels = ch.split(',').filter_map(|c| c.parse().ok()).collect();
+    }
+    let unet_map = VarMap::new();
+    let unet = UNet::new(
+        VarBuilder::from_varmap(&unet_map, DType::F32, &dev),
+        unet_cfg.clone(),
+    )?;
+    let count = |m: &VarMap| -> usize {
+        m.all_vars()
+            .iter()
+            .map(|v| v.as_tensor().elem_count())
+            .sum()
+    };
+    println!(
+        "VAE {} parameters, U-Net {} parameters, {} threads",
+        count(&vae_map),
+        count(&unet_map),
+        candle_core::utils::get_num_threads()
+    );
+    let cond = |b: usize| -> candle_core::Result<Condition> {
+        Ok(Condition {
+            mass_g: Tensor::from_vec(vec![50f32; b], b, &dev)?,
+            texture: Tensor::from_vec(vec![1u32; b], b, &dev)?,
+            command: None,
+        })
+    };
+    println!(
+        "{:<34} {:>10} {:>10} {:>7}",
+        "network", "old ms", "new ms", "old/new"
+    );
+    let mut rows: Vec<(String, f64, f64, Option<usize>)> = Vec::new();
+    for old in [true, false] {
+        use_candle_reference(old);
+        let mut results = Vec::new();
+        // VAE train step, batch 16 (forward + backward, L1 + KL).
+        let x16 = Tensor::randn(0f32, 0.5, (16, 3, h, w), &dev)?;
+        let eps16 = Tensor::randn(0f32, 1.0, (16, 4, h / 4, w / 4), &dev)?;
+        results.push((
+            "VAE train step b16".to_string(),
+            median_ms(
+                || {
+                    let o = vae.forward_train(&x16, &eps16)?;
+                    let l = ((o.reconstruction - &x16)?.abs()?.mean_all()? + o.kl)?;
+                    l.backward().map(drop)
+                },
+                reps,
+            )?,
+            Some(16),
+        ));
+        let x1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev)?;
+        let z1 = Tensor::randn(0f32, 1.0, (1, 4, h / 4, w / 4), &dev)?;
+        results.push((
+            "VAE encode b1".into(),
+            median_ms(|| vae.encode(&x1.detach()).map(drop), reps * 3)?,
+            None,
+        ));
+        results.push((
+            "VAE decode b1".into(),
+            median_ms(|| vae.decode(&z1.detach()).map(drop), reps * 3)?,
+            None,
+        ));
+        for b in [1usize, 8, 16] {
+            let z = Tensor::randn(0f32, 1.0, (b, 4, h / 4, w / 4), &dev)?;
+            let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+            let c = cond(b)?;
+            results.push((
+                format!("U-Net forward b{b}"),
+                median_ms(
+                    || {
+                        let ctx = unet.embedder.forward(&c)?;
+                        unet.forward(&z, &t, &z, &z, &ctx).map(drop)
+                    },
+                    reps * 2,
+                )?,
+                None,
+            ));
+        }
+        for b in [16usize, 32] {
+            let z = Tensor::randn(0f32, 1.0, (b, 4, h / 4, w / 4), &dev)?;
+            let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+            let c = cond(b)?;
+            results.push((
+                format!("U-Net train step b{b}"),
+                median_ms(
+                    || {
+                        let ctx = unet.embedder.forward(&c)?;
+                        let p = unet.forward(&z, &t, &z, &z, &ctx)?;
+                        (p - &z)?.sqr()?.mean_all()?.backward().map(drop)
+                    },
+                    reps,
+                )?,
+                Some(b),
+            ));
+        }
+        for (i, (name, ms, b)) in results.into_iter().enumerate() {
+            if old {
+                rows.push((name, ms, 0.0, b));
+            } else {
+                rows[i].2 = ms;
+            }
+        }
+    }
+    for (name, old, new, b) in &rows {
+        let rate = b.map_or(String::new(), |b| {
+            format!(
+                "   {:.0} → {:.0} samples/s",
+                b as f64 * 1e3 / old,
+                b as f64 * 1e3 / new
+            )
+        });
+        println!(
+            "{name:<34} {old:>10.2} {new:>10.2} {:>7.2}{rate}",
+            old / new
+        );
+    }
+    // Goal prediction end to end (encode x_c and P_t, DDIM, decode), new path.
+    use_candle_reference(false);
+    let tensors = |m: &VarMap| {
+        m.data()
+            .lock()
+            .map(|d| {
+                d.iter()
+                    .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+                    .collect::<std::collections::HashMap<_, _>>()
+            })
+            .map_err(|_| candle_core::Error::Msg("lock".into()))
+    };
+    let config = ModelConfig {
+        format_version: FORMAT_VERSION,
+        image_width: w,
+        image_height: h,
+        vae: VaeConfig::default(),
+        unet: unet_cfg.clone(),
+        latent_scale: 1.0,
+        timesteps: 1000,
+        training: serde_json::Value::Null,
+    };
+    let model = PhyLdm::from_parts(
+        config.clone(),
+        Vae::new(
+            VarBuilder::from_tensors(tensors(&vae_map)?, DType::F32, &dev),
+            VaeConfig::default(),
+        )?,
+        UNet::new(
+            VarBuilder::from_tensors(tensors(&unet_map)?, DType::F32, &dev),
+            unet_cfg,
+        )?,
+        &dev,
+    );
+    let img = RgbImage {
+        width: w as u32,
+        height: h as u32,
+        data: vec![109; w * h * 3],
+    };
+    println!(
+        "\n{:<34} {:>10} {:>10} {:>12}",
+        "goal prediction", "batch 1", "batch 8", "b8 per goal"
+    );
+    for steps in [10usize, 20, 50] {
+        let mut ms = Vec::new();
+        for b in [1usize, 8] {
+            let inputs: Vec<GoalInput> = (0..b)
+                .map(|i| GoalInput {
+                    first_contact: img.clone(),
+                    contact_depth: img.clone(),
+                    mass_g: 30.0,
+                    texture: "PLA".into(),
+                    command_mm: None,
+                    seed: i as u64,
+                })
+                .collect();
+            ms.push(median_ms(
+                || {
+                    model
+                        .predict(&inputs, steps)
+                        .map(drop)
+                        .map_err(|e| candle_core::Error::Msg(e.to_string()))
+                },
+                reps,
+            )?);
+        }
+        println!(
+            "{:<34} {:>10.1} {:>10.1} {:>12.1}   (batch-8 throughput {:.2}× one-by-one)",
+            format!("{steps} DDIM steps"),
+            ms[0],
+            ms[1],
+            ms[1] / 8.0,
+            8.0 * ms[0] / ms[1]
+        );
+    }
+    Ok(())
+}

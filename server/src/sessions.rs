@@ -1,0 +1,193 @@
+//! Servo sessions: the goal a grasp servos toward and its safety options,
+//! kept per session id with a cap on their number and an idle TTL.
+//!
+//! A session is opened by PredictTactileGoal (or by a ServoStart carrying a
+//! goal image) and ends with CloseSession or when idle longer than the TTL.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use phytac_models::RgbImage;
+use rand::Rng;
+
+/// Safety bounds and hold logic of one session (DESIGN §8).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SessionOptions {
+    /// δ_in: hold threshold on D = ‖e‖₂.
+    pub hold_threshold: f64,
+    /// τ: frames D must stay in the band before HOLD.
+    pub hold_window: u32,
+    /// Largest |Δu| per frame, mm.
+    pub max_step_mm: f64,
+    /// Largest closure past first contact, mm.
+    pub max_closure_mm: f64,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self {
+            hold_threshold: 0.15,
+            hold_window: 5,
+            max_step_mm: 0.2,
+            max_closure_mm: 6.0,
+        }
+    }
+}
+
+/// The goal of a session.
+#[derive(Debug, Clone)]
+pub struct Goal {
+    /// x̂_s at model resolution.
+    pub image: RgbImage,
+    /// z_g, `[C_z, h, w]` row-major.
+    pub latent: Vec<f32>,
+}
+
+/// One session's state.
+#[derive(Debug, Clone)]
+pub struct Session {
+    /// Its goal.
+    pub goal: Goal,
+    /// Its options.
+    pub options: SessionOptions,
+    /// Frames served.
+    pub frames: u64,
+    /// Last time a call touched it.
+    pub last_used: Instant,
+}
+
+/// Why a session operation failed.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum SessionError {
+    /// The table holds its maximum.
+    #[error("session table full ({0} sessions); close sessions or retry later")]
+    Full(usize),
+    /// No session has this id (never opened, closed or expired).
+    #[error("no session {0:?} (never opened, closed, or idle past its TTL)")]
+    NotFound(String),
+}
+
+/// The session table. All operations take one short lock, O(1), except
+/// [`SessionStore::evict_idle`], O(sessions).
+#[derive(Debug)]
+pub struct SessionStore {
+    sessions: Mutex<HashMap<String, Session>>,
+    max_sessions: usize,
+    ttl: Duration,
+}
+
+impl SessionStore {
+    /// A table of at most `max_sessions`, evicting after `ttl` idle.
+    pub fn new(max_sessions: usize, ttl: Duration) -> Self {
+        Self {
+            sessions: Mutex::new(HashMap::new()),
+            max_sessions,
+            ttl,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Session>> {
+        // A panic while holding the lock cannot leave a half-written entry
+        // (every critical section is a single map operation), so a poisoned
+        // lock is still consistent.
+        self.sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Opens a session with a fresh random id (128 bits, hex).
+    pub fn open(&self, goal: Goal, options: SessionOptions) -> Result<String, SessionError> {
+        let id = format!("{:032x}", rand::rng().random::<u128>());
+        let mut map = self.lock();
+        if map.len() >= self.max_sessions {
+            return Err(SessionError::Full(self.max_sessions));
+        }
+        map.insert(
+            id.clone(),
+            Session {
+                goal,
+                options,
+                frames: 0,
+                last_used: Instant::now(),
+            },
+        );
+        Ok(id)
+    }
+
+    /// Ends a session; returns the frames it served.
+    pub fn close(&self, id: &str) -> Result<u64, SessionError> {
+        self.lock()
+            .remove(id)
+            .map(|s| s.frames)
+            .ok_or_else(|| SessionError::NotFound(id.to_string()))
+    }
+
+    /// A copy of a session's state, touching its idle clock.
+    pub fn get(&self, id: &str) -> Result<Session, SessionError> {
+        let mut map = self.lock();
+        let s = map
+            .get_mut(id)
+            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        s.last_used = Instant::now();
+        Ok(s.clone())
+    }
+
+    /// Live sessions.
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+
+    /// True when no session is live.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Removes sessions idle for longer than the TTL at `now`; returns how
+    /// many.
+    pub fn evict_idle(&self, now: Instant) -> usize {
+        let mut map = self.lock();
+        let before = map.len();
+        map.retain(|_, s| now.saturating_duration_since(s.last_used) <= self.ttl);
+        before - map.len()
+    }
+
+    /// The idle TTL.
+    pub fn ttl(&self) -> Duration {
+        self.ttl
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn goal() -> Goal {
+        Goal {
+            image: RgbImage {
+                width: 1,
+                height: 1,
+                data: vec![0, 0, 0],
+            },
+            latent: vec![0.0; 4],
+        }
+    }
+
+    #[test]
+    fn cap_close_and_ttl() {
+        let store = SessionStore::new(2, Duration::from_millis(50));
+        let a = store.open(goal(), SessionOptions::default()).expect("a");
+        let _b = store.open(goal(), SessionOptions::default()).expect("b");
+        assert_eq!(
+            store.open(goal(), SessionOptions::default()),
+            Err(SessionError::Full(2))
+        );
+        assert_eq!(store.close(&a), Ok(0));
+        assert!(matches!(store.close(&a), Err(SessionError::NotFound(_))));
+        assert_eq!(store.len(), 1);
+        assert_eq!(store.evict_idle(Instant::now()), 0);
+        assert_eq!(
+            store.evict_idle(Instant::now() + Duration::from_millis(100)),
+            1
+        );
+        assert!(store.is_empty());
+    }
+}

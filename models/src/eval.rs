@@ -36,6 +36,9 @@ pub struct MetricSet {
     pub copy_first_contact_imprint: ImageMetrics,
     /// Mean x_s over the imprint region.
     pub mean_target_imprint: ImageMetrics,
+    /// x_s through the VAE alone, D(E(x_s)): the ceiling of any prediction
+    /// decoded by this VAE.
+    pub vae_reconstruction: ImageMetrics,
 }
 
 /// The whole evaluation.
@@ -53,8 +56,8 @@ pub struct EvalReport {
 
 #[derive(Default)]
 struct Accumulator {
-    n: [usize; 6],
-    sums: [[f64; 4]; 6],
+    n: [usize; 7],
+    sums: [[f64; 4]; 7],
 }
 
 impl Accumulator {
@@ -89,6 +92,7 @@ impl Accumulator {
             model_imprint: mean(3),
             copy_first_contact_imprint: mean(4),
             mean_target_imprint: mean(5),
+            vae_reconstruction: mean(6),
         }
     }
 }
@@ -184,11 +188,14 @@ pub fn evaluate(
             })
             .collect();
         let outs = model.predict(&inputs, steps)?;
-        for (&p, out) in chunk.iter().zip(outs) {
+        let targets: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
+        let recon = model.reconstruct(&targets.iter().collect::<Vec<_>>())?;
+        for ((&p, out), rec) in chunk.iter().zip(outs).zip(recon) {
             let pr = &test.pairs[p];
             let truth = PlanarImage::from_rgb8(test.width, test.height, &test.images[pr.x_s]);
             let pred = PlanarImage::from_rgb8(test.width, test.height, &out.image.data);
             let copy = PlanarImage::from_rgb8(test.width, test.height, &test.images[pr.x_c]);
+            let rec_planar = PlanarImage::from_rgb8(test.width, test.height, &rec.data);
             let acc = per_cat.entry(pr.category.clone()).or_default();
             for a in [&mut overall, acc] {
                 a.add(0, Some(image_metrics(&pred, &truth)));
@@ -206,6 +213,7 @@ pub fn evaluate(
                     5,
                     masked_metrics(&mean_planar, &truth, &imprint_mask(&truth, &mean_planar)),
                 );
+                a.add(6, Some(image_metrics(&rec_planar, &truth)));
             }
             let shown = grid_count.entry(pr.category.clone()).or_default();
             // One row per trajectory: the first picked frame of each finger trial.
@@ -291,6 +299,11 @@ pub fn markdown(report: &EvalReport) -> String {
                 m.copy_first_contact_imprint,
             ),
             ("mean x_s", m.mean_target, m.mean_target_imprint),
+            (
+                "VAE D(E(x_s))",
+                m.vae_reconstruction,
+                ImageMetrics::default(),
+            ),
         ] {
             s += &format!(
                 "| {name} | {} | {pred} | {:.4} | {:.4} | {:.2} | {:.4} | {:.4} | {:.4} | {:.2} | {:.4} |\n",

@@ -322,6 +322,13 @@ impl PhyLdm {
         Ok((self.vae.encode(&x)? * self.config.latent_scale)?)
     }
 
+    /// `D(E(x))` of model-resolution images: what the VAE alone keeps.
+    pub fn reconstruct(&self, images: &[&RgbImage]) -> Result<Vec<RgbImage>, ModelError> {
+        let z = self.encode_scaled(images)?;
+        let x = self.vae.decode(&(z / self.config.latent_scale)?)?;
+        Ok(tensor_to_rgb_batch(&x)?)
+    }
+
     /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
     /// encode of 2B images, `steps` U-Net passes at batch B, one decode
     /// (about 5–10 ms per step at batch 1 on two cores for the default

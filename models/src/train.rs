@@ -56,7 +56,7 @@ impl TrainOptions {
     /// Defaults for the VAE.
     pub fn vae() -> Self {
         Self {
-            steps: 3000,
+            steps: 1000,
             batch: 16,
             lr: 1e-3,
             warmup: 100,
@@ -73,7 +73,7 @@ impl TrainOptions {
     /// Defaults for the U-Net.
     pub fn ldm() -> Self {
         Self {
-            steps: 6000,
+            steps: 2500,
             batch: 32,
             lr: 1e-3,
             warmup: 200,

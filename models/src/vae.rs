@@ -2,7 +2,7 @@
 //!
 //! Each level is one residual block and a stride-2 convolution; the latent is
 //! the mean and log-variance of a diagonal Gaussian. With the default config
-//! a 3×56×32 image (H×W) becomes a 4×14×8 latent (downsampling 4).
+//! a 3×56×32 image (H×W) becomes an 8×14×8 latent (downsampling 4).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{GroupNorm, VarBuilder};
@@ -27,7 +27,7 @@ impl Default for VaeConfig {
     fn default() -> Self {
         Self {
             in_channels: 3,
-            latent_channels: 4,
+            latent_channels: 8,
             channels: vec![32, 64, 64],
         }
     }

@@ -55,12 +55,15 @@ enum SplitKind {
     Grasp,
     /// Whole objects held out, one per category.
     Object,
+    /// Both at once: one per category of objects held out, and a fraction
+    /// of the other objects' grasps; evaluated as two test sets.
+    Both,
 }
 
 #[derive(clap::Args, Clone)]
 struct SplitArgs {
     /// How test data is held out.
-    #[arg(long, value_enum, default_value = "grasp")]
+    #[arg(long, value_enum, default_value = "both")]
     split: SplitKind,
     /// Fraction of grasps held out (grasp split).
     #[arg(long, default_value_t = 0.2)]
@@ -181,8 +184,14 @@ fn parse_resolution(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
-/// (train, test) trial indices.
-fn split(ds: &Dataset, args: &SplitArgs) -> Result<(Vec<usize>, Vec<usize>, String)> {
+/// A data set split: training trials and named test sets of trials.
+struct Split {
+    train: Vec<usize>,
+    tests: Vec<(String, Vec<usize>)>,
+    description: String,
+}
+
+fn split(ds: &Dataset, args: &SplitArgs) -> Result<Split> {
     if !args.test_trials.is_empty() {
         let mut test = Vec::new();
         for id in &args.test_trials {
@@ -194,31 +203,55 @@ fn split(ds: &Dataset, args: &SplitArgs) -> Result<(Vec<usize>, Vec<usize>, Stri
             test.push(i);
         }
         let train = (0..ds.trials.len()).filter(|i| !test.contains(i)).collect();
-        return Ok((
+        return Ok(Split {
             train,
-            test,
-            format!("explicit test trials {:?}", args.test_trials),
-        ));
+            tests: vec![("trials".into(), test)],
+            description: format!("explicit test trials {:?}", args.test_trials),
+        });
     }
+    let grasp = |ds: &Dataset| ds.split_by_grasp(args.test_fraction, args.split_seed);
+    let grasp_desc = format!(
+        "by grasp (test fraction {}, seed {})",
+        args.test_fraction, args.split_seed
+    );
     Ok(match args.split {
         SplitKind::Grasp => {
-            let (a, b) = ds.split_by_grasp(args.test_fraction, args.split_seed);
-            (
-                a,
-                b,
-                format!(
-                    "by grasp, test fraction {}, seed {}",
-                    args.test_fraction, args.split_seed
-                ),
-            )
+            let (train, test) = grasp(ds);
+            Split {
+                train,
+                tests: vec![("grasp".into(), test)],
+                description: grasp_desc,
+            }
         }
         SplitKind::Object => {
-            let (a, b, held) = ds.split_by_object(1, args.split_seed);
-            (
-                a,
-                b,
-                format!("by object, seed {}, held out {held:?}", args.split_seed),
-            )
+            let (train, test, held) = ds.split_by_object(1, args.split_seed);
+            Split {
+                train,
+                tests: vec![("object".into(), test)],
+                description: format!("by object (seed {}): held out {held:?}", args.split_seed),
+            }
+        }
+        SplitKind::Both => {
+            // One training set serves both protocols: the held-out objects'
+            // trials and the held-out grasps of the other objects are both
+            // outside it.
+            let (_, object_test, held) = ds.split_by_object(1, args.split_seed);
+            let (_, grasp_test) = grasp(ds);
+            let grasp_test: Vec<usize> = grasp_test
+                .into_iter()
+                .filter(|i| !object_test.contains(i))
+                .collect();
+            let train = (0..ds.trials.len())
+                .filter(|i| !object_test.contains(i) && !grasp_test.contains(i))
+                .collect();
+            Split {
+                train,
+                tests: vec![("grasp".into(), grasp_test), ("object".into(), object_test)],
+                description: format!(
+                    "{grasp_desc} and by object (seed {}): held out {held:?}",
+                    args.split_seed
+                ),
+            }
         }
     })
 }
@@ -244,13 +277,19 @@ fn main() -> Result<()> {
             let init_config = init.as_deref().map(read_config).transpose()?;
             let (w, h) = parse_resolution(&resolution)?;
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
-            let (train_idx, test_idx, split_desc) = split(&ds, &split_args)?;
+            let sp = split(&ds, &split_args)?;
+            let train_idx = sp.train.clone();
+            let split_desc = sp.description.clone();
             println!(
-                "{}: {} trials ({} train, {} test; {split_desc})",
+                "{}: {} trials ({} train; test {}; {split_desc})",
                 data.display(),
                 ds.trials.len(),
                 train_idx.len(),
-                test_idx.len()
+                sp.tests
+                    .iter()
+                    .map(|(n, t)| format!("{n}: {}", t.len()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
             let t = Instant::now();
             let train = TensorSet::load(&ds, &train_idx, w, h)?;
@@ -323,7 +362,10 @@ fn main() -> Result<()> {
             let latents = encode_set(&frozen, &train, scale, &pb)?;
             pb.finish();
             let unet_cfg = init_config.as_ref().map_or_else(
-                || UNetConfig::with_textures(&train.textures()),
+                || UNetConfig {
+                    latent_channels: vae_cfg.latent_channels,
+                    ..UNetConfig::with_textures(&train.textures())
+                },
                 |c| c.unet.clone(),
             );
             let timesteps = 1000;
@@ -364,7 +406,7 @@ fn main() -> Result<()> {
                     "data": data.display().to_string(),
                     "trials": ds.trials.len(),
                     "train_trials": train_idx.len(),
-                    "test_trials": test_idx.len(),
+                    "test_trials": sp.tests.iter().map(|(n, t)| (n.clone(), t.len())).collect::<std::collections::BTreeMap<_, _>>(),
                     "train_pairs": train.pairs.len(),
                     "split": split_desc,
                     "vae_options": vae_opts,
@@ -377,25 +419,21 @@ fn main() -> Result<()> {
             };
             let unet = unet_from_tensors(unet_tensors.clone(), unet_cfg)?;
             let model = PhyLdm::from_parts(config.clone(), frozen, unet, &Device::Cpu);
-            if !test_idx.is_empty() {
-                let test = TensorSet::load(&ds, &test_idx, w, h)?;
-                let pb = bar("eval");
-                let (report, grid) = evaluate(
-                    &model,
-                    &test,
-                    &mean_target(&train),
-                    20,
-                    32,
-                    eval_stride,
-                    4,
-                    &pb,
-                )?;
+            let mean_x_s = mean_target(&train);
+            for (name, test_idx) in &sp.tests {
+                if test_idx.is_empty() {
+                    continue;
+                }
+                let test = TensorSet::load(&ds, test_idx, w, h)?;
+                let pb = bar(&format!("eval {name}"));
+                let (report, grid) =
+                    evaluate(&model, &test, &mean_x_s, 20, 32, eval_stride, 4, &pb)?;
                 pb.finish();
-                println!("{}", markdown(&report));
-                write_eval(&out.join("eval"), &report, &grid)?;
-                config.training["test_metrics"] = serde_json::to_value(&report)?;
-                config.training["test_eval_stride"] = serde_json::json!(eval_stride);
+                println!("test set {name}:\n{}", markdown(&report));
+                write_eval(&out.join(format!("eval-{name}")), &report, &grid)?;
+                config.training["test_metrics"][name] = serde_json::to_value(&report)?;
             }
+            config.training["test_eval_stride"] = serde_json::json!(eval_stride);
             config.training["total_seconds"] = serde_json::json!(t_all.elapsed().as_secs_f64());
             save_weights(&out, &config, &vae_tensors, &unet_tensors)?;
             println!(
@@ -454,28 +492,22 @@ fn main() -> Result<()> {
             let model = PhyLdm::load(&weights, &Device::Cpu)?;
             let (w, h) = (model.config.image_width, model.config.image_height);
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
-            let (train_idx, test_idx, desc) = split(&ds, &split_args)?;
-            println!(
-                "{desc}: {} train trials, {} test trials",
-                train_idx.len(),
-                test_idx.len()
-            );
-            let train = TensorSet::load(&ds, &train_idx, w, h)?;
-            let test = TensorSet::load(&ds, &test_idx, w, h)?;
-            let pb = bar("eval");
-            let (report, grid) = evaluate(
-                &model,
-                &test,
-                &mean_target(&train),
-                steps,
-                32,
-                stride,
-                4,
-                &pb,
-            )?;
-            pb.finish();
-            println!("{}", markdown(&report));
-            write_eval(&out, &report, &grid)?;
+            let sp = split(&ds, &split_args)?;
+            let train = TensorSet::load(&ds, &sp.train, w, h)?;
+            let mean_x_s = mean_target(&train);
+            println!("{}: {} train trials", sp.description, sp.train.len());
+            for (name, test_idx) in &sp.tests {
+                let test = TensorSet::load(&ds, test_idx, w, h)?;
+                let pb = bar(&format!("eval {name}"));
+                let (report, grid) = evaluate(&model, &test, &mean_x_s, steps, 32, stride, 4, &pb)?;
+                pb.finish();
+                println!(
+                    "test set {name} ({} trials):\n{}",
+                    test_idx.len(),
+                    markdown(&report)
+                );
+                write_eval(&out.join(name), &report, &grid)?;
+            }
             println!("wrote {}", out.display());
         }
     }

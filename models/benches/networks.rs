@@ -46,7 +46,11 @@ fn main() -> candle_core::Result<()> {
         .iter()
         .map(|s| s.to_string())
         .collect();
-    let mut unet_cfg = UNetConfig::with_textures(&textures);
+    let zc = VaeConfig::default().latent_channels;
+    let mut unet_cfg = UNetConfig {
+        latent_channels: zc,
+        ..UNetConfig::with_textures(&textures)
+    };
     // Architecture probes: PHYTAC_UNET_CHANNELS=32,64.
     if let Ok(ch) = std::env::var("PHYTAC_UNET_CHANNELS") {
         unet_cfg.channels = ch.split(',').filter_map(|c| c.parse().ok()).collect();
@@ -85,7 +89,7 @@ fn main() -> candle_core::Result<()> {
         let mut results = Vec::new();
         // VAE train step, batch 16 (forward + backward, L1 + KL).
         let x16 = Tensor::randn(0f32, 0.5, (16, 3, h, w), &dev)?;
-        let eps16 = Tensor::randn(0f32, 1.0, (16, 4, h / 4, w / 4), &dev)?;
+        let eps16 = Tensor::randn(0f32, 1.0, (16, zc, h / 4, w / 4), &dev)?;
         results.push((
             "VAE train step b16".to_string(),
             median_ms(
@@ -99,7 +103,7 @@ fn main() -> candle_core::Result<()> {
             Some(16),
         ));
         let x1 = Tensor::randn(0f32, 0.5, (1, 3, h, w), &dev)?;
-        let z1 = Tensor::randn(0f32, 1.0, (1, 4, h / 4, w / 4), &dev)?;
+        let z1 = Tensor::randn(0f32, 1.0, (1, zc, h / 4, w / 4), &dev)?;
         results.push((
             "VAE encode b1".into(),
             median_ms(|| vae.encode(&x1.detach()).map(drop), reps * 3)?,
@@ -111,7 +115,7 @@ fn main() -> candle_core::Result<()> {
             None,
         ));
         for b in [1usize, 8, 16] {
-            let z = Tensor::randn(0f32, 1.0, (b, 4, h / 4, w / 4), &dev)?;
+            let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
             let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
             let c = cond(b)?;
             results.push((
@@ -127,7 +131,7 @@ fn main() -> candle_core::Result<()> {
             ));
         }
         for b in [16usize, 32] {
-            let z = Tensor::randn(0f32, 1.0, (b, 4, h / 4, w / 4), &dev)?;
+            let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
             let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
             let c = cond(b)?;
             results.push((

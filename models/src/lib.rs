@@ -19,6 +19,7 @@ pub mod eval;
 pub mod image;
 pub mod metrics;
 pub mod nn;
+pub mod norm;
 pub mod optim;
 pub mod phy_ldm;
 pub mod tensors;

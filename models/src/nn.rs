@@ -2,24 +2,30 @@
 //! attention with a backward through every op, resampling, time embedding.
 //!
 //! Every block is built only from ops that record a backward in candle
-//! (`ops::softmax`, `layer_norm_slow`, group norm from primitive ops, the
-//! GEMM convolution of [`crate::conv`]): candle's fused `softmax_last_dim`
-//! and fast layer norm silently drop gradients.
+//! (`ops::softmax`, `layer_norm_slow`, the fused group norm of
+//! [`crate::norm`], the GEMM convolution of [`crate::conv`]): candle's fused
+//! `softmax_last_dim` and fast layer norm silently drop gradients.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{GroupNorm, Init, Linear, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::conv::{Conv2d, ConvConfig};
+use crate::norm::GroupNormAct;
 
 /// Groups of every group norm: 8 divides every channel count used (16–256)
 /// and keeps at least two channels per group.
 pub const NORM_GROUPS: usize = 8;
 
-/// Group norm `[B, C, …]` with learned scale (init 1) and shift (init 0).
-pub fn group_norm(channels: usize, vb: VarBuilder) -> Result<GroupNorm> {
-    let weight = vb.get_with_hints(channels, "weight", Init::Const(1.0))?;
-    let bias = vb.get_with_hints(channels, "bias", Init::Const(0.0))?;
-    GroupNorm::new(weight, bias, channels, NORM_GROUPS.min(channels), 1e-6)
+/// Group norm `[B, C, …]` with learned scale (init 1) and shift (init 0),
+/// fused ([`crate::norm`]).
+pub fn group_norm(channels: usize, vb: VarBuilder) -> Result<GroupNormAct> {
+    GroupNormAct::new(vb, channels, NORM_GROUPS.min(channels), 1e-6, false)
+}
+
+/// Group norm followed by SiLU, in one fused op: the pre-activation of
+/// every convolution in the residual blocks.
+pub fn group_norm_silu(channels: usize, vb: VarBuilder) -> Result<GroupNormAct> {
+    GroupNormAct::new(vb, channels, NORM_GROUPS.min(channels), 1e-6, true)
 }
 
 /// A linear layer initialised as candle-nn's (uniform ±1/√fan_in).
@@ -57,10 +63,10 @@ impl Module for LayerNorm {
 /// Cost: two 3×3 convolutions at the input's resolution.
 #[derive(Debug, Clone)]
 pub struct ResBlock {
-    norm1: GroupNorm,
+    norm1: GroupNormAct,
     conv1: Conv2d,
     emb: Option<Linear>,
-    norm2: GroupNorm,
+    norm2: GroupNormAct,
     conv2: Conv2d,
     skip: Option<Conv2d>,
 }
@@ -74,12 +80,12 @@ impl ResBlock {
             padding: 1,
         };
         Ok(Self {
-            norm1: group_norm(c_in, vb.pp("norm1"))?,
+            norm1: group_norm_silu(c_in, vb.pp("norm1"))?,
             conv1: Conv2d::new(vb.pp("conv1"), c_in, c_out, 3, same, true)?,
             emb: emb_dim
                 .map(|d| linear(d, c_out, vb.pp("emb")))
                 .transpose()?,
-            norm2: group_norm(c_out, vb.pp("norm2"))?,
+            norm2: group_norm_silu(c_out, vb.pp("norm2"))?,
             conv2: Conv2d::new(vb.pp("conv2"), c_out, c_out, 3, same, true)?,
             skip: (c_in != c_out)
                 .then(|| Conv2d::new(vb.pp("skip"), c_in, c_out, 1, ConvConfig::default(), true))
@@ -89,7 +95,7 @@ impl ResBlock {
 
     /// `x`: `[B, C_in, H, W]`; `emb`: `[B, emb_dim]` when the block has one.
     pub fn forward(&self, x: &Tensor, emb: Option<&Tensor>) -> Result<Tensor> {
-        let h = self.conv1.forward(&silu(&self.norm1.forward(x)?)?)?;
+        let h = self.conv1.forward(&self.norm1.forward(x)?)?;
         let h = match (&self.emb, emb) {
             (Some(proj), Some(e)) => {
                 let e = proj.forward(&silu(e)?)?;
@@ -97,7 +103,7 @@ impl ResBlock {
             }
             _ => h,
         };
-        let h = self.conv2.forward(&silu(&self.norm2.forward(&h)?)?)?;
+        let h = self.conv2.forward(&self.norm2.forward(&h)?)?;
         let skip = match &self.skip {
             Some(s) => s.forward(x)?,
             None => x.clone(),
@@ -226,7 +232,7 @@ impl Attention {
 /// residual, between 1×1 projections.
 #[derive(Debug, Clone)]
 pub struct SpatialTransformer {
-    norm: GroupNorm,
+    norm: GroupNormAct,
     proj_in: Linear,
     ln1: LayerNorm,
     self_attn: Attention,

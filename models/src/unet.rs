@@ -2,14 +2,15 @@
 //! embedding and cross-attention to the physics tokens `C = [e_M, e_T, e_u]`.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, GroupNorm, Linear, VarBuilder};
+use candle_nn::{Embedding, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::conv::{Conv2d, ConvConfig};
 use crate::nn::{
-    group_norm, linear, silu, timestep_embedding, Downsample, ResBlock, SpatialTransformer,
+    group_norm_silu, linear, silu, timestep_embedding, Downsample, ResBlock, SpatialTransformer,
     Upsample,
 };
+use crate::norm::GroupNormAct;
 
 /// Architecture of the U-Net and its condition embedders, saved beside the
 /// weights.
@@ -45,7 +46,7 @@ impl UNetConfig {
             }
         }
         Self {
-            latent_channels: 4,
+            latent_channels: 8,
             channels: vec![32, 64],
             context_dim: 64,
             heads: 4,
@@ -161,7 +162,7 @@ pub struct UNet {
     mid2: ResBlock,
     up_blocks: Vec<(ResBlock, SpatialTransformer)>,
     ups: Vec<Upsample>,
-    norm_out: GroupNorm,
+    norm_out: GroupNormAct,
     conv_out: Conv2d,
     /// The condition embedder (trained with the U-Net).
     pub embedder: ConditionEmbedder,
@@ -231,7 +232,7 @@ impl UNet {
             mid2,
             up_blocks,
             ups,
-            norm_out: group_norm(c, vb.pp("norm_out"))?,
+            norm_out: group_norm_silu(c, vb.pp("norm_out"))?,
             conv_out: Conv2d::new(vb.pp("conv_out"), c, config.latent_channels, 3, SAME, true)?,
             embedder: ConditionEmbedder::new(vb.pp("embedder"), &config)?,
             config,
@@ -278,6 +279,6 @@ impl UNet {
                 h = u.forward_to(&h, hh, ww)?;
             }
         }
-        self.conv_out.forward(&silu(&self.norm_out.forward(&h)?)?)
+        self.conv_out.forward(&self.norm_out.forward(&h)?)
     }
 }

@@ -5,11 +5,12 @@
 //! a 3×56×32 image (H×W) becomes an 8×14×8 latent (downsampling 4).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{GroupNorm, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::conv::{Conv2d, ConvConfig};
-use crate::nn::{group_norm, silu, Downsample, ResBlock, Upsample};
+use crate::nn::{group_norm_silu, Downsample, ResBlock, Upsample};
+use crate::norm::GroupNormAct;
 
 /// Architecture of the VAE, saved beside its weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -52,7 +53,7 @@ pub struct Encoder {
     blocks: Vec<ResBlock>,
     downs: Vec<Downsample>,
     mid: ResBlock,
-    norm_out: GroupNorm,
+    norm_out: GroupNormAct,
     conv_out: Conv2d,
 }
 
@@ -79,7 +80,7 @@ impl Encoder {
             blocks,
             downs,
             mid: ResBlock::new(vb.pp("mid"), c, c, None)?,
-            norm_out: group_norm(c, vb.pp("norm_out"))?,
+            norm_out: group_norm_silu(c, vb.pp("norm_out"))?,
             conv_out: Conv2d::new(vb.pp("conv_out"), c, 2 * cfg.latent_channels, 3, SAME, true)?,
         })
     }
@@ -95,7 +96,7 @@ impl Encoder {
             }
         }
         let h = self.mid.forward(&h, None)?;
-        let h = self.conv_out.forward(&silu(&self.norm_out.forward(&h)?)?)?;
+        let h = self.conv_out.forward(&self.norm_out.forward(&h)?)?;
         let c = h.dim(1)? / 2;
         let mean = h.narrow(1, 0, c)?;
         let logvar = h.narrow(1, c, c)?.clamp(-30.0, 20.0)?;
@@ -110,7 +111,7 @@ pub struct Decoder {
     mid: ResBlock,
     blocks: Vec<ResBlock>,
     ups: Vec<Upsample>,
-    norm_out: GroupNorm,
+    norm_out: GroupNormAct,
     conv_out: Conv2d,
 }
 
@@ -138,7 +139,7 @@ impl Decoder {
             mid,
             blocks,
             ups,
-            norm_out: group_norm(c, vb.pp("norm_out"))?,
+            norm_out: group_norm_silu(c, vb.pp("norm_out"))?,
             conv_out: Conv2d::new(vb.pp("conv_out"), c, cfg.in_channels, 3, SAME, true)?,
         })
     }
@@ -154,7 +155,7 @@ impl Decoder {
                 h = u.forward_to(&h, 2 * hh, 2 * ww)?;
             }
         }
-        self.conv_out.forward(&silu(&self.norm_out.forward(&h)?)?)
+        self.conv_out.forward(&self.norm_out.forward(&h)?)
     }
 }
 

@@ -143,6 +143,7 @@ fn small_vae_config() -> VaeConfig {
 
 fn small_unet_config() -> UNetConfig {
     let mut c = UNetConfig::with_textures(&["PLA".into(), "Peel".into()]);
+    c.latent_channels = 4;
     c.channels = vec![16, 32];
     c.context_dim = 16;
     c.heads = 2;

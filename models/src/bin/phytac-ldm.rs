@@ -109,6 +109,12 @@ enum Command {
         /// U-Net batch.
         #[arg(long, default_value_t = TrainOptions::ldm().batch)]
         ldm_batch: usize,
+        /// Peak learning rate of the VAE (lower it for fine-tuning).
+        #[arg(long, default_value_t = TrainOptions::vae().lr)]
+        vae_lr: f64,
+        /// Peak learning rate of the U-Net.
+        #[arg(long, default_value_t = TrainOptions::ldm().lr)]
+        ldm_lr: f64,
         /// Evaluate every n-th test pair after training (all).
         #[arg(long, default_value_t = 4)]
         eval_stride: usize,
@@ -270,6 +276,8 @@ fn main() -> Result<()> {
             vae_batch,
             ldm_steps,
             ldm_batch,
+            vae_lr,
+            ldm_lr,
             eval_stride,
             init,
         } => {
@@ -316,6 +324,8 @@ fn main() -> Result<()> {
             let mut vae_opts = TrainOptions::vae();
             vae_opts.steps = vae_steps;
             vae_opts.batch = vae_batch;
+            vae_opts.lr = vae_lr;
+            vae_opts.warmup = vae_opts.warmup.min(vae_steps / 5);
             let (vae, _vm, vae_ema, vae_report) = if matches!(stage, Stage::Vae | Stage::All) {
                 let pb = bar("VAE");
                 let r = train_vae(
@@ -373,6 +383,8 @@ fn main() -> Result<()> {
             let mut ldm_opts = TrainOptions::ldm();
             ldm_opts.steps = ldm_steps;
             ldm_opts.batch = ldm_batch;
+            ldm_opts.lr = ldm_lr;
+            ldm_opts.warmup = ldm_opts.warmup.min(ldm_steps / 5);
             let pb = bar("LDM");
             let (_unet, _um, unet_ema, ldm_report) = train_ldm(
                 &train,

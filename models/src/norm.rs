@@ -1,0 +1,317 @@
+//! Group normalisation with an optional SiLU, fused into one pass forward and
+//! one pass backward (candle custom ops), f32 and f64 on the CPU.
+//!
+//! candle-nn's `GroupNorm` is eight primitive ops (mean, subtract, square,
+//! mean, add, sqrt, divide, affine), each a full pass over the activation
+//! and each recorded for the backward, plus two more for SiLU; here the
+//! forward is two passes per group (statistics, then normalise + affine +
+//! activation) and the backward two more, parallel over (sample, group).
+//! Statistics accumulate in f64.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+
+/// Group norm over `[B, C, …]` with per-channel scale and shift, then SiLU
+/// when `silu` is set.
+#[derive(Debug, Clone)]
+pub struct GroupNormAct {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+impl GroupNormAct {
+    /// Scale (init 1) and shift (init 0) under `vb`, as candle-nn's
+    /// `GroupNorm` names them (`weight`, `bias`), so weight files are
+    /// interchangeable.
+    pub fn new(
+        vb: VarBuilder,
+        channels: usize,
+        groups: usize,
+        eps: f64,
+        silu: bool,
+    ) -> Result<Self> {
+        if groups == 0 || channels % groups != 0 {
+            candle_core::bail!("{channels} channels do not split into {groups} groups");
+        }
+        Ok(Self {
+            weight: vb.get_with_hints(channels, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?,
+            groups,
+            eps,
+            silu,
+        })
+    }
+
+    /// The same normalisation without the activation.
+    pub fn without_activation(&self) -> Self {
+        Self {
+            silu: false,
+            ..self.clone()
+        }
+    }
+}
+
+impl Module for GroupNormAct {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        group_norm_act(
+            x,
+            &self.weight,
+            &self.bias,
+            self.groups,
+            self.eps,
+            self.silu,
+        )
+    }
+}
+
+/// `act(γ_c · (x − μ_g)/√(σ²_g + ε) + β_c)` over `[B, C, …]`.
+pub fn group_norm_act(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    groups: usize,
+    eps: f64,
+    silu: bool,
+) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    x.apply_op3(
+        &gamma.contiguous()?,
+        &beta.contiguous()?,
+        GroupNormOp { groups, eps, silu },
+    )
+}
+
+#[derive(Debug, Clone, Copy)]
+struct GroupNormOp {
+    groups: usize,
+    eps: f64,
+    silu: bool,
+}
+
+fn sigmoid(a: f64) -> f64 {
+    1.0 / (1.0 + (-a).exp())
+}
+
+/// (batch, channels, elements per channel) of a contiguous `[B, C, …]`.
+fn geometry(dims: &[usize], groups: usize) -> Result<(usize, usize, usize)> {
+    if dims.len() < 3 {
+        candle_core::bail!("group norm needs [B, C, …], got {dims:?}");
+    }
+    let (b, c) = (dims[0], dims[1]);
+    if c % groups != 0 {
+        candle_core::bail!("{c} channels do not split into {groups} groups");
+    }
+    Ok((b, c, dims[2..].iter().product()))
+}
+
+/// Mean and 1/σ of one group's values.
+fn stats<T: candle_core::WithDType>(v: &[T], eps: f64) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let mut s = 0.0;
+    let mut ss = 0.0;
+    for &x in v {
+        let x = x.to_f64();
+        s += x;
+        ss += x * x;
+    }
+    let mean = s / n;
+    let var = (ss / n - mean * mean).max(0.0);
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+fn slice<'a, T: candle_core::WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("group norm: {what} is not contiguous"),
+    }
+}
+
+fn forward_typed<T: candle_core::WithDType>(
+    x: &[T],
+    gamma: &[T],
+    beta: &[T],
+    dims: (usize, usize, usize),
+    op: GroupNormOp,
+) -> Vec<T> {
+    let (_, c, hw) = dims;
+    let cpg = c / op.groups;
+    let group_len = cpg * hw;
+    let mut out = vec![T::from_f64(0.0); x.len()];
+    out.par_chunks_mut(group_len)
+        .zip(x.par_chunks(group_len))
+        .enumerate()
+        .for_each(|(bg, (o, xs))| {
+            let g = bg % op.groups;
+            let (mean, inv) = stats(xs, op.eps);
+            for ci in 0..cpg {
+                let ch = g * cpg + ci;
+                let ga = gamma[ch].to_f64();
+                let be = beta[ch].to_f64();
+                let scale = ga * inv;
+                let shift = be - mean * scale;
+                for k in ci * hw..(ci + 1) * hw {
+                    let a = xs[k].to_f64() * scale + shift;
+                    let y = if op.silu { a * sigmoid(a) } else { a };
+                    o[k] = T::from_f64(y);
+                }
+            }
+        });
+    out
+}
+
+/// Gradients (dx, dγ, dβ).
+fn backward_typed<T: candle_core::WithDType>(
+    x: &[T],
+    gamma: &[T],
+    beta: &[T],
+    dy: &[T],
+    dims: (usize, usize, usize),
+    op: GroupNormOp,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (_, c, hw) = dims;
+    let cpg = c / op.groups;
+    let group_len = cpg * hw;
+    let n = group_len as f64;
+    let mut dx = vec![T::from_f64(0.0); x.len()];
+    // Per (sample, group): the channels' partial dγ, dβ.
+    let partials: Vec<(usize, Vec<f64>, Vec<f64>)> = dx
+        .par_chunks_mut(group_len)
+        .zip(x.par_chunks(group_len))
+        .zip(dy.par_chunks(group_len))
+        .enumerate()
+        .map(|(bg, ((dxs, xs), dys))| {
+            let g = bg % op.groups;
+            let (mean, inv) = stats(xs, op.eps);
+            let mut dgamma = vec![0.0; cpg];
+            let mut dbeta = vec![0.0; cpg];
+            let mut sum_dxhat = 0.0;
+            let mut sum_dxhat_xhat = 0.0;
+            // da = dy·act'(a); dx̂ = da·γ. Stored in dxs for the second pass.
+            let mut dxhat = vec![0.0f64; group_len];
+            for ci in 0..cpg {
+                let ch = g * cpg + ci;
+                let ga = gamma[ch].to_f64();
+                let be = beta[ch].to_f64();
+                for k in ci * hw..(ci + 1) * hw {
+                    let xhat = (xs[k].to_f64() - mean) * inv;
+                    let a = ga * xhat + be;
+                    let d = dys[k].to_f64();
+                    let da = if op.silu {
+                        let s = sigmoid(a);
+                        d * s * (1.0 + a * (1.0 - s))
+                    } else {
+                        d
+                    };
+                    dgamma[ci] += da * xhat;
+                    dbeta[ci] += da;
+                    let dh = da * ga;
+                    dxhat[k] = dh;
+                    sum_dxhat += dh;
+                    sum_dxhat_xhat += dh * xhat;
+                }
+            }
+            let (m1, m2) = (sum_dxhat / n, sum_dxhat_xhat / n);
+            for k in 0..group_len {
+                let xhat = (xs[k].to_f64() - mean) * inv;
+                let v = inv * (dxhat[k] - m1 - xhat * m2);
+                dxs[k] = T::from_f64(v);
+            }
+            (g, dgamma, dbeta)
+        })
+        .collect();
+    let mut dgamma = vec![0.0f64; c];
+    let mut dbeta = vec![0.0f64; c];
+    for (g, dga, dbe) in partials {
+        for ci in 0..cpg {
+            dgamma[g * cpg + ci] += dga[ci];
+            dbeta[g * cpg + ci] += dbe[ci];
+        }
+    }
+    let cast = |v: Vec<f64>| v.into_iter().map(|x| T::from_f64(x)).collect();
+    (dx, cast(dgamma), cast(dbeta))
+}
+
+impl CustomOp3 for GroupNormOp {
+    fn name(&self) -> &'static str {
+        "phytac-group-norm-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = geometry(l1.dims(), self.groups)?;
+        if l2.dims() != [dims.1] || l3.dims() != [dims.1] {
+            candle_core::bail!(
+                "group norm: scale {:?} and shift {:?} must be [{}]",
+                l2.dims(),
+                l3.dims(),
+                dims.1
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(forward_typed::<f32>(
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "scale")?,
+                slice(s3, l3, "shift")?,
+                dims,
+                *self,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(forward_typed::<f64>(
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "scale")?,
+                slice(s3, l3, "shift")?,
+                dims,
+                *self,
+            )),
+            _ => candle_core::bail!("group norm: only f32 and f64 are supported"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dims = geometry(x.dims(), self.groups)?;
+        let grad = grad.contiguous()?;
+        macro_rules! run {
+            ($t:ty) => {{
+                let xs = x.flatten_all()?.to_vec1::<$t>()?;
+                let ga = gamma.to_vec1::<$t>()?;
+                let be = beta.to_vec1::<$t>()?;
+                let dy = grad.flatten_all()?.to_vec1::<$t>()?;
+                let (dx, dg, db) = backward_typed::<$t>(&xs, &ga, &be, &dy, dims, *self);
+                (
+                    Tensor::from_vec(dx, x.shape(), x.device())?,
+                    Tensor::from_vec(dg, gamma.shape(), x.device())?,
+                    Tensor::from_vec(db, beta.shape(), x.device())?,
+                )
+            }};
+        }
+        let (dx, dg, db) = match x.dtype() {
+            candle_core::DType::F32 => run!(f32),
+            candle_core::DType::F64 => run!(f64),
+            d => candle_core::bail!("group norm: unsupported dtype {d:?}"),
+        };
+        Ok((Some(dx), Some(dg), Some(db)))
+    }
+}

@@ -1,0 +1,85 @@
+//! PredictTactileGoal over real gRPC on loopback with the shipped weights:
+//! latency of one request at 10, 20 and 50 DDIM steps, and 8 concurrent
+//! requests against the same 8 sent one by one (the batcher's gain).
+//! Prints medians in ms.
+//!
+//! Run: `cargo bench -p phytac-e2e --bench goal_grpc`.
+
+use std::time::Instant;
+
+use phytac_e2e::server_and_client;
+use phytac_proto::v1::{self as pb, image::Data};
+
+fn request(steps: u32, seed: u64) -> pb::PredictTactileGoalRequest {
+    let raw = |w: u32, h: u32, v: u8| {
+        Some(pb::Image {
+            data: Some(Data::Raw(pb::RawImage {
+                width: w,
+                height: h,
+                channels: 3,
+                data: vec![v; (w * h * 3) as usize],
+            })),
+        })
+    };
+    pb::PredictTactileGoalRequest {
+        // The native sensor size: decoding and resizing are part of the cost.
+        first_contact: raw(400, 700, 109),
+        contact_depth: raw(80, 140, 60),
+        mass_g: 50.0,
+        texture: "PLA".into(),
+        ddim_steps: Some(steps),
+        seed,
+        ..Default::default()
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let (server, client) = server_and_client().await?;
+    let reps = 9;
+    println!("PredictTactileGoal over loopback gRPC (400×700 RGB input), medians of {reps}");
+    for steps in [10u32, 20, 50] {
+        let mut c = client.clone();
+        c.predict_tactile_goal(request(steps, 0)).await?;
+        let mut one = Vec::new();
+        for i in 0..reps {
+            let t = Instant::now();
+            c.predict_tactile_goal(request(steps, i as u64)).await?;
+            one.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let mut serial = Vec::new();
+        let mut concurrent = Vec::new();
+        for _ in 0..3 {
+            let t = Instant::now();
+            for i in 0..8u64 {
+                c.predict_tactile_goal(request(steps, i)).await?;
+            }
+            serial.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            let tasks: Vec<_> = (0..8u64)
+                .map(|i| {
+                    let mut c = client.clone();
+                    tokio::spawn(async move { c.predict_tactile_goal(request(steps, i)).await })
+                })
+                .collect();
+            for task in tasks {
+                task.await??;
+            }
+            concurrent.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let (s, p) = (median(serial), median(concurrent));
+        println!(
+            "{steps:>3} steps: one request {:>7.1} ms | 8 one by one {:>7.1} ms | 8 concurrent {:>7.1} ms | throughput ×{:.2}",
+            median(one),
+            s,
+            p,
+            s / p
+        );
+    }
+    server.shutdown().await
+}

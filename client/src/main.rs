@@ -51,6 +51,9 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Predict the tactile goal (PredictTactileGoal) of one first-contact
+    /// frame and write it as a PNG.
+    Goal(GoalArgs),
     /// Generate the simulated physics-conditioned data set (DESIGN §4).
     Dataset {
         /// Output folder.
@@ -100,6 +103,32 @@ enum Command {
         )]
         sample: PathBuf,
     },
+}
+
+/// Goal prediction's arguments.
+#[derive(clap::Args)]
+struct GoalArgs {
+    /// First-contact tactile frame (PNG or JPEG, any size).
+    #[arg(long)]
+    first_contact: PathBuf,
+    /// The finger's contact-depth image (PNG, any size).
+    #[arg(long)]
+    depth: PathBuf,
+    /// Object mass, g.
+    #[arg(long)]
+    mass_g: f64,
+    /// Material label (unknown labels map to <unk>).
+    #[arg(long, default_value = "")]
+    texture: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 20)]
+    steps: u32,
+    /// Seed of the initial noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output PNG of the goal image.
+    #[arg(long, default_value = "out/goal.png")]
+    out: PathBuf,
 }
 
 fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
@@ -213,6 +242,50 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                     dir.display()
                 );
             }
+        }
+        Command::Goal(args) => {
+            let read = |p: &PathBuf| {
+                std::fs::read(p).with_context(|| format!("reading {}", p.display()))
+            };
+            let encoded = |bytes| {
+                Some(phytac_proto::v1::Image {
+                    data: Some(phytac_proto::v1::image::Data::Encoded(bytes)),
+                })
+            };
+            let req = phytac_proto::v1::PredictTactileGoalRequest {
+                first_contact: encoded(read(&args.first_contact)?),
+                contact_depth: encoded(read(&args.depth)?),
+                mass_g: args.mass_g,
+                texture: args.texture,
+                ddim_steps: Some(args.steps),
+                seed: args.seed,
+                ..Default::default()
+            };
+            let t = std::time::Instant::now();
+            let resp = client
+                .predict_tactile_goal(req)
+                .await
+                .map_err(|s| {
+                    anyhow::anyhow!("PredictTactileGoal failed: {}: {}", s.code(), s.message())
+                })?
+                .into_inner();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let Some(goal) = resp.goal else {
+                bail!("the server returned no goal image");
+            };
+            let img = phytac_models::RgbImage::new(goal.width, goal.height, goal.data)?;
+            if let Some(dir) = args.out.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            std::fs::write(&args.out, img.to_png()?)
+                .with_context(|| format!("writing {}", args.out.display()))?;
+            println!(
+                "goal {}x{} written to {} ({ms:.0} ms, {} DDIM steps)",
+                img.width,
+                img.height,
+                args.out.display(),
+                args.steps
+            );
         }
         Command::Dataset { .. } | Command::Compare { .. } => {
             anyhow::bail!("this command runs locally, without a server")

@@ -160,7 +160,8 @@ async fn bad_goal_inputs_are_invalid_argument_and_the_server_keeps_serving() -> 
     let (server, mut client) = server_and_client().await?;
     let mut png_garbage = b"\x89PNG\r\n\x1a\n".to_vec();
     png_garbage.extend_from_slice(b"garbage that is not a PNG stream");
-    let cases: Vec<(&str, Box<dyn Fn(&mut pb::PredictTactileGoalRequest)>)> = vec![
+    type Mutation = Box<dyn Fn(&mut pb::PredictTactileGoalRequest)>;
+    let cases: Vec<(&str, Mutation)> = vec![
         ("first_contact", Box::new(|r| r.first_contact = None)),
         (
             "first_contact",

@@ -244,9 +244,8 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
             }
         }
         Command::Goal(args) => {
-            let read = |p: &PathBuf| {
-                std::fs::read(p).with_context(|| format!("reading {}", p.display()))
-            };
+            let read =
+                |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
             let encoded = |bytes| {
                 Some(phytac_proto::v1::Image {
                     data: Some(phytac_proto::v1::image::Data::Encoded(bytes)),

@@ -144,20 +144,38 @@ pub fn mean_target(train: &TensorSet) -> RgbImage {
     }
 }
 
-/// Evaluates `model` on every pair of `test` (or every `stride`-th pair of
-/// each finger trajectory), batch `batch`, `steps` DDIM steps. Returns the
-/// report and, per category, up to `grid_rows` (x_c, prediction, truth)
-/// triples for the picture.
+/// One row of the picture: a category and its (x_c, prediction, truth).
+pub type GridRow = (String, [RgbImage; 3]);
+
+/// How an evaluation runs.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalOptions {
+    /// DDIM steps.
+    pub steps: usize,
+    /// Goals predicted per batch.
+    pub batch: usize,
+    /// Every `stride`-th pair is evaluated.
+    pub stride: usize,
+    /// Rows of the picture per category.
+    pub grid_rows: usize,
+}
+
+/// Evaluates `model` on the pairs of `test` picked by `opts.stride`.
+/// Returns the report and, per category, up to `opts.grid_rows` rows for
+/// the picture (the first picked frame of different trajectories).
 pub fn evaluate(
     model: &PhyLdm,
     test: &TensorSet,
     mean_x_s: &RgbImage,
-    steps: usize,
-    batch: usize,
-    stride: usize,
-    grid_rows: usize,
+    opts: EvalOptions,
     progress: &ProgressBar,
-) -> Result<(EvalReport, Vec<(String, [RgbImage; 3])>), ModelError> {
+) -> Result<(EvalReport, Vec<GridRow>), ModelError> {
+    let EvalOptions {
+        steps,
+        batch,
+        stride,
+        grid_rows,
+    } = opts;
     let t0 = std::time::Instant::now();
     let picked: Vec<usize> = (0..test.pairs.len()).step_by(stride.max(1)).collect();
     progress.set_length(picked.len() as u64);
@@ -170,7 +188,7 @@ pub fn evaluate(
     let mean_planar = PlanarImage::from_rgb8(test.width, test.height, &mean_x_s.data);
     let mut overall = Accumulator::default();
     let mut per_cat: BTreeMap<String, Accumulator> = BTreeMap::new();
-    let mut grid: Vec<(String, [RgbImage; 3])> = Vec::new();
+    let mut grid: Vec<GridRow> = Vec::new();
     let mut grid_count: BTreeMap<String, usize> = BTreeMap::new();
     for chunk in picked.chunks(batch.max(1)) {
         let inputs: Vec<GoalInput> = chunk
@@ -242,7 +260,7 @@ pub fn evaluate(
 /// A PNG-ready grid: one row per (x_c, prediction, truth) triple, a fourth
 /// column |prediction − truth| (mean over channels, viridis over [0, 0.25]),
 /// each cell scaled `zoom`× (nearest) with a 2-pixel white gutter.
-pub fn grid_image(rows: &[(String, [RgbImage; 3])], zoom: u32) -> Option<RgbImage> {
+pub fn grid_image(rows: &[GridRow], zoom: u32) -> Option<RgbImage> {
     let first = rows.first()?;
     let (w, h) = (first.1[0].width * zoom, first.1[0].height * zoom);
     let gap = 2u32;

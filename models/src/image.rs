@@ -148,8 +148,8 @@ impl RgbImage {
                 let mut acc = [0f32; 3];
                 for &(i, wgt) in taps {
                     let p = (y * sw + i) * 3;
-                    for c in 0..3 {
-                        acc[c] += wgt * f32::from(self.data[p + c]);
+                    for (a, &v) in acc.iter_mut().zip(&self.data[p..p + 3]) {
+                        *a += wgt * f32::from(v);
                     }
                 }
                 tmp[(y * dw + x) * 3..(y * dw + x) * 3 + 3].copy_from_slice(&acc);
@@ -161,12 +161,13 @@ impl RgbImage {
                 let mut acc = [0f32; 3];
                 for &(i, wgt) in taps {
                     let p = (i * dw + x) * 3;
-                    for c in 0..3 {
-                        acc[c] += wgt * tmp[p + c];
+                    for (a, &v) in acc.iter_mut().zip(&tmp[p..p + 3]) {
+                        *a += wgt * v;
                     }
                 }
-                for c in 0..3 {
-                    out[(y * dw + x) * 3 + c] = acc[c].round().clamp(0.0, 255.0) as u8;
+                let o = (y * dw + x) * 3;
+                for (d, a) in out[o..o + 3].iter_mut().zip(acc) {
+                    *d = a.round().clamp(0.0, 255.0) as u8;
                 }
             }
         }

@@ -187,7 +187,7 @@ impl Attention {
     /// `dim` query features split over `heads`; keys and values from
     /// `ctx_dim` features.
     pub fn new(vb: VarBuilder, dim: usize, ctx_dim: usize, heads: usize) -> Result<Self> {
-        if dim % heads != 0 {
+        if !dim.is_multiple_of(heads) {
             candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
         }
         Ok(Self {

@@ -34,7 +34,7 @@ impl GroupNormAct {
         eps: f64,
         silu: bool,
     ) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             candle_core::bail!("{channels} channels do not split into {groups} groups");
         }
         Ok(Self {
@@ -102,7 +102,7 @@ fn geometry(dims: &[usize], groups: usize) -> Result<(usize, usize, usize)> {
         candle_core::bail!("group norm needs [B, C, …], got {dims:?}");
     }
     let (b, c) = (dims[0], dims[1]);
-    if c % groups != 0 {
+    if !c.is_multiple_of(groups) {
         candle_core::bail!("{c} channels do not split into {groups} groups");
     }
     Ok((b, c, dims[2..].iter().product()))

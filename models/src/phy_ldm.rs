@@ -205,8 +205,8 @@ pub fn read_config(dir: &Path) -> Result<ModelConfig, ModelError> {
     let f = config.vae.downsampling();
     if config.image_width == 0
         || config.image_height == 0
-        || config.image_width % (2 * f) != 0
-        || config.image_height % (2 * f) != 0
+        || !config.image_width.is_multiple_of(2 * f)
+        || !config.image_height.is_multiple_of(2 * f)
     {
         return Err(ModelError::Mismatch {
             path,

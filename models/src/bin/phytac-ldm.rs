@@ -17,7 +17,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
-use phytac_models::eval::{evaluate, grid_image, markdown, mean_target};
+use phytac_models::eval::{evaluate, grid_image, markdown, mean_target, EvalOptions, GridRow};
 use phytac_models::phy_ldm::{
     read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
@@ -438,8 +438,18 @@ fn main() -> Result<()> {
                 }
                 let test = TensorSet::load(&ds, test_idx, w, h)?;
                 let pb = bar(&format!("eval {name}"));
-                let (report, grid) =
-                    evaluate(&model, &test, &mean_x_s, 20, 32, eval_stride, 4, &pb)?;
+                let (report, grid) = evaluate(
+                    &model,
+                    &test,
+                    &mean_x_s,
+                    EvalOptions {
+                        steps: 20,
+                        batch: 32,
+                        stride: eval_stride,
+                        grid_rows: 4,
+                    },
+                    &pb,
+                )?;
                 pb.finish();
                 println!("test set {name}:\n{}", markdown(&report));
                 write_eval(&out.join(format!("eval-{name}")), &report, &grid)?;
@@ -511,7 +521,18 @@ fn main() -> Result<()> {
             for (name, test_idx) in &sp.tests {
                 let test = TensorSet::load(&ds, test_idx, w, h)?;
                 let pb = bar(&format!("eval {name}"));
-                let (report, grid) = evaluate(&model, &test, &mean_x_s, steps, 32, stride, 4, &pb)?;
+                let (report, grid) = evaluate(
+                    &model,
+                    &test,
+                    &mean_x_s,
+                    EvalOptions {
+                        steps,
+                        batch: 32,
+                        stride,
+                        grid_rows: 4,
+                    },
+                    &pb,
+                )?;
                 pb.finish();
                 println!(
                     "test set {name} ({} trials):\n{}",
@@ -529,7 +550,7 @@ fn main() -> Result<()> {
 fn write_eval(
     dir: &Path,
     report: &phytac_models::eval::EvalReport,
-    grid: &[(String, [phytac_models::RgbImage; 3])],
+    grid: &[GridRow],
 ) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("metrics.json"), serde_json::to_vec_pretty(report)?)?;

@@ -12,6 +12,7 @@ pub mod config;
 pub mod goal;
 pub mod ranking;
 pub mod service;
+pub mod servo;
 pub mod sessions;
 pub mod wire;
 

@@ -1,0 +1,227 @@
+//! Recursive least squares with exponential forgetting for the latent error
+//! dynamics `e_{c+1} = A·e_c + B·Δu_c`, with the safeguards a long-running
+//! session needs: a bounded covariance (no wind-up when the gripper holds
+//! still and the data carry no information), and a reset to the offline
+//! model when the online one starts predicting worse than it.
+
+use nalgebra::{DMatrix, DVector};
+
+/// Settings of the estimator.
+#[derive(Debug, Clone, Copy)]
+pub struct RlsConfig {
+    /// Forgetting factor λ ∈ (0, 1]: weight of a sample `c` steps old is λᶜ.
+    pub forgetting: f64,
+    /// Initial covariance scale: P₀ = p0·I (confidence in the offline model).
+    pub p0: f64,
+    /// Largest trace(P); beyond it P is scaled back (anti-wind-up).
+    pub max_trace: f64,
+    /// Reset when the online model's mean squared prediction error over the
+    /// last `window` steps exceeds `divergence_ratio` × the offline model's.
+    pub divergence_ratio: f64,
+    /// Length of that comparison window.
+    pub window: usize,
+}
+
+impl Default for RlsConfig {
+    fn default() -> Self {
+        Self {
+            forgetting: 0.98,
+            p0: 1.0,
+            max_trace: 1e4,
+            divergence_ratio: 4.0,
+            window: 10,
+        }
+    }
+}
+
+/// The estimator: Θ = [A B]ᵀ, regressor φ = [e; Δu].
+#[derive(Debug, Clone)]
+pub struct Rls {
+    theta: DMatrix<f64>,
+    theta0: DMatrix<f64>,
+    p: DMatrix<f64>,
+    config: RlsConfig,
+    n: usize,
+    errors_online: Vec<f64>,
+    errors_offline: Vec<f64>,
+    /// Resets so far.
+    pub resets: usize,
+}
+
+impl Rls {
+    /// Starts from the offline model (A0 n×n, B0 n×m).
+    pub fn new(a0: &DMatrix<f64>, b0: &DMatrix<f64>, config: RlsConfig) -> Self {
+        let n = a0.nrows();
+        let d = n + b0.ncols();
+        let mut theta = DMatrix::zeros(d, n);
+        theta.view_mut((0, 0), (n, n)).copy_from(&a0.transpose());
+        theta
+            .view_mut((n, 0), (b0.ncols(), n))
+            .copy_from(&b0.transpose());
+        Self {
+            theta0: theta.clone(),
+            theta,
+            p: DMatrix::identity(d, d) * config.p0,
+            config,
+            n,
+            errors_online: Vec::new(),
+            errors_offline: Vec::new(),
+            resets: 0,
+        }
+    }
+
+    /// The current A.
+    pub fn a(&self) -> DMatrix<f64> {
+        self.theta.view((0, 0), (self.n, self.n)).transpose()
+    }
+
+    /// The current B.
+    pub fn b(&self) -> DMatrix<f64> {
+        let m = self.theta.nrows() - self.n;
+        self.theta.view((self.n, 0), (m, self.n)).transpose()
+    }
+
+    /// Trace of the covariance.
+    pub fn trace(&self) -> f64 {
+        self.p.trace()
+    }
+
+    /// One observation (e_c, Δu_c) → e_{c+1}. Non-finite data are ignored
+    /// (returns false). O(d²·n) with d = n + m.
+    pub fn update(&mut self, e: &DVector<f64>, du: &DVector<f64>, e_next: &DVector<f64>) -> bool {
+        if e.len() != self.n || e_next.len() != self.n || du.len() != self.theta.nrows() - self.n {
+            return false;
+        }
+        if e.iter()
+            .chain(du.iter())
+            .chain(e_next.iter())
+            .any(|v| !v.is_finite())
+        {
+            return false;
+        }
+        let mut phi = DVector::zeros(self.theta.nrows());
+        phi.rows_mut(0, self.n).copy_from(e);
+        phi.rows_mut(self.n, du.len()).copy_from(du);
+        let pred = self.theta.transpose() * &phi;
+        let pred0 = self.theta0.transpose() * &phi;
+        self.push_errors(
+            (e_next - &pred).norm_squared(),
+            (e_next - pred0).norm_squared(),
+        );
+        let lambda = self.config.forgetting;
+        let p_phi = &self.p * &phi;
+        let denom = lambda + phi.dot(&p_phi);
+        let gain = &p_phi / denom;
+        let innovation = e_next - pred;
+        self.theta += &gain * innovation.transpose();
+        self.p = (&self.p - &gain * p_phi.transpose()) / lambda;
+        self.p = (&self.p + self.p.transpose()) * 0.5;
+        let tr = self.p.trace();
+        if !tr.is_finite() || tr > self.config.max_trace {
+            let s = if tr.is_finite() {
+                self.config.max_trace / tr
+            } else {
+                0.0
+            };
+            self.p = if s > 0.0 {
+                &self.p * s
+            } else {
+                DMatrix::identity(self.p.nrows(), self.p.ncols()) * self.config.p0
+            };
+        }
+        if self.diverging() {
+            self.reset();
+        }
+        true
+    }
+
+    fn push_errors(&mut self, online: f64, offline: f64) {
+        let w = self.config.window;
+        self.errors_online.push(online);
+        self.errors_offline.push(offline);
+        if self.errors_online.len() > w {
+            self.errors_online.remove(0);
+            self.errors_offline.remove(0);
+        }
+    }
+
+    fn diverging(&self) -> bool {
+        if self.errors_online.len() < self.config.window {
+            return false;
+        }
+        let on: f64 = self.errors_online.iter().sum();
+        let off: f64 = self.errors_offline.iter().sum();
+        !self.theta.iter().all(|v| v.is_finite())
+            || on > self.config.divergence_ratio * off.max(1e-12)
+    }
+
+    /// Back to the offline model and the initial covariance.
+    pub fn reset(&mut self) {
+        self.theta = self.theta0.clone();
+        self.p = DMatrix::identity(self.p.nrows(), self.p.ncols()) * self.config.p0;
+        self.errors_online.clear();
+        self.errors_offline.clear();
+        self.resets += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn recovers_a_known_system_under_noise() {
+        let a_true = DMatrix::from_row_slice(2, 2, &[0.9, 0.1, -0.05, 0.8]);
+        let b_true = DMatrix::from_row_slice(2, 1, &[0.5, -0.3]);
+        // Start from a wrong offline model.
+        let mut rls = Rls::new(
+            &DMatrix::identity(2, 2),
+            &DMatrix::zeros(2, 1),
+            RlsConfig {
+                forgetting: 0.995,
+                p0: 100.0,
+                ..RlsConfig::default()
+            },
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut e = DVector::from_vec(vec![1.0, -0.5]);
+        for _ in 0..2000 {
+            let du = DVector::from_vec(vec![rng.random_range(-1.0..1.0)]);
+            let noise = DVector::from_fn(2, |_, _| 0.01 * (rng.random::<f64>() - 0.5));
+            let e_next = &a_true * &e + &b_true * &du + noise;
+            assert!(rls.update(&e, &du, &e_next));
+            e = e_next;
+        }
+        assert!((rls.a() - &a_true).abs().max() < 0.01, "A = {}", rls.a());
+        assert!((rls.b() - &b_true).abs().max() < 0.01, "B = {}", rls.b());
+    }
+
+    #[test]
+    fn covariance_stays_bounded_without_excitation() {
+        let mut rls = Rls::new(
+            &DMatrix::identity(2, 2),
+            &DMatrix::zeros(2, 1),
+            RlsConfig::default(),
+        );
+        let zero = DVector::zeros(2);
+        let du = DVector::zeros(1);
+        for _ in 0..5000 {
+            rls.update(&zero, &du, &zero);
+        }
+        assert!(rls.trace() <= RlsConfig::default().max_trace * 1.0001);
+    }
+
+    #[test]
+    fn non_finite_data_are_refused() {
+        let mut rls = Rls::new(
+            &DMatrix::identity(1, 1),
+            &DMatrix::zeros(1, 1),
+            RlsConfig::default(),
+        );
+        let nan = DVector::from_vec(vec![f64::NAN]);
+        let one = DVector::from_vec(vec![1.0]);
+        assert!(!rls.update(&nan, &one, &one));
+        assert_eq!(rls.a()[(0, 0)], 1.0);
+    }
+}

@@ -132,7 +132,8 @@ pub fn solve_dare(
         .map(|res| res.norm() / p.norm().max(1e-300))
         .unwrap_or(f64::INFINITY);
     let closed_loop_radius = spectral_radius(&(a - b * &k));
-    if !(closed_loop_radius < 1.0) || !(residual < 1e-6) {
+    let stabilises = closed_loop_radius < 1.0 && residual < 1e-6;
+    if !stabilises {
         return Err(RiccatiError::NoSolution(format!(
             "the solution does not stabilise (closed-loop spectral radius {closed_loop_radius:.4}, \
              relative residual {residual:.2e})"

@@ -2,5 +2,6 @@
 //! and gain ([`lqr`]), and online identification of the error dynamics by
 //! recursive least squares ([`rls`]).
 
+pub mod controller;
 pub mod lqr;
 pub mod rls;

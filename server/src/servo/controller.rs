@@ -1,0 +1,307 @@
+//! One session's servo law (DESIGN §8): identification refined online, the
+//! LQR gain from the Riccati equation, the step and closure bounds, and the
+//! SERVO → HOLD → SERVO hysteresis, frame by frame.
+//!
+//! Sign convention: `Δu` is an *opening* increment in mm, so closing the
+//! gripper is negative; closure past first contact is `u_contact − u_f`.
+
+use nalgebra::{DMatrix, DVector};
+
+use super::lqr::solve_dare;
+use super::rls::{Rls, RlsConfig};
+
+/// What the servo tells the gripper to do.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Mode {
+    /// Moving toward the goal.
+    Servo,
+    /// Goal reached: keep the opening.
+    Hold,
+    /// A safety bound tripped: open the gripper.
+    Abort(String),
+}
+
+/// Bounds and hold logic.
+#[derive(Debug, Clone, Copy)]
+pub struct ControllerConfig {
+    /// δ_in: D at or below it counts toward HOLD.
+    pub hold_threshold: f64,
+    /// τ: frames in a row within δ_in before HOLD.
+    pub hold_window: u32,
+    /// HOLD returns to SERVO when D exceeds `release_factor · δ_in`.
+    pub release_factor: f64,
+    /// Largest |Δu| per frame, mm.
+    pub max_step_mm: f64,
+    /// Largest closure past first contact, mm.
+    pub max_closure_mm: f64,
+    /// ABORT when D exceeds this multiple of the first frame's D after
+    /// `divergence_frames` frames.
+    pub divergence_factor: f64,
+    /// Frames before the divergence check applies.
+    pub divergence_frames: u64,
+    /// State weight Q = q·I and input weight R = r·I of J.
+    pub q: f64,
+    /// Input weight.
+    pub r: f64,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            hold_threshold: 0.15,
+            hold_window: 5,
+            release_factor: 2.0,
+            max_step_mm: 0.2,
+            max_closure_mm: 6.0,
+            divergence_factor: 3.0,
+            divergence_frames: 20,
+            q: 1.0,
+            r: 0.1,
+        }
+    }
+}
+
+/// One frame's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Command {
+    /// Opening increment, mm (negative closes).
+    pub delta_u_mm: f64,
+    /// D = ‖e‖₂.
+    pub error: f64,
+    /// The mode after this frame.
+    pub mode: Mode,
+}
+
+/// A session's controller state. O(n³) per frame for the Riccati solve
+/// (n = latent size, about 10 µs at n = 8).
+#[derive(Debug, Clone)]
+pub struct Controller {
+    config: ControllerConfig,
+    rls: Rls,
+    k: DMatrix<f64>,
+    prev: Option<(DVector<f64>, f64)>,
+    contact_opening_mm: Option<f64>,
+    first_error: Option<f64>,
+    in_band: u32,
+    mode: Mode,
+    frames: u64,
+    /// Frames on which the Riccati solve failed and the last gain was kept.
+    pub gain_fallbacks: u64,
+}
+
+/// Why a controller cannot start.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    /// The offline model has no stabilising LQR gain.
+    #[error("the offline model (A0, B0) has no stabilising gain: {0}")]
+    Offline(#[from] super::lqr::RiccatiError),
+}
+
+impl Controller {
+    /// Starts from the offline model; its gain must exist.
+    pub fn new(
+        a0: &DMatrix<f64>,
+        b0: &DMatrix<f64>,
+        config: ControllerConfig,
+        rls: RlsConfig,
+    ) -> Result<Self, ControllerError> {
+        let n = a0.nrows();
+        let q = DMatrix::identity(n, n) * config.q;
+        let r = DMatrix::identity(b0.ncols(), b0.ncols()) * config.r;
+        let k = solve_dare(a0, b0, &q, &r)?.k;
+        Ok(Self {
+            config,
+            rls: Rls::new(a0, b0, rls),
+            k,
+            prev: None,
+            contact_opening_mm: None,
+            first_error: None,
+            in_band: 0,
+            mode: Mode::Servo,
+            frames: 0,
+            gain_fallbacks: 0,
+        })
+    }
+
+    /// The current mode.
+    pub fn mode(&self) -> &Mode {
+        &self.mode
+    }
+
+    /// Frames seen.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// One frame: the normalised latent error `e` and the gripper's opening
+    /// feedback. Once ABORT, every later frame answers ABORT with Δu = 0.
+    pub fn step(&mut self, e: &DVector<f64>, feedback_mm: f64) -> Command {
+        self.frames += 1;
+        let d = e.norm();
+        if let Mode::Abort(_) = self.mode {
+            return self.answer(0.0, d);
+        }
+        if !d.is_finite() || !feedback_mm.is_finite() {
+            self.mode = Mode::Abort("non-finite error or feedback".into());
+            return self.answer(0.0, d);
+        }
+        let contact = *self.contact_opening_mm.get_or_insert(feedback_mm);
+        let first = *self.first_error.get_or_insert(d);
+        if let Some((e_prev, du_prev)) = self.prev.take() {
+            let du = DVector::from_element(1, du_prev);
+            self.rls.update(&e_prev, &du, e);
+            self.refresh_gain();
+        }
+        if self.frames > self.config.divergence_frames
+            && d > self.config.divergence_factor * first.max(self.config.hold_threshold)
+        {
+            self.mode = Mode::Abort(format!(
+                "error diverges: D = {d:.3} after {} frames, {:.1}× the first frame's {first:.3}",
+                self.frames,
+                d / first.max(1e-12)
+            ));
+            return self.answer(0.0, d);
+        }
+        // Hold logic with hysteresis.
+        if d <= self.config.hold_threshold {
+            self.in_band += 1;
+        } else {
+            self.in_band = 0;
+        }
+        match self.mode {
+            Mode::Servo if self.in_band >= self.config.hold_window => self.mode = Mode::Hold,
+            Mode::Hold if d > self.config.release_factor * self.config.hold_threshold => {
+                self.mode = Mode::Servo
+            }
+            _ => {}
+        }
+        let mut du = if self.mode == Mode::Hold {
+            0.0
+        } else {
+            -(&self.k * e)[(0, 0)]
+        };
+        du = du.clamp(-self.config.max_step_mm, self.config.max_step_mm);
+        // Closure past first contact after this step must stay in bounds.
+        let closure_after = contact - (feedback_mm + du);
+        if closure_after > self.config.max_closure_mm {
+            let allowed = feedback_mm - (contact - self.config.max_closure_mm);
+            if allowed <= 0.0 && du < 0.0 && self.mode != Mode::Hold {
+                self.mode = Mode::Abort(format!(
+                    "closure bound reached: {:.2} mm past first contact (limit {:.2} mm) with D = {d:.3}",
+                    contact - feedback_mm,
+                    self.config.max_closure_mm
+                ));
+                return self.answer(0.0, d);
+            }
+            du = du.max(-allowed.max(0.0));
+        }
+        self.prev = Some((e.clone(), du));
+        self.answer(du, d)
+    }
+
+    fn refresh_gain(&mut self) {
+        let n = self.rls.a().nrows();
+        let q = DMatrix::identity(n, n) * self.config.q;
+        let r = DMatrix::identity(1, 1) * self.config.r;
+        match solve_dare(&self.rls.a(), &self.rls.b(), &q, &r) {
+            Ok(sol) => self.k = sol.k,
+            Err(_) => self.gain_fallbacks += 1,
+        }
+    }
+
+    fn answer(&self, delta_u_mm: f64, error: f64) -> Command {
+        Command {
+            delta_u_mm,
+            error,
+            mode: self.mode.clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plant whose error responds to the opening: e_{c+1} = A e + B Δu.
+    fn plant() -> (DMatrix<f64>, DMatrix<f64>) {
+        (
+            DMatrix::from_row_slice(2, 2, &[1.0, 0.0, 0.0, 0.95]),
+            DMatrix::from_row_slice(2, 1, &[0.8, 0.3]),
+        )
+    }
+
+    fn run(
+        ctrl: &mut Controller,
+        mut e: DVector<f64>,
+        a: &DMatrix<f64>,
+        b: &DMatrix<f64>,
+        frames: usize,
+    ) -> Vec<Command> {
+        let mut u = 80.0;
+        let mut out = Vec::new();
+        for _ in 0..frames {
+            let cmd = ctrl.step(&e, u);
+            u += cmd.delta_u_mm;
+            e = a * &e + b * DVector::from_element(1, cmd.delta_u_mm);
+            out.push(cmd);
+        }
+        out
+    }
+
+    #[test]
+    fn drives_the_error_into_the_band_and_holds() {
+        let (a, b) = plant();
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("gain");
+        let cmds = run(&mut ctrl, DVector::from_vec(vec![1.2, 0.6]), &a, &b, 80);
+        let hold = cmds
+            .iter()
+            .position(|c| c.mode == Mode::Hold)
+            .expect("reaches HOLD");
+        // HOLD only after τ frames inside the band.
+        assert!(cmds[hold + 1 - 5..=hold].iter().all(|c| c.error <= 0.15));
+        assert!(cmds[hold..]
+            .iter()
+            .all(|c| c.delta_u_mm == 0.0 && c.mode == Mode::Hold));
+        assert!(cmds.iter().all(|c| c.delta_u_mm.abs() <= 0.2 + 1e-12));
+    }
+
+    #[test]
+    fn the_closure_bound_aborts() {
+        let (a, b) = plant();
+        let cfg = ControllerConfig {
+            max_closure_mm: 0.5,
+            ..ControllerConfig::default()
+        };
+        let mut ctrl = Controller::new(&a, &b, cfg, RlsConfig::default()).expect("gain");
+        let cmds = run(&mut ctrl, DVector::from_vec(vec![4.0, 2.0]), &a, &b, 40);
+        let last = cmds.last().expect("commands");
+        assert!(
+            matches!(&last.mode, Mode::Abort(r) if r.contains("closure")),
+            "{last:?}"
+        );
+        // Never commanded past the bound: the sum of closing steps ≤ 0.5 mm.
+        let closed: f64 = -cmds.iter().map(|c| c.delta_u_mm).sum::<f64>();
+        assert!(closed <= 0.5 + 1e-9, "closed {closed} mm");
+    }
+
+    #[test]
+    fn a_diverging_error_aborts() {
+        let (a, b) = plant();
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("gain");
+        // The real plant runs away whatever the command.
+        let runaway = DMatrix::from_row_slice(2, 2, &[1.1, 0.0, 0.0, 1.1]);
+        let zero_b = DMatrix::zeros(2, 1);
+        let cmds = run(
+            &mut ctrl,
+            DVector::from_vec(vec![0.5, 0.5]),
+            &runaway,
+            &zero_b,
+            60,
+        );
+        assert!(cmds
+            .iter()
+            .any(|c| matches!(&c.mode, Mode::Abort(r) if r.contains("diverges"))));
+    }
+}

@@ -14,6 +14,9 @@ const COSINE_OFFSET: f64 = 0.008;
 /// Largest β, as in improved DDPM: keeps `ᾱ` from collapsing at t = T.
 const MAX_BETA: f64 = 0.999;
 
+/// Smallest `ᾱ` sampling starts from (see [`Schedule::start_timestep`]).
+pub const MIN_START_ALPHA_BAR: f64 = 1e-3;
+
 /// The cosine schedule's closed form `ᾱ(t)`, for continuous `t ∈ [0, T]`.
 pub fn cosine_alpha_bar(t: f64, steps: usize) -> f64 {
     let f = |t: f64| {
@@ -93,16 +96,31 @@ impl Schedule {
         ))
     }
 
-    /// The `steps` DDIM timesteps, descending: `t_k = ⌊(k + 1)·T/steps⌋ − 1`
-    /// for k = steps−1 … 0, so the last one is the least noisy
-    /// (`T/steps − 1`) and the first is `T − 1`. `steps` is clamped to
-    /// `1..=T`.
+    /// The timestep sampling starts from: the noisiest one whose
+    /// `ᾱ_t ≥` [`MIN_START_ALPHA_BAR`]. ε-prediction recovers
+    /// `ẑ0 = (z_t − √(1−ᾱ_t)·ε̂)/√ᾱ_t`, so an ε error is amplified by
+    /// `1/√ᾱ_t`: at the cosine schedule's last step (ᾱ ≈ 2e-9) that is
+    /// ×20,000 and the sample is noise; from here it is at most ×32. The
+    /// pure-noise start stands in for z_t there (its signal part,
+    /// `√ᾱ_t ≤ 0.032`, is negligible), as Stable Diffusion starts at
+    /// ᾱ ≈ 0.005.
+    pub fn start_timestep(&self) -> usize {
+        self.alpha_bars
+            .iter()
+            .rposition(|&a| a >= MIN_START_ALPHA_BAR)
+            .unwrap_or(0)
+    }
+
+    /// The `steps` DDIM timesteps, descending, evenly spaced ("trailing")
+    /// over `[0, t_start]`: `t_k = ⌊(k + 1)·(t_start + 1)/steps⌋ − 1` for
+    /// k = steps−1 … 0, so the first is [`Schedule::start_timestep`] and
+    /// the last the least noisy. `steps` is clamped to `1..=t_start + 1`.
     pub fn ddim_timesteps(&self, steps: usize) -> Vec<usize> {
-        let t_max = self.len();
-        let steps = steps.clamp(1, t_max.max(1));
+        let span = self.start_timestep() + 1;
+        let steps = steps.clamp(1, span.max(1));
         (0..steps)
             .rev()
-            .map(|k| ((k + 1) * t_max / steps).saturating_sub(1))
+            .map(|k| ((k + 1) * span / steps).saturating_sub(1))
             .collect()
     }
 

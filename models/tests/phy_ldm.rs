@@ -126,10 +126,14 @@ fn ddim_with_an_oracle_predictor_returns_z0() -> candle_core::Result<()> {
         let err = (out - &z0)?.abs()?.max_all()?.to_scalar::<f64>()?;
         assert!(err < 1e-9, "{steps} steps: |z − z0| = {err}");
     }
-    // Timesteps descend from T−1 and are distinct.
+    // Timesteps descend from the start step and are distinct; the start has
+    // ᾱ ≥ 1e-3 and the next noisier step does not.
     let ts = s.ddim_timesteps(20);
-    assert_eq!(ts[0], 999);
+    let start = s.start_timestep();
+    assert_eq!(ts[0], start);
+    assert!(s.alpha_bars[start] >= 1e-3 && s.alpha_bars[start + 1] < 1e-3);
     assert!(ts.windows(2).all(|w| w[0] > w[1]));
+    assert_eq!(s.ddim_timesteps(5000).len(), start + 1);
     Ok(())
 }
 

@@ -163,6 +163,11 @@ enum Command {
         /// Output folder (metrics.json, metrics.md, grid.png).
         #[arg(long, default_value = "out/eval")]
         out: PathBuf,
+        /// Also record the reports in the weights' `phy_ldm.json` (under
+        /// `training.test_metrics`), replacing earlier ones of the same
+        /// test set.
+        #[arg(long)]
+        record: bool,
     },
 }
 
@@ -510,8 +515,10 @@ fn main() -> Result<()> {
             steps,
             stride,
             out,
+            record,
         } => {
             let model = PhyLdm::load(&weights, &Device::Cpu)?;
+            let mut config = model.config.clone();
             let (w, h) = (model.config.image_width, model.config.image_height);
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
             let sp = split(&ds, &split_args)?;
@@ -540,6 +547,18 @@ fn main() -> Result<()> {
                     markdown(&report)
                 );
                 write_eval(&out.join(name), &report, &grid)?;
+                config.training["test_metrics"][name] = serde_json::to_value(&report)?;
+            }
+            if record {
+                config.training["test_eval_stride"] = serde_json::json!(stride);
+                config.training["test_eval_sampler"] = serde_json::json!(format!(
+                    "DDIM {steps} steps from t = {}",
+                    model.schedule.start_timestep()
+                ));
+                let path = weights.join(phytac_models::phy_ldm::CONFIG_FILE);
+                std::fs::write(&path, serde_json::to_vec_pretty(&config)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                println!("recorded the metrics in {}", path.display());
             }
             println!("wrote {}", out.display());
         }

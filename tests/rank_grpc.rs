@@ -290,19 +290,40 @@ async fn over_size_message_is_resource_exhausted() -> anyhow::Result<()> {
 }
 
 #[tokio::test]
-async fn unimplemented_rpcs_say_so() -> anyhow::Result<()> {
-    let (server, mut client) = server_and_client().await?;
+async fn without_a_model_goals_are_refused_and_ranking_serves() -> anyhow::Result<()> {
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.no_model = true;
+    let server = phytac_client::inproc::InProcessServer::start(config).await?;
+    let mut client = pb::phytac_client::PhytacClient::connect(server.url()).await?;
     let err = client
         .predict_tactile_goal(pb::PredictTactileGoalRequest::default())
         .await
-        .expect_err("not served yet");
-    assert_eq!(err.code(), Code::Unimplemented);
-    assert!(err.message().contains("PredictTactileGoal"));
+        .expect_err("no model");
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(err.message().contains("--no-model"), "{}", err.message());
     let info = client
         .get_model_info(pb::GetModelInfoRequest {})
         .await?
         .into_inner();
     assert!(!info.loaded);
+    assert!(!client
+        .rank_grasps(box_cloud_request())
+        .await?
+        .get_ref()
+        .ranked
+        .is_empty());
+    server.shutdown().await
+}
+
+#[tokio::test]
+async fn servo_step_says_it_is_not_served_yet() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    let err = client
+        .servo_step(tokio_stream::iter(Vec::<pb::ServoRequest>::new()))
+        .await
+        .expect_err("not served yet");
+    assert_eq!(err.code(), Code::Unimplemented);
+    assert!(err.message().contains("ServoStep"));
     server.shutdown().await
 }
 

@@ -164,6 +164,26 @@ impl Checkpoint {
         })
     }
 
+    /// Saves after `done` steps when a checkpoint is due (every
+    /// `checkpoint_every` steps and at the end).
+    fn save_if_due(
+        &self,
+        done: usize,
+        opts: &TrainOptions,
+        varmap: &VarMap,
+        ema: &Ema,
+        adam: &AdamW,
+    ) -> Result<(), ModelError> {
+        if done % opts.checkpoint_every.max(1) == 0 || done == opts.steps {
+            let state = CheckpointState {
+                step: done,
+                options: opts.clone(),
+            };
+            self.save(varmap, ema, adam, &state)?;
+        }
+        Ok(())
+    }
+
     /// Restores a checkpoint if there is one; returns the step to resume at.
     fn restore(
         &self,
@@ -295,17 +315,7 @@ pub fn train_vae(
         )?;
         progress.set_message(format!("L1 {l1v:.4} KL {klv:.3}"));
         progress.inc(1);
-        if (step + 1) % opts.checkpoint_every == 0 || step + 1 == opts.steps {
-            ckpt.save(
-                &varmap,
-                &ema,
-                &adam,
-                &CheckpointState {
-                    step: step + 1,
-                    options: opts.clone(),
-                },
-            )?;
-        }
+        ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
     }
     let report = report(&losses, opts, t0);
     Ok((vae, varmap, ema, report))
@@ -491,17 +501,7 @@ pub fn train_ldm(
         append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
         progress.set_message(format!("ε-MSE {lv:.4}"));
         progress.inc(1);
-        if (step + 1) % opts.checkpoint_every == 0 || step + 1 == opts.steps {
-            ckpt.save(
-                &varmap,
-                &ema,
-                &adam,
-                &CheckpointState {
-                    step: step + 1,
-                    options: opts.clone(),
-                },
-            )?;
-        }
+        ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
     }
     let report = report(&losses, opts, t0);
     Ok((unet, varmap, ema, report))

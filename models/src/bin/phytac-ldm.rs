@@ -17,7 +17,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
-use phytac_models::eval::{evaluate, grid_image, markdown, mean_target, EvalOptions, GridRow};
+use phytac_models::eval::{
+    evaluate, grid_image, markdown, mean_target, EvalOptions, EvalReport, GridRow,
+};
 use phytac_models::phy_ldm::{
     read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
@@ -436,28 +438,13 @@ fn main() -> Result<()> {
             };
             let unet = unet_from_tensors(unet_tensors.clone(), unet_cfg)?;
             let model = PhyLdm::from_parts(config.clone(), frozen, unet, &Device::Cpu);
-            let mean_x_s = mean_target(&train);
-            for (name, test_idx) in &sp.tests {
-                if test_idx.is_empty() {
-                    continue;
-                }
-                let test = TensorSet::load(&ds, test_idx, w, h)?;
-                let pb = bar(&format!("eval {name}"));
-                let (report, grid) = evaluate(
-                    &model,
-                    &test,
-                    &mean_x_s,
-                    EvalOptions {
-                        steps: 20,
-                        batch: 32,
-                        stride: eval_stride,
-                        grid_rows: 4,
-                    },
-                    &pb,
-                )?;
-                pb.finish();
-                println!("test set {name}:\n{}", markdown(&report));
-                write_eval(&out.join(format!("eval-{name}")), &report, &grid)?;
+            let opts = EvalOptions {
+                steps: 20,
+                batch: 32,
+                stride: eval_stride,
+                grid_rows: 4,
+            };
+            for (name, report) in evaluate_tests(&model, &ds, &sp, &train, opts, &out, "eval-")? {
                 config.training["test_metrics"][name] = serde_json::to_value(&report)?;
             }
             config.training["test_eval_stride"] = serde_json::json!(eval_stride);
@@ -523,30 +510,14 @@ fn main() -> Result<()> {
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
             let sp = split(&ds, &split_args)?;
             let train = TensorSet::load(&ds, &sp.train, w, h)?;
-            let mean_x_s = mean_target(&train);
             println!("{}: {} train trials", sp.description, sp.train.len());
-            for (name, test_idx) in &sp.tests {
-                let test = TensorSet::load(&ds, test_idx, w, h)?;
-                let pb = bar(&format!("eval {name}"));
-                let (report, grid) = evaluate(
-                    &model,
-                    &test,
-                    &mean_x_s,
-                    EvalOptions {
-                        steps,
-                        batch: 32,
-                        stride,
-                        grid_rows: 4,
-                    },
-                    &pb,
-                )?;
-                pb.finish();
-                println!(
-                    "test set {name} ({} trials):\n{}",
-                    test_idx.len(),
-                    markdown(&report)
-                );
-                write_eval(&out.join(name), &report, &grid)?;
+            let opts = EvalOptions {
+                steps,
+                batch: 32,
+                stride,
+                grid_rows: 4,
+            };
+            for (name, report) in evaluate_tests(&model, &ds, &sp, &train, opts, &out, "")? {
                 config.training["test_metrics"][name] = serde_json::to_value(&report)?;
             }
             if record {
@@ -566,11 +537,38 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-fn write_eval(
-    dir: &Path,
-    report: &phytac_models::eval::EvalReport,
-    grid: &[GridRow],
-) -> Result<()> {
+/// Evaluates every non-empty test set of a split, printing its table and
+/// writing its files to `out/<prefix><name>`; the mean training x_s is the
+/// trivial baseline.
+fn evaluate_tests(
+    model: &PhyLdm,
+    ds: &Dataset,
+    sp: &Split,
+    train: &TensorSet,
+    opts: EvalOptions,
+    out: &Path,
+    prefix: &str,
+) -> Result<Vec<(String, EvalReport)>> {
+    let (w, h) = (model.config.image_width, model.config.image_height);
+    let mean_x_s = mean_target(train);
+    let mut reports = Vec::new();
+    for (name, test_idx) in sp.tests.iter().filter(|(_, t)| !t.is_empty()) {
+        let test = TensorSet::load(ds, test_idx, w, h)?;
+        let pb = bar(&format!("eval {name}"));
+        let (report, grid) = evaluate(model, &test, &mean_x_s, opts, &pb)?;
+        pb.finish();
+        println!(
+            "test set {name} ({} trials):\n{}",
+            test_idx.len(),
+            markdown(&report)
+        );
+        write_eval(&out.join(format!("{prefix}{name}")), &report, &grid)?;
+        reports.push((name.clone(), report));
+    }
+    Ok(reports)
+}
+
+fn write_eval(dir: &Path, report: &EvalReport, grid: &[GridRow]) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("metrics.json"), serde_json::to_vec_pretty(report)?)?;
     std::fs::write(dir.join("metrics.md"), markdown(report))?;

@@ -174,7 +174,7 @@ impl Checkpoint {
         ema: &Ema,
         adam: &AdamW,
     ) -> Result<(), ModelError> {
-        if done % opts.checkpoint_every.max(1) == 0 || done == opts.steps {
+        if done.is_multiple_of(opts.checkpoint_every.max(1)) || done == opts.steps {
             let state = CheckpointState {
                 step: done,
                 options: opts.clone(),

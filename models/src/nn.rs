@@ -121,21 +121,17 @@ pub fn silu(x: &Tensor) -> Result<Tensor> {
 #[derive(Debug, Clone)]
 pub struct Downsample(Conv2d);
 
+/// The 3×3, padding-1 convolution of both resamplers, keeping the channel
+/// count.
+fn resample_conv(vb: VarBuilder, channels: usize, stride: usize) -> Result<Conv2d> {
+    let cfg = ConvConfig { stride, padding: 1 };
+    Conv2d::new(vb.pp("conv"), channels, channels, 3, cfg, true)
+}
+
 impl Downsample {
     /// Keeps the channel count.
     pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
-        let cfg = ConvConfig {
-            stride: 2,
-            padding: 1,
-        };
-        Ok(Self(Conv2d::new(
-            vb.pp("conv"),
-            channels,
-            channels,
-            3,
-            cfg,
-            true,
-        )?))
+        Ok(Self(resample_conv(vb, channels, 2)?))
     }
 }
 
@@ -152,18 +148,7 @@ pub struct Upsample(Conv2d);
 impl Upsample {
     /// Keeps the channel count.
     pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
-        let cfg = ConvConfig {
-            stride: 1,
-            padding: 1,
-        };
-        Ok(Self(Conv2d::new(
-            vb.pp("conv"),
-            channels,
-            channels,
-            3,
-            cfg,
-            true,
-        )?))
+        Ok(Self(resample_conv(vb, channels, 1)?))
     }
 
     /// Upsamples to exactly `(h, w)` (twice the size it came from).

@@ -188,8 +188,13 @@ fn load_tensors(
 /// Reads and checks a weights folder's config.
 pub fn read_config(dir: &Path) -> Result<ModelConfig, ModelError> {
     let path = dir.join(CONFIG_FILE);
-    let bytes = read_file(&path)?;
-    let config: ModelConfig = serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
+    parse_config(&path, &read_file(&path)?)
+}
+
+/// Parses and checks a config file's bytes (`path` names it in errors).
+fn parse_config(path: &Path, bytes: &[u8]) -> Result<ModelConfig, ModelError> {
+    let path = path.to_path_buf();
+    let config: ModelConfig = serde_json::from_slice(bytes).map_err(|e| ModelError::Corrupt {
         path: path.clone(),
         message: e.to_string(),
     })?;
@@ -243,8 +248,9 @@ impl PhyLdm {
     /// absent or of the wrong shape for the config). Reads and hashes each
     /// file once (a few MB).
     pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
-        let config = read_config(dir)?;
-        let config_bytes = read_file(&dir.join(CONFIG_FILE))?;
+        let config_path = dir.join(CONFIG_FILE);
+        let config_bytes = read_file(&config_path)?;
+        let config = parse_config(&config_path, &config_bytes)?;
         let vae_path = dir.join(VAE_FILE);
         let unet_path = dir.join(UNET_FILE);
         let vae_bytes = read_file(&vae_path)?;

@@ -137,7 +137,20 @@ async fn model_info_hashes_the_shipped_files() -> anyhow::Result<()> {
         .await?
         .into_inner();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights");
-    assert_eq!(info.weights.len(), 3);
+    // Phy-LDM's config and two networks, and the control encoder's two files.
+    let mut names: Vec<&str> = info.weights.iter().map(|w| w.name.as_str()).collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "control.json",
+            "control.safetensors",
+            "phy_ldm.json",
+            "unet.safetensors",
+            "vae.safetensors"
+        ]
+    );
+    assert_eq!(info.control_latent.len(), 3);
     for w in &info.weights {
         let bytes = std::fs::read(dir.join(&w.name))?;
         let hex: String = Sha256::digest(&bytes)

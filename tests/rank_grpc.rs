@@ -306,24 +306,18 @@ async fn without_a_model_goals_are_refused_and_ranking_serves() -> anyhow::Resul
         .await?
         .into_inner();
     assert!(!info.loaded);
+    let err = client
+        .servo_step(tokio_stream::iter(Vec::<pb::ServoRequest>::new()))
+        .await
+        .expect_err("no control encoder");
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(err.message().contains("--no-model"), "{}", err.message());
     assert!(!client
         .rank_grasps(box_cloud_request())
         .await?
         .get_ref()
         .ranked
         .is_empty());
-    server.shutdown().await
-}
-
-#[tokio::test]
-async fn servo_step_says_it_is_not_served_yet() -> anyhow::Result<()> {
-    let (server, mut client) = server_and_client().await?;
-    let err = client
-        .servo_step(tokio_stream::iter(Vec::<pb::ServoRequest>::new()))
-        .await
-        .expect_err("not served yet");
-    assert_eq!(err.code(), Code::Unimplemented);
-    assert!(err.message().contains("ServoStep"));
     server.shutdown().await
 }
 

@@ -1,10 +1,13 @@
-//! The phytac client side: meshes, built-in shapes, an in-process server for
-//! one-command use, and the RankGrasps command.
+//! The phytac client side: the simulated gripper and tactile sensor
+//! ([`sim`]), data-set generation, the closed-loop Phy-Tac grasp
+//! ([`episode`]) with its demo and evaluation ([`demo`]), meshes, built-in
+//! shapes, and an in-process server for one-command use.
 //!
-//! The simulated gripper, dataset generation and the demo grow here; the
-//! binary `phytac-client` only parses arguments and calls this library.
+//! The binary `phytac-client` only parses arguments and calls this library.
 
 pub mod commands;
+pub mod demo;
+pub mod episode;
 pub mod inproc;
 pub mod mesh;
 pub mod rank;

@@ -54,6 +54,32 @@ enum Command {
     /// Predict the tactile goal (PredictTactileGoal) of one first-contact
     /// frame and write it as a PNG.
     Goal(GoalArgs),
+    /// One Phy-Tac grasp of a simulated object end to end: RankGrasps, close
+    /// to first contact, PredictTactileGoal, ServoStep at 40 Hz until HOLD,
+    /// lift. Prints D per frame and the outcome; writes the frames, the goal
+    /// and a plot of D.
+    Demo {
+        /// Library object (e.g. Apple, Screw1, BreadRoll, Carrot).
+        #[arg(long, default_value = "Apple")]
+        object: String,
+        #[command(flatten)]
+        episode: EpisodeArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+    },
+    /// Many closed-loop grasps over the four categories: HOLD rate, frames
+    /// to HOLD, final force against F_slip, outcomes.
+    ServoEval {
+        /// Grasps in all (spread evenly over the categories).
+        #[arg(long, default_value_t = 100)]
+        grasps: usize,
+        #[command(flatten)]
+        episode: EpisodeArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out/servo_eval")]
+        out: PathBuf,
+    },
     /// Generate the simulated physics-conditioned data set (DESIGN §4).
     Dataset {
         /// Output folder.
@@ -129,6 +155,45 @@ struct GoalArgs {
     /// Output PNG of the goal image.
     #[arg(long, default_value = "out/goal.png")]
     out: PathBuf,
+}
+
+/// Settings shared by `demo` and `servo-eval`.
+#[derive(clap::Args)]
+struct EpisodeArgs {
+    /// Seed of the trial (poses, friction, lift, noise).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// DDIM steps of the goal.
+    #[arg(long, default_value_t = 20)]
+    steps: u32,
+    /// Servo toward the simulator's true frame at 1.1·F_slip instead of the
+    /// predicted goal (separates the servo from the goal model).
+    #[arg(long)]
+    oracle_goal: bool,
+    /// Tactile image size, WxH (native 400x700).
+    #[arg(long, default_value = "100x175", value_parser = parse_resolution)]
+    resolution: (u32, u32),
+}
+
+impl EpisodeArgs {
+    fn config(&self) -> phytac_client::episode::EpisodeConfig {
+        use phytac_client::episode::{EpisodeConfig, GoalSource};
+        let d = EpisodeConfig::default();
+        EpisodeConfig {
+            sensor: phytac_client::sim::sensor::SensorParams {
+                width: self.resolution.0,
+                height: self.resolution.1,
+                ..d.sensor
+            },
+            ddim_steps: self.steps,
+            goal: if self.oracle_goal {
+                GoalSource::Oracle
+            } else {
+                GoalSource::Predicted
+            },
+            ..d
+        }
+    }
 }
 
 fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
@@ -285,6 +350,28 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 args.out.display(),
                 args.steps
             );
+        }
+        Command::Demo {
+            object,
+            episode,
+            out,
+        } => {
+            phytac_client::demo::demo(&mut client, &object, episode.seed, episode.config(), &out)
+                .await?;
+        }
+        Command::ServoEval {
+            grasps,
+            episode,
+            out,
+        } => {
+            phytac_client::demo::servo_eval(
+                &mut client,
+                grasps,
+                episode.seed,
+                episode.config(),
+                &out,
+            )
+            .await?;
         }
         Command::Dataset { .. } | Command::Compare { .. } => {
             anyhow::bail!("this command runs locally, without a server")

@@ -188,6 +188,7 @@ fn main() -> candle_core::Result<()> {
         unet: unet_cfg.clone(),
         latent_scale: 1.0,
         timesteps: 1000,
+        prediction: Default::default(),
         training: serde_json::Value::Null,
     };
     let model = PhyLdm::from_parts(

@@ -9,6 +9,19 @@
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
+/// What the denoising network predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Prediction {
+    /// The noise ε (DDPM, Eq. 6 of the paper).
+    #[default]
+    Epsilon,
+    /// The velocity v = √ᾱ·ε − √(1−ᾱ)·z0: the network's error reaches ẑ0
+    /// unamplified at low signal-to-noise, where ε-prediction divides it
+    /// by √ᾱ.
+    V,
+}
+
 /// Offset `s` of the cosine schedule.
 const COSINE_OFFSET: f64 = 0.008;
 /// Largest β, as in improved DDPM: keeps `ᾱ` from collapsing at t = T.
@@ -69,6 +82,21 @@ impl Schedule {
     pub fn add_noise(&self, z0: &Tensor, eps: &Tensor, t: &[usize]) -> Result<Tensor> {
         let (a, s) = self.coefficients(t, z0.rank(), z0.dtype(), z0.device())?;
         z0.broadcast_mul(&a)? + eps.broadcast_mul(&s)?
+    }
+
+    /// The v-prediction target `v = √ᾱ_t·ε − √(1−ᾱ_t)·z0` (Salimans & Ho
+    /// 2022), per-sample timesteps.
+    pub fn velocity(&self, z0: &Tensor, eps: &Tensor, t: &[usize]) -> Result<Tensor> {
+        let (a, s) = self.coefficients(t, z0.rank(), z0.dtype(), z0.device())?;
+        eps.broadcast_mul(&a)? - z0.broadcast_mul(&s)?
+    }
+
+    /// ε implied by a predicted velocity at `z_t`:
+    /// `ε = √ᾱ_t·v + √(1−ᾱ_t)·z_t`. Its implied ẑ0 is
+    /// `√ᾱ_t·z_t − √(1−ᾱ_t)·v`, with no `1/√ᾱ_t` amplification of errors.
+    pub fn eps_from_velocity(&self, z_t: &Tensor, v: &Tensor, t: &[usize]) -> Result<Tensor> {
+        let (a, s) = self.coefficients(t, z_t.rank(), z_t.dtype(), z_t.device())?;
+        v.broadcast_mul(&a)? + z_t.broadcast_mul(&s)?
     }
 
     /// `(√ᾱ_t, √(1 − ᾱ_t))` per sample, shaped `[B, 1, …]` to broadcast.

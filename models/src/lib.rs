@@ -3,6 +3,8 @@
 //! - [`vae`], [`unet`], [`nn`]: the tactile VAE and the physics-conditioned
 //!   U-Net of Phy-LDM, in candle-nn style, on the GEMM convolution of
 //!   [`conv`];
+//! - [`control`]: the control-aware encoder E_p of the servo, its
+//!   normalisation and the identified error dynamics (A0, B0);
 //! - [`ddim`]: the cosine noise schedule and deterministic DDIM sampling;
 //! - [`phy_ldm`]: the loadable model (weights folder, config, batched goal
 //!   prediction);
@@ -12,6 +14,7 @@
 //!   and simulated), its in-memory form at model resolution, PNG coding and
 //!   resizing.
 
+pub mod control;
 pub mod conv;
 pub mod dataset;
 pub mod ddim;
@@ -22,6 +25,7 @@ pub mod nn;
 pub mod norm;
 pub mod optim;
 pub mod phy_ldm;
+pub mod plot;
 pub mod tensors;
 pub mod train;
 pub mod unet;

@@ -49,6 +49,9 @@ pub struct ModelConfig {
     pub latent_scale: f64,
     /// Training timesteps T of the cosine schedule.
     pub timesteps: usize,
+    /// What the U-Net predicts (absent in older configs: ε).
+    #[serde(default)]
+    pub prediction: crate::ddim::Prediction,
     /// Training data, settings, losses, measured metrics, times.
     #[serde(default)]
     pub training: serde_json::Value,
@@ -157,14 +160,14 @@ pub struct PhyLdm {
     device: Device,
 }
 
-fn read_file(path: &Path) -> Result<Vec<u8>, ModelError> {
+pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, ModelError> {
     std::fs::read(path).map_err(|source| ModelError::Missing {
         path: path.to_path_buf(),
         source,
     })
 }
 
-fn file_info(name: &str, bytes: &[u8]) -> WeightFileInfo {
+pub(crate) fn file_info(name: &str, bytes: &[u8]) -> WeightFileInfo {
     let digest = Sha256::digest(bytes);
     WeightFileInfo {
         name: name.to_string(),
@@ -174,7 +177,7 @@ fn file_info(name: &str, bytes: &[u8]) -> WeightFileInfo {
 }
 
 /// Parses a safetensors file's bytes into tensors on `device`.
-fn load_tensors(
+pub(crate) fn load_tensors(
     path: &Path,
     bytes: &[u8],
     device: &Device,
@@ -368,7 +371,14 @@ impl PhyLdm {
         }
         let z_t = Tensor::from_vec(noise, (b, c, h, w), &self.device)?;
         let z0 = self.schedule.sample(&z_t, steps, |z, t| {
-            self.unet.forward(z, t, &z_in, &z_cdp, &ctx)
+            let out = self.unet.forward(z, t, &z_in, &z_cdp, &ctx)?;
+            match self.config.prediction {
+                crate::ddim::Prediction::Epsilon => Ok(out),
+                crate::ddim::Prediction::V => {
+                    let ts: Vec<usize> = t.to_vec1::<f32>()?.iter().map(|&t| t as usize).collect();
+                    self.schedule.eps_from_velocity(z, &out, &ts)
+                }
+            }
         })?;
         let latent = (z0 / self.config.latent_scale)?;
         let images = tensor_to_rgb_batch(&self.vae.decode(&latent)?)?;

@@ -50,6 +50,9 @@ pub struct TrainOptions {
     /// Probability of hiding the command token (U-Net only), so requests
     /// without a command are served.
     pub command_dropout: f64,
+    /// The U-Net's target (U-Net only).
+    #[serde(default)]
+    pub prediction: crate::ddim::Prediction,
 }
 
 impl TrainOptions {
@@ -67,6 +70,7 @@ impl TrainOptions {
             kl_warmup_epochs: 0.5,
             texture_dropout: 0.0,
             command_dropout: 0.0,
+            prediction: crate::ddim::Prediction::Epsilon,
         }
     }
 
@@ -84,6 +88,7 @@ impl TrainOptions {
             kl_warmup_epochs: 0.0,
             texture_dropout: 0.1,
             command_dropout: 0.3,
+            prediction: crate::ddim::Prediction::V,
         }
     }
 }
@@ -492,14 +497,18 @@ pub fn train_ldm(
             &device,
         )?;
         let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
-        let loss = (pred - &eps)?.sqr()?.mean_all()?;
+        let target = match opts.prediction {
+            crate::ddim::Prediction::Epsilon => eps,
+            crate::ddim::Prediction::V => schedule.velocity(&z0, &eps, &ts)?,
+        };
+        let loss = (pred - &target)?.sqr()?.mean_all()?;
         let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
         adam.backward_step(&loss, lr)?;
         ema.update(step)?;
         let lv = loss.to_scalar::<f32>()?;
         losses.push(f64::from(lv));
         append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
-        progress.set_message(format!("ε-MSE {lv:.4}"));
+        progress.set_message(format!("MSE {lv:.4}"));
         progress.inc(1);
         ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
     }

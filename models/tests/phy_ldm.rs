@@ -255,6 +255,7 @@ fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
         unet: small_unet_config(),
         latent_scale: 1.0,
         timesteps: 100,
+        prediction: Default::default(),
         training: serde_json::json!({"note": "test"}),
     };
     save_weights(dir, &config, &tensors(&vm), &tensors(&um)).expect("save");

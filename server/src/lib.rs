@@ -14,6 +14,7 @@ pub mod ranking;
 pub mod service;
 pub mod servo;
 pub mod sessions;
+pub mod streaming;
 pub mod wire;
 
 use std::{future::Future, time::Duration};
@@ -39,8 +40,9 @@ pub enum ServeError {
     /// The listening socket could not be set up.
     #[error("binding: {0}")]
     Bind(std::io::Error),
-    /// The goal model's weights could not be loaded.
-    #[error("loading the goal model from {dir}: {source} (pass --weights-dir, or --no-model to serve ranking only)")]
+    /// The goal model's or the control encoder's weights could not be
+    /// loaded.
+    #[error("loading the models from {dir}: {source} (pass --weights-dir, or --no-model to serve ranking only)")]
     Model {
         /// The weights folder.
         dir: std::path::PathBuf,
@@ -54,8 +56,8 @@ pub enum ServeError {
 /// (a few MB, tens of ms). Must run inside a tokio runtime: it starts the
 /// goal batcher and the session sweeper.
 pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
-    let goal = if config.no_model {
-        None
+    let (goal, control) = if config.no_model {
+        (None, None)
     } else {
         let model =
             phytac_models::phy_ldm::PhyLdm::load(&config.weights_dir, &candle_core::Device::Cpu)
@@ -69,7 +71,19 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             height = model.config.image_height,
             "goal model loaded"
         );
-        Some(goal::GoalModel::start(model, config.batch()))
+        let control = phytac_models::control::ControlModel::load(
+            &config.weights_dir,
+            &candle_core::Device::Cpu,
+        )
+        .map_err(|source| ServeError::Model {
+            dir: config.weights_dir.clone(),
+            source,
+        })?;
+        tracing::info!(latent = control.config.latent_dim, "control encoder loaded");
+        (
+            Some(goal::GoalModel::start(model, config.batch())),
+            Some(std::sync::Arc::new(control)),
+        )
     };
     let sessions = std::sync::Arc::new(sessions::SessionStore::new(
         config.max_sessions,
@@ -88,7 +102,12 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             }
         }
     });
-    Ok(PhytacService::new(goal, sessions, config.max_ddim_steps))
+    Ok(PhytacService::new(
+        goal,
+        control,
+        sessions,
+        config.max_ddim_steps,
+    ))
 }
 
 /// Serves phytac on `listener` until `shutdown` completes, then reports

@@ -5,6 +5,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Duration;
 
+use phytac_models::control::{ControlModel, LATENT_NAMES};
 use phytac_models::phy_ldm::PhyLdm;
 
 use phytac_proto::v1::{self as pb, phytac_server::Phytac};
@@ -15,6 +16,7 @@ use crate::{
     goal::{GoalError, GoalModel},
     ranking::{self, sampler, RankError},
     sessions::{Goal, SessionError, SessionStore},
+    streaming::{self, ServoContext},
     wire,
 };
 
@@ -23,6 +25,7 @@ use crate::{
 #[derive(Clone)]
 pub struct PhytacService {
     goal: Option<GoalModel>,
+    control: Option<Arc<ControlModel>>,
     sessions: Arc<SessionStore>,
     max_ddim_steps: u32,
 }
@@ -31,6 +34,7 @@ impl Default for PhytacService {
     fn default() -> Self {
         Self::new(
             None,
+            None,
             Arc::new(SessionStore::new(1024, Duration::from_secs(300))),
             1000,
         )
@@ -38,11 +42,17 @@ impl Default for PhytacService {
 }
 
 impl PhytacService {
-    /// A service around a goal model (or none: RankGrasps only) and a
-    /// session table.
-    pub fn new(goal: Option<GoalModel>, sessions: Arc<SessionStore>, max_ddim_steps: u32) -> Self {
+    /// A service around a goal model and a control encoder (or none:
+    /// RankGrasps only) and a session table.
+    pub fn new(
+        goal: Option<GoalModel>,
+        control: Option<Arc<ControlModel>>,
+        sessions: Arc<SessionStore>,
+        max_ddim_steps: u32,
+    ) -> Self {
         Self {
             goal,
+            control,
             sessions,
             max_ddim_steps: max_ddim_steps.clamp(1, 1000),
         }
@@ -59,6 +69,7 @@ impl From<SessionError> for Status {
         match e {
             SessionError::Full(_) => Status::resource_exhausted(e.to_string()),
             SessionError::NotFound(_) => Status::not_found(e.to_string()),
+            SessionError::Busy(_) => Status::failed_precondition(e.to_string()),
         }
     }
 }
@@ -73,8 +84,8 @@ impl From<GoalError> for Status {
     }
 }
 
-/// GetModelInfo's answer for a loaded model.
-pub fn model_info(model: &PhyLdm) -> pb::ModelInfo {
+/// GetModelInfo's answer for loaded models.
+pub fn model_info(model: &PhyLdm, control: Option<&ControlModel>) -> pb::ModelInfo {
     let c = &model.config;
     pb::ModelInfo {
         loaded: true,
@@ -84,6 +95,7 @@ pub fn model_info(model: &PhyLdm) -> pb::ModelInfo {
         weights: model
             .files
             .iter()
+            .chain(control.iter().flat_map(|c| c.files.iter()))
             .map(|f| pb::WeightFile {
                 name: f.name.clone(),
                 sha256: f.sha256.clone(),
@@ -92,6 +104,10 @@ pub fn model_info(model: &PhyLdm) -> pb::ModelInfo {
             .collect(),
         training_metadata_json: c.training.to_string(),
         server_version: env!("CARGO_PKG_VERSION").to_string(),
+        control_latent: control
+            .map(|_| LATENT_NAMES.iter().map(|n| n.to_string()).collect())
+            .unwrap_or_default(),
+        ..Default::default()
     }
 }
 
@@ -203,27 +219,43 @@ impl Phytac for PhytacService {
 
     type ServoStepStream = ServoStream;
 
+    #[tracing::instrument(skip_all)]
     async fn servo_step(
         &self,
-        _request: Request<Streaming<pb::ServoRequest>>,
+        request: Request<Streaming<pb::ServoRequest>>,
     ) -> Result<Response<Self::ServoStepStream>, Status> {
-        Err(Status::unimplemented(
-            "ServoStep is not served by this build: the latent-space LQR servo is not implemented yet",
-        ))
+        let Some(control) = self.control.clone() else {
+            return Err(Status::failed_precondition(
+                "this server runs without the control encoder's weights (--no-model)",
+            ));
+        };
+        let ctx = ServoContext {
+            control,
+            sessions: self.sessions.clone(),
+        };
+        let stream = streaming::start(ctx, request.into_inner())
+            .await
+            .inspect_err(
+                |s| tracing::info!(code = ?s.code(), message = s.message(), "servo start rejected"),
+            )?;
+        Ok(Response::new(Box::pin(stream) as ServoStream))
     }
 
     async fn get_model_info(
         &self,
         _request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        Ok(Response::new(match &self.goal {
-            Some(g) => model_info(g.model()),
+        let mut info = match &self.goal {
+            Some(g) => model_info(g.model(), self.control.as_deref()),
             None => pb::ModelInfo {
                 loaded: false,
                 server_version: env!("CARGO_PKG_VERSION").to_string(),
                 ..Default::default()
             },
-        }))
+        };
+        info.live_sessions = self.sessions.len() as u32;
+        info.streaming_sessions = self.sessions.streaming() as u32;
+        Ok(Response::new(info))
     }
 
     async fn close_session(

@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 use phytac_models::RgbImage;
 use rand::Rng;
 
+use crate::servo::state::ServoState;
+
 /// Safety bounds and hold logic of one session (DESIGN §8).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SessionOptions {
@@ -55,6 +57,11 @@ pub struct Session {
     pub frames: u64,
     /// Last time a call touched it.
     pub last_used: Instant,
+    /// The servo state, from the first ServoStep on; kept while no stream
+    /// is attached, so a reconnecting stream continues.
+    pub servo: Option<ServoState>,
+    /// A ServoStep stream is attached.
+    pub streaming: bool,
 }
 
 /// Why a session operation failed.
@@ -66,6 +73,9 @@ pub enum SessionError {
     /// No session has this id (never opened, closed or expired).
     #[error("no session {0:?} (never opened, closed, or idle past its TTL)")]
     NotFound(String),
+    /// Another ServoStep stream drives this session.
+    #[error("session {0:?} already has a ServoStep stream; end it before reconnecting")]
+    Busy(String),
 }
 
 /// The session table. All operations take one short lock, O(1), except
@@ -96,6 +106,27 @@ impl SessionStore {
 
     /// Opens a session with a fresh random id (128 bits, hex).
     pub fn open(&self, goal: Goal, options: SessionOptions) -> Result<String, SessionError> {
+        self.insert(goal, options, false)
+    }
+
+    /// Opens a session with a stream already attached (a ServoStart that
+    /// carries its own goal); returns its id and its state.
+    pub fn open_attached(
+        &self,
+        goal: Goal,
+        options: SessionOptions,
+    ) -> Result<(String, Session), SessionError> {
+        let id = self.insert(goal, options, true)?;
+        let session = self.get(&id)?;
+        Ok((id, session))
+    }
+
+    fn insert(
+        &self,
+        goal: Goal,
+        options: SessionOptions,
+        streaming: bool,
+    ) -> Result<String, SessionError> {
         let id = format!("{:032x}", rand::rng().random::<u128>());
         let mut map = self.lock();
         if map.len() >= self.max_sessions {
@@ -108,9 +139,56 @@ impl SessionStore {
                 options,
                 frames: 0,
                 last_used: Instant::now(),
+                servo: None,
+                streaming,
             },
         );
         Ok(id)
+    }
+
+    /// Attaches a stream: a copy of the session's state, now marked
+    /// streaming. [`SessionError::Busy`] when a stream is attached already.
+    pub fn attach(&self, id: &str) -> Result<Session, SessionError> {
+        let mut map = self.lock();
+        let s = map
+            .get_mut(id)
+            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        if s.streaming {
+            return Err(SessionError::Busy(id.to_string()));
+        }
+        s.streaming = true;
+        s.last_used = Instant::now();
+        Ok(s.clone())
+    }
+
+    /// Records one more frame served by an attached stream, touching the
+    /// idle clock. [`SessionError::NotFound`] once the session was closed
+    /// or evicted.
+    pub fn touch_frame(&self, id: &str) -> Result<(), SessionError> {
+        let mut map = self.lock();
+        let s = map
+            .get_mut(id)
+            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        s.frames += 1;
+        s.last_used = Instant::now();
+        Ok(())
+    }
+
+    /// Detaches a stream, keeping its servo state for a reconnect. A
+    /// session closed meanwhile stays closed.
+    pub fn detach(&self, id: &str, servo: Option<ServoState>) {
+        if let Some(s) = self.lock().get_mut(id) {
+            s.streaming = false;
+            s.last_used = Instant::now();
+            if servo.is_some() {
+                s.servo = servo;
+            }
+        }
+    }
+
+    /// Sessions with a stream attached.
+    pub fn streaming(&self) -> usize {
+        self.lock().values().filter(|s| s.streaming).count()
     }
 
     /// Ends a session; returns the frames it served.
@@ -141,8 +219,8 @@ impl SessionStore {
         self.len() == 0
     }
 
-    /// Removes sessions idle for longer than the TTL at `now`; returns how
-    /// many.
+    /// Removes sessions idle for longer than the TTL at `now` (a stream
+    /// that sends no frame for a TTL counts as idle); returns how many.
     pub fn evict_idle(&self, now: Instant) -> usize {
         let mut map = self.lock();
         let before = map.len();
@@ -169,6 +247,32 @@ mod tests {
             },
             latent: vec![0.0; 4],
         }
+    }
+
+    #[test]
+    fn one_stream_per_session_and_state_survives_detach() {
+        let store = SessionStore::new(4, Duration::from_secs(60));
+        let a = store.open(goal(), SessionOptions::default()).expect("a");
+        assert!(!store.attach(&a).expect("attach").streaming);
+        assert_eq!(store.attach(&a).err(), Some(SessionError::Busy(a.clone())));
+        assert_eq!(store.streaming(), 1);
+        store.touch_frame(&a).expect("touch");
+        store.detach(&a, None);
+        assert_eq!(store.streaming(), 0);
+        let s = store.attach(&a).expect("reattach");
+        assert_eq!(s.frames, 1);
+        assert_eq!(store.close(&a), Ok(1));
+        assert!(matches!(
+            store.touch_frame(&a),
+            Err(SessionError::NotFound(_))
+        ));
+        store.detach(&a, None);
+        assert!(store.is_empty());
+        let (b, s) = store
+            .open_attached(goal(), SessionOptions::default())
+            .expect("b");
+        assert!(s.streaming);
+        assert_eq!(store.attach(&b).err(), Some(SessionError::Busy(b)));
     }
 
     #[test]

@@ -149,6 +149,16 @@ impl PadContact {
         (moment * self.pixel_area, (cx, cy))
     }
 
+    /// The gel's deepest indentation at advance δ, mm (0 out of contact):
+    /// what the imprint's brightest point shows, whatever the object's own
+    /// compliance took.
+    pub fn peak_gel_indentation(&self, delta: f64) -> f64 {
+        let share = self.k_eff / self.k_gel;
+        self.sorted
+            .first()
+            .map_or(0.0, |&g_min| share * (delta - g_min).max(0.0))
+    }
+
     /// The gel's indentation per pixel at advance δ, mm: the share of the
     /// closure the gel takes, `p / k_gel`.
     pub fn gel_indentation(&self, delta: f64) -> Vec<f64> {

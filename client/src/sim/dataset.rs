@@ -324,7 +324,7 @@ fn write_trial(
     }
     write(
         &dir.join("truth.json"),
-        truth_json(scene, result).to_string().as_bytes(),
+        truth_json(scene, contact, result).to_string().as_bytes(),
     )
 }
 
@@ -337,8 +337,26 @@ fn grasp_json(g: &Grasp) -> serde_json::Value {
     })
 }
 
-fn truth_json(scene: &Scene, r: &TrialResult) -> serde_json::Value {
+fn truth_json(
+    scene: &Scene,
+    contact: &super::contact::GraspContact,
+    r: &TrialResult,
+) -> serde_json::Value {
     let s = &scene.spec;
+    let per_pad = |f: &dyn Fn(&super::contact::PadContact, f64) -> f64, left: bool| {
+        r.frames
+            .iter()
+            .map(|fr| {
+                if left {
+                    f(&contact.left, fr.balance.delta_left)
+                } else {
+                    f(&contact.right, fr.balance.delta_right)
+                }
+            })
+            .collect::<Vec<_>>()
+    };
+    let area = |p: &super::contact::PadContact, d: f64| p.contact_area(d);
+    let peak = |p: &super::contact::PadContact, d: f64| p.peak_gel_indentation(d);
     json!({
         "object": s.name,
         "category": s.category.folder(),
@@ -362,6 +380,10 @@ fn truth_json(scene: &Scene, r: &TrialResult) -> serde_json::Value {
             "closure_mm": r.frames.iter().map(|f| f.balance.closure).collect::<Vec<_>>(),
             "advance_left_mm": r.frames.iter().map(|f| f.balance.delta_left).collect::<Vec<_>>(),
             "advance_right_mm": r.frames.iter().map(|f| f.balance.delta_right).collect::<Vec<_>>(),
+            "contact_area_left_mm2": per_pad(&area, true),
+            "contact_area_right_mm2": per_pad(&area, false),
+            "peak_gel_indentation_left_mm": per_pad(&peak, true),
+            "peak_gel_indentation_right_mm": per_pad(&peak, false),
             "accel_m_s2": r.frames.iter().map(|f| f.accel).collect::<Vec<_>>(),
             "phase": r.frames.iter().map(|f| f.phase.name()).collect::<Vec<_>>(),
             "translational_ok": r.frames.iter().map(|f| f.verdict.translational).collect::<Vec<_>>(),

@@ -6,6 +6,7 @@
 //! phytac-ldm train ldm --data DIR --ckpt CKPT --out DIR
 //! phytac-ldm predict --weights DIR --first-contact x.png --depth d.png --mass-g 16.7 --texture PLA --out goal.png
 //! phytac-ldm eval --weights DIR --data DIR --split grasp --out DIR
+//! phytac-ldm control --data DIR --real ../shared/data/phy-tac-sample --out models/weights
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -15,6 +16,10 @@ use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use phytac_models::control::{
+    encode_all, identify, monotonicity, save_control, train_control, ControlTrainOptions,
+    TrackMonotonicity, TrackSet,
+};
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
 use phytac_models::eval::{
@@ -23,6 +28,7 @@ use phytac_models::eval::{
 use phytac_models::phy_ldm::{
     read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
+use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
     encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors, vae_from_tensors,
@@ -49,6 +55,14 @@ enum Stage {
     Ldm,
     /// VAE, LDM, then evaluation on the test split; writes the weights folder.
     All,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum PredictionArg {
+    /// The velocity v = √ᾱ·ε − √(1−ᾱ)·z0.
+    V,
+    /// The noise ε.
+    Epsilon,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -121,9 +135,42 @@ enum Command {
         #[arg(long, default_value_t = 4)]
         eval_stride: usize,
         /// Start from this weights folder (fine-tuning): its architecture,
-        /// texture vocabulary and latent scale are kept.
+        /// texture vocabulary, latent scale and prediction target are kept.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Take the VAE (and latent scale) of this weights folder as it is
+        /// and train a fresh U-Net on it (no VAE steps).
+        #[arg(long, conflicts_with = "init")]
+        vae_from: Option<PathBuf>,
+        /// What the U-Net predicts: v (velocity) or epsilon.
+        #[arg(long, value_enum, default_value = "v")]
+        prediction: PredictionArg,
+    },
+    /// Train the servo's control encoder E_p, identify A0 and B0, measure
+    /// the monotonicity of D on the test split (and a real data set), and
+    /// write `control.json` and `control.safetensors` into `--out`.
+    Control {
+        /// Simulated data set root (frames need the simulator's truth).
+        #[arg(long)]
+        data: PathBuf,
+        /// A real data set to measure monotonicity on (not trained on).
+        #[arg(long)]
+        real: Option<PathBuf>,
+        /// Weights folder to write the control files into.
+        #[arg(long, default_value = "out/weights")]
+        out: PathBuf,
+        /// Reports and plots.
+        #[arg(long, default_value = "out/control")]
+        report: PathBuf,
+        #[command(flatten)]
+        split: SplitArgs,
+        /// Input resolution WIDTHxHEIGHT (the goal model's, so goal images
+        /// encode as they are).
+        #[arg(long, default_value = "32x56")]
+        resolution: String,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = ControlTrainOptions::default().steps)]
+        steps: usize,
     },
     /// Predict one goal image.
     Predict {
@@ -272,6 +319,23 @@ fn split(ds: &Dataset, args: &SplitArgs) -> Result<Split> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Control {
+            data,
+            real,
+            out,
+            report,
+            split: split_args,
+            resolution,
+            steps,
+        } => control(
+            &data,
+            real.as_deref(),
+            &out,
+            &report,
+            &split_args,
+            &resolution,
+            steps,
+        )?,
         Command::Train {
             stage,
             data,
@@ -287,9 +351,12 @@ fn main() -> Result<()> {
             ldm_lr,
             eval_stride,
             init,
+            vae_from,
+            prediction,
         } => {
             let t_all = Instant::now();
             let init_config = init.as_deref().map(read_config).transpose()?;
+            let vae_from_config = vae_from.as_deref().map(read_config).transpose()?;
             let (w, h) = parse_resolution(&resolution)?;
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
             let sp = split(&ds, &split_args)?;
@@ -316,8 +383,9 @@ fn main() -> Result<()> {
             );
             let vae_cfg = init_config
                 .as_ref()
+                .or(vae_from_config.as_ref())
                 .map_or_else(VaeConfig::default, |c| c.vae.clone());
-            if let Some(c) = &init_config {
+            if let Some(c) = init_config.as_ref().or(vae_from_config.as_ref()) {
                 if (c.image_width, c.image_height) != (w, h) {
                     bail!(
                         "--init weights are {}x{}, --resolution is {w}x{h}",
@@ -326,13 +394,19 @@ fn main() -> Result<()> {
                     );
                 }
             }
-            let vae_init = init.as_ref().map(|d| d.join(VAE_FILE));
+            let vae_init = init
+                .as_ref()
+                .or(vae_from.as_ref())
+                .map(|d| d.join(VAE_FILE));
             let unet_init = init.as_ref().map(|d| d.join(UNET_FILE));
             let mut vae_opts = TrainOptions::vae();
             vae_opts.steps = vae_steps;
             vae_opts.batch = vae_batch;
             vae_opts.lr = vae_lr;
             vae_opts.warmup = vae_opts.warmup.min(vae_steps / 5);
+            if vae_from.is_some() {
+                vae_opts.steps = 0;
+            }
             let (vae, _vm, vae_ema, vae_report) = if matches!(stage, Stage::Vae | Stage::All) {
                 let pb = bar("VAE");
                 let r = train_vae(
@@ -370,7 +444,7 @@ fn main() -> Result<()> {
             }
             let vae_tensors = vae_ema.tensors();
             let frozen = vae_from_tensors(vae_tensors.clone(), vae_cfg.clone())?;
-            let scale = match &init_config {
+            let scale = match init_config.as_ref().or(vae_from_config.as_ref()) {
                 Some(c) => c.latent_scale,
                 None => latent_scale(&frozen, &train)?,
             };
@@ -392,6 +466,11 @@ fn main() -> Result<()> {
             ldm_opts.batch = ldm_batch;
             ldm_opts.lr = ldm_lr;
             ldm_opts.warmup = ldm_opts.warmup.min(ldm_steps / 5);
+            ldm_opts.prediction = match (&init_config, prediction) {
+                (Some(c), _) => c.prediction,
+                (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,
+                (None, PredictionArg::Epsilon) => phytac_models::ddim::Prediction::Epsilon,
+            };
             let pb = bar("LDM");
             let (_unet, _um, unet_ema, ldm_report) = train_ldm(
                 &train,
@@ -421,6 +500,7 @@ fn main() -> Result<()> {
                 unet: unet_cfg.clone(),
                 latent_scale: scale,
                 timesteps,
+                prediction: ldm_opts.prediction,
                 training: serde_json::json!({
                     "data": data.display().to_string(),
                     "trials": ds.trials.len(),
@@ -434,6 +514,7 @@ fn main() -> Result<()> {
                     "ldm_report": ldm_report,
                     "machine": format!("{} threads", rayon::current_num_threads()),
                     "init": init.as_ref().map(|p| p.display().to_string()),
+                    "vae_from": vae_from.as_ref().map(|p| p.display().to_string()),
                 }),
             };
             let unet = unet_from_tensors(unet_tensors.clone(), unet_cfg)?;
@@ -575,5 +656,195 @@ fn write_eval(dir: &Path, report: &EvalReport, grid: &[GridRow]) -> Result<()> {
     if let Some(img) = grid_image(grid, 3) {
         std::fs::write(dir.join("grid.png"), img.to_png()?)?;
     }
+    Ok(())
+}
+
+/// Median, and the share at or above 0.9, of the tracks' Spearman values.
+fn spearman_summary(v: &[Option<f64>]) -> (Option<f64>, f64, usize) {
+    let mut x: Vec<f64> = v.iter().flatten().copied().collect();
+    x.sort_by(f64::total_cmp);
+    let median = (!x.is_empty()).then(|| x[x.len() / 2]);
+    let share = x.iter().filter(|&&r| r >= 0.9).count() as f64 / x.len().max(1) as f64;
+    (median, share, x.len())
+}
+
+fn monotonicity_table(name: &str, tracks: &[TrackMonotonicity]) -> String {
+    let mut md = format!(
+        "### {name}\n\n| category | tracks | median ρ(|frame − best|, D) | ρ ≥ 0.9 | median ρ(|F − F_best|, D) |\n|---|---|---|---|---|\n"
+    );
+    let mut cats: Vec<&str> = tracks.iter().map(|t| t.category.as_str()).collect();
+    cats.sort();
+    cats.dedup();
+    let fmt = |m: Option<f64>| m.map_or("—".into(), |m| format!("{m:.3}"));
+    for cat in cats.iter().copied().chain(std::iter::once("all")) {
+        let sel: Vec<&TrackMonotonicity> = tracks
+            .iter()
+            .filter(|t| cat == "all" || t.category == cat)
+            .collect();
+        let (mf, share, n) =
+            spearman_summary(&sel.iter().map(|t| t.spearman_frames).collect::<Vec<_>>());
+        let (mforce, _, _) =
+            spearman_summary(&sel.iter().map(|t| t.spearman_force).collect::<Vec<_>>());
+        md += &format!(
+            "| {cat} | {n} | {} | {:.0} % | {} |\n",
+            fmt(mf),
+            100.0 * share,
+            fmt(mforce)
+        );
+    }
+    md
+}
+
+fn d_plot(title: &str, tracks: &[TrackMonotonicity], best: impl Fn(&str) -> Option<u32>) -> String {
+    LinePlot {
+        title: title.into(),
+        x_label: "frame − best frame".into(),
+        y_label: "D = ‖diag(1/S)(E_p(x) − E_p(x_best))‖".into(),
+        series: tracks
+            .iter()
+            .take(8)
+            .map(|t| {
+                let b = f64::from(best(&t.id).unwrap_or(0));
+                Series {
+                    label: t.id.rsplit('/').take(3).collect::<Vec<_>>().join("/"),
+                    points: t
+                        .frames
+                        .iter()
+                        .zip(&t.d)
+                        .map(|(&f, &d)| (f64::from(f) - b, d))
+                        .collect(),
+                }
+            })
+            .collect(),
+        hlines: vec![(0.15, "δ_in = 0.15".into())],
+    }
+    .to_svg()
+}
+
+fn control(
+    data: &Path,
+    real: Option<&Path>,
+    out: &Path,
+    report: &Path,
+    split_args: &SplitArgs,
+    resolution: &str,
+    steps: usize,
+) -> Result<()> {
+    let t_all = Instant::now();
+    let (w, h) = parse_resolution(resolution)?;
+    let ds = Dataset::open(data).with_context(|| format!("opening {}", data.display()))?;
+    let sp = split(&ds, split_args)?;
+    let t = Instant::now();
+    let train = TrackSet::load(&ds, &sp.train, w, h)?;
+    println!(
+        "{}: {} training tracks, {} frames at {w}x{h}, decoded in {:.1} s",
+        data.display(),
+        train.tracks.len(),
+        train.images.len(),
+        t.elapsed().as_secs_f64()
+    );
+    let opts = ControlTrainOptions {
+        steps,
+        ..Default::default()
+    };
+    let pb = bar("E_p");
+    let (mut model, varmap, losses) = train_control(&train, &opts, &pb)?;
+    pb.finish();
+    let z = encode_all(&model, &train)?;
+    let id = identify(&model, &train, &z)?;
+    println!(
+        "E_p: final MSE {:.4} (standardised); S_scale {:?}\nA0, B0 from {} transitions: one-step residual {:.4} (A = I, B = 0: {:.4})\nA0 = {:.4}B0 = {:.4}",
+        losses.iter().rev().take(100).sum::<f64>() / losses.len().clamp(1, 100) as f64,
+        model.config.s_scale,
+        id.samples,
+        id.residual_rms,
+        id.baseline_rms,
+        id.a,
+        id.b.transpose()
+    );
+    model.config.a0 = id.a.transpose().as_slice().to_vec();
+    model.config.b0 = id.b.as_slice().to_vec();
+    std::fs::create_dir_all(report).with_context(|| format!("creating {}", report.display()))?;
+    let mut md = format!(
+        "# Control encoder E_p\n\nTrained on {} frames of {} tracks ({}), {} steps in {:.0} s. One-step fit of e_{{c+1}} = A·e_c + B·Δu_c on {} transitions: residual RMS {:.4} (A = I, B = 0 gives {:.4}).\n\nSpearman ρ between the distance to the best frame and D (frames from first contact to slip). The simulator's protocol closes past the goal force, settles, lifts, then opens until slip, and its best frame lies in that release: the closing phase passes the same force earlier, so there the distance in frames is not a distance in state and ρ over |F − F_best| is the measure. The real trials close once and reopen around their best frame, so ρ over frames is.\n\n",
+        train.images.len(),
+        train.tracks.len(),
+        sp.description,
+        steps,
+        t_all.elapsed().as_secs_f64(),
+        id.samples,
+        id.residual_rms,
+        id.baseline_rms
+    );
+    let mut results = serde_json::Map::new();
+    let mut sets: Vec<(String, TrackSet)> = Vec::new();
+    for (name, idx) in &sp.tests {
+        sets.push((
+            format!("sim test ({name})"),
+            TrackSet::load(&ds, idx, w, h)?,
+        ));
+    }
+    if let Some(real) = real {
+        let rds = Dataset::open(real).with_context(|| format!("opening {}", real.display()))?;
+        let all: Vec<usize> = (0..rds.trials.len()).collect();
+        sets.push((
+            format!("real ({})", real.display()),
+            TrackSet::load(&rds, &all, w, h)?,
+        ));
+    }
+    for (k, (name, set)) in sets.iter().enumerate() {
+        let z = encode_all(&model, set)?;
+        let tracks = monotonicity(&model, set, &z);
+        md += &monotonicity_table(name, &tracks);
+        md += "\n";
+        let (median, share, n) =
+            spearman_summary(&tracks.iter().map(|t| t.spearman_frames).collect::<Vec<_>>());
+        let (median_force, _, _) =
+            spearman_summary(&tracks.iter().map(|t| t.spearman_force).collect::<Vec<_>>());
+        println!(
+            "{name}: {n} tracks, median Spearman(|frame − best|, D) {median:?}, {:.0} % ≥ 0.9; median Spearman(|F − F_best|, D) {median_force:?}",
+            100.0 * share
+        );
+        results.insert(
+            name.clone(),
+            serde_json::json!({
+                "tracks": n,
+                "median_spearman_frames": median,
+                "share_spearman_frames_ge_0_9": share,
+                "median_spearman_force": median_force,
+                "per_track": tracks.iter().map(|t| serde_json::json!({
+                    "id": t.id, "spearman_frames": t.spearman_frames, "spearman_force": t.spearman_force,
+                })).collect::<Vec<_>>(),
+            }),
+        );
+        let best = |id: &str| set.tracks.iter().find(|t| t.id == id).map(|t| t.best);
+        let svg = d_plot(&format!("D toward the best frame: {name}"), &tracks, best);
+        let path = report.join(format!("d_curves_{k}.svg"));
+        std::fs::write(&path, svg).with_context(|| format!("writing {}", path.display()))?;
+        md += &format!(
+            "![D curves]({})\n\n",
+            path.file_name()
+                .map_or_else(String::new, |f| f.to_string_lossy().into_owned())
+        );
+    }
+    model.config.training["split"] = serde_json::json!(sp.description);
+    model.config.training["identification"] = serde_json::json!({
+        "samples": id.samples,
+        "residual_rms": id.residual_rms,
+        "baseline_rms": id.baseline_rms,
+    });
+    model.config.training["monotonicity"] = serde_json::Value::Object(results);
+    model.config.training["command"] =
+        serde_json::json!(std::env::args().collect::<Vec<_>>().join(" "));
+    model.config.training["total_seconds"] = serde_json::json!(t_all.elapsed().as_secs_f64());
+    save_control(out, &model.config, &varmap)?;
+    let md_path = report.join("control.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    println!(
+        "wrote {} and {} in {:.0} s",
+        out.join("control.json").display(),
+        md_path.display(),
+        t_all.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -34,6 +34,14 @@ pub struct ControllerConfig {
     pub max_step_mm: f64,
     /// Largest closure past first contact, mm.
     pub max_closure_mm: f64,
+    /// Largest closure from the stream's first frame while no contact is
+    /// seen, mm: an empty grasp aborts instead of closing forever.
+    pub max_approach_mm: f64,
+    /// Estimated normal force above which the pad is in contact, N.
+    pub contact_force_n: f64,
+    /// ABORT after this many frames in a row below half of
+    /// `contact_force_n` once contact was made.
+    pub contact_loss_frames: u32,
     /// ABORT when D exceeds this multiple of the first frame's D after
     /// `divergence_frames` frames.
     pub divergence_factor: f64,
@@ -53,6 +61,9 @@ impl Default for ControllerConfig {
             release_factor: 2.0,
             max_step_mm: 0.2,
             max_closure_mm: 6.0,
+            max_approach_mm: 15.0,
+            contact_force_n: 0.05,
+            contact_loss_frames: 3,
             divergence_factor: 3.0,
             divergence_frames: 20,
             q: 1.0,
@@ -80,7 +91,9 @@ pub struct Controller {
     rls: Rls,
     k: DMatrix<f64>,
     prev: Option<(DVector<f64>, f64)>,
+    start_opening_mm: Option<f64>,
     contact_opening_mm: Option<f64>,
+    frames_without_contact: u32,
     first_error: Option<f64>,
     in_band: u32,
     mode: Mode,
@@ -114,7 +127,9 @@ impl Controller {
             rls: Rls::new(a0, b0, rls),
             k,
             prev: None,
+            start_opening_mm: None,
             contact_opening_mm: None,
+            frames_without_contact: 0,
             first_error: None,
             in_band: 0,
             mode: Mode::Servo,
@@ -133,19 +148,35 @@ impl Controller {
         self.frames
     }
 
-    /// One frame: the normalised latent error `e` and the gripper's opening
-    /// feedback. Once ABORT, every later frame answers ABORT with Δu = 0.
-    pub fn step(&mut self, e: &DVector<f64>, feedback_mm: f64) -> Command {
+    /// The gripper opening at the first frame in contact, once seen.
+    pub fn contact_opening_mm(&self) -> Option<f64> {
+        self.contact_opening_mm
+    }
+
+    /// One frame: the normalised latent error `e`, the gripper's opening
+    /// feedback and the normal force the frame shows. Once ABORT, every
+    /// later frame answers ABORT with Δu = 0.
+    pub fn step(&mut self, e: &DVector<f64>, feedback_mm: f64, force_n: f64) -> Command {
         self.frames += 1;
         let d = e.norm();
         if let Mode::Abort(_) = self.mode {
             return self.answer(0.0, d);
         }
-        if !d.is_finite() || !feedback_mm.is_finite() {
-            self.mode = Mode::Abort("non-finite error or feedback".into());
+        if !d.is_finite() || !feedback_mm.is_finite() || !force_n.is_finite() {
+            self.mode = Mode::Abort("non-finite error, feedback or force".into());
             return self.answer(0.0, d);
         }
-        let contact = *self.contact_opening_mm.get_or_insert(feedback_mm);
+        let start = *self.start_opening_mm.get_or_insert(feedback_mm);
+        if self.contact_opening_mm.is_none() && force_n > self.config.contact_force_n {
+            self.contact_opening_mm = Some(feedback_mm);
+        }
+        if let Some(reason) = self.contact_fault(start, feedback_mm, force_n) {
+            self.mode = Mode::Abort(reason);
+            return self.answer(0.0, d);
+        }
+        // Until contact, the closure bound counts from the first frame, and
+        // the approach bound above keeps it finite.
+        let contact = self.contact_opening_mm.unwrap_or(start);
         let first = *self.first_error.get_or_insert(d);
         if let Some((e_prev, du_prev)) = self.prev.take() {
             let du = DVector::from_element(1, du_prev);
@@ -199,6 +230,32 @@ impl Controller {
         self.answer(du, d)
     }
 
+    /// The contact safety rules: no contact after the approach bound, or
+    /// contact lost for several frames after it was made.
+    fn contact_fault(&mut self, start: f64, feedback_mm: f64, force_n: f64) -> Option<String> {
+        match self.contact_opening_mm {
+            None if start - feedback_mm > self.config.max_approach_mm => Some(format!(
+                "no contact after closing {:.2} mm (limit {:.2} mm)",
+                start - feedback_mm,
+                self.config.max_approach_mm
+            )),
+            None => None,
+            Some(_) => {
+                if force_n < 0.5 * self.config.contact_force_n {
+                    self.frames_without_contact += 1;
+                } else {
+                    self.frames_without_contact = 0;
+                }
+                (self.frames_without_contact >= self.config.contact_loss_frames).then(|| {
+                    format!(
+                        "contact lost: estimated force {force_n:.3} N for {} frames",
+                        self.frames_without_contact
+                    )
+                })
+            }
+        }
+    }
+
     fn refresh_gain(&mut self) {
         let n = self.rls.a().nrows();
         let q = DMatrix::identity(n, n) * self.config.q;
@@ -240,7 +297,7 @@ mod tests {
         let mut u = 80.0;
         let mut out = Vec::new();
         for _ in 0..frames {
-            let cmd = ctrl.step(&e, u);
+            let cmd = ctrl.step(&e, u, 1.0);
             u += cmd.delta_u_mm;
             e = a * &e + b * DVector::from_element(1, cmd.delta_u_mm);
             out.push(cmd);
@@ -283,6 +340,42 @@ mod tests {
         // Never commanded past the bound: the sum of closing steps ≤ 0.5 mm.
         let closed: f64 = -cmds.iter().map(|c| c.delta_u_mm).sum::<f64>();
         assert!(closed <= 0.5 + 1e-9, "closed {closed} mm");
+    }
+
+    #[test]
+    fn contact_loss_and_an_empty_grasp_abort() {
+        let (a, b) = plant();
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("gain");
+        let e = DVector::from_vec(vec![1.0, 0.5]);
+        assert_eq!(ctrl.step(&e, 50.0, 1.0).mode, Mode::Servo);
+        assert_eq!(ctrl.contact_opening_mm(), Some(50.0));
+        // Two frames without force are tolerated, the third aborts.
+        assert_eq!(ctrl.step(&e, 50.0, 0.0).mode, Mode::Servo);
+        assert_eq!(ctrl.step(&e, 50.0, 0.0).mode, Mode::Servo);
+        assert!(
+            matches!(ctrl.step(&e, 50.0, 0.0).mode, Mode::Abort(r) if r.contains("contact lost"))
+        );
+
+        // No contact at all: closing stops at the approach bound.
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("gain");
+        let mut u = 80.0;
+        let mut last = Mode::Servo;
+        for _ in 0..400 {
+            let cmd = ctrl.step(&e, u, 0.0);
+            u += cmd.delta_u_mm;
+            last = cmd.mode;
+            if last != Mode::Servo {
+                break;
+            }
+        }
+        assert!(
+            matches!(&last, Mode::Abort(r) if r.contains("no contact")),
+            "{last:?}"
+        );
+        assert!(80.0 - u <= 15.0 + 0.2 + 1e-9, "closed {} mm", 80.0 - u);
+        assert_eq!(ctrl.contact_opening_mm(), None);
     }
 
     #[test]

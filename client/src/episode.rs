@@ -1,0 +1,486 @@
+//! One Phy-Tac grasp, closed loop, on the simulated gripper against a
+//! phytac server: the planner proposes top-down candidates from a noisy
+//! view, **RankGrasps** re-ranks them, the gripper closes to first contact,
+//! **PredictTactileGoal** predicts the force-optimal imprint and opens a
+//! session, **ServoStep** drives the gripper at 40 Hz frame by frame until
+//! HOLD, the fingers settle, and the object is lifted.
+//!
+//! The simulator is the judge: the true slip force under the lift, the
+//! final normal force and the lift's verdicts come from its physics, never
+//! from anything the server says.
+
+use anyhow::{bail, Context};
+use phytac_models::RgbImage;
+use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+
+use crate::sim::{
+    contact::GraspContact,
+    grasp_physics::{self, Outcome},
+    sensor::{render, SensorNoise, SensorParams},
+    trial::{draw_trial, Gripper, GripperParams, Scene, TrialPlan},
+};
+
+/// Where the servo's goal image comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GoalSource {
+    /// PredictTactileGoal (the method).
+    Predicted,
+    /// The simulator's own frame at 1.1·F_slip (an oracle: separates the
+    /// servo's quality from the goal model's).
+    Oracle,
+}
+
+/// Settings of one grasp.
+#[derive(Debug, Clone, Copy)]
+pub struct EpisodeConfig {
+    /// The tactile sensor (resolution included).
+    pub sensor: SensorParams,
+    /// The gripper.
+    pub gripper: GripperParams,
+    /// Planner candidates drawn and re-ranked.
+    pub candidates: usize,
+    /// Closing speed before contact, mm per frame.
+    pub approach_step_mm: f64,
+    /// The gripper's contact detection: first contact is the first frame
+    /// whose normal force exceeds this, N (current-based detection of a
+    /// small electric gripper resolves a few tens of mN).
+    pub contact_force_n: f64,
+    /// Most servo frames before giving up (80 = 2 s at 40 Hz).
+    pub max_servo_frames: u32,
+    /// Frames streamed after HOLD while the fingers settle, before lifting.
+    pub settle_frames: u32,
+    /// Lift frames (half accelerating, half at constant speed).
+    pub lift_frames: u32,
+    /// DDIM steps of the goal.
+    pub ddim_steps: u32,
+    /// The goal's origin.
+    pub goal: GoalSource,
+    /// Perception noise of the point cloud the planner sees, mm (σ).
+    pub cloud_noise_mm: f64,
+    /// Keep every servo frame's image in the result.
+    pub record_frames: bool,
+}
+
+impl Default for EpisodeConfig {
+    fn default() -> Self {
+        Self {
+            sensor: SensorParams::default(),
+            gripper: GripperParams::default(),
+            candidates: 4,
+            approach_step_mm: 0.25,
+            contact_force_n: 0.02,
+            max_servo_frames: 80,
+            settle_frames: 8,
+            lift_frames: 8,
+            ddim_steps: 20,
+            goal: GoalSource::Predicted,
+            cloud_noise_mm: 0.2,
+            record_frames: false,
+        }
+    }
+}
+
+/// One servo frame as the client saw it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServoFrame {
+    /// Step index sent.
+    pub step: u64,
+    /// D answered.
+    pub error: f64,
+    /// Δu answered, mm.
+    pub delta_u_mm: f64,
+    /// Mode answered.
+    pub mode: pb::ServoMode,
+    /// True normal force at the frame, N.
+    pub force_n: f64,
+    /// The server's estimate of it, N.
+    pub estimated_force_n: f64,
+    /// Gripper feedback, mm.
+    pub feedback_mm: f64,
+}
+
+/// What one grasp did.
+#[derive(Debug, Clone)]
+pub struct EpisodeResult {
+    /// Object name.
+    pub object: String,
+    /// Category folder.
+    pub category: String,
+    /// The candidate RankGrasps put first (index among the planner's).
+    pub chosen: usize,
+    /// True slip force under the lift, N.
+    pub slip_force_n: f64,
+    /// Normal force after the servo and settling, before the lift, N.
+    pub final_force_n: f64,
+    /// Servo frames until the first HOLD.
+    pub frames_to_hold: Option<u32>,
+    /// The mode the servo ended in, and its reason when ABORT.
+    pub end_mode: pb::ServoMode,
+    /// ABORT's reason.
+    pub reason: String,
+    /// Every servo frame.
+    pub frames: Vec<ServoFrame>,
+    /// The lift's outcome (DESIGN §5).
+    pub outcome: Outcome,
+    /// Frames before contact.
+    pub approach_frames: u32,
+    /// The first-contact frame, the goal, and the final frame (for
+    /// pictures).
+    pub images: [RgbImage; 3],
+    /// Every servo frame's image, when recorded.
+    pub frame_images: Vec<RgbImage>,
+    /// Goal-prediction latency, ms.
+    pub goal_ms: f64,
+}
+
+impl EpisodeResult {
+    /// F_final / F_slip.
+    pub fn force_ratio(&self) -> f64 {
+        self.final_force_n / self.slip_force_n
+    }
+
+    /// Final force within [1.0, 1.3]·F_slip.
+    pub fn force_in_band(&self) -> bool {
+        (1.0..=1.3).contains(&self.force_ratio())
+    }
+}
+
+fn status(rpc: &str) -> impl FnOnce(tonic::Status) -> anyhow::Error + '_ {
+    move |s| anyhow::anyhow!("{rpc} failed: {}: {}", s.code(), s.message())
+}
+
+/// The object's surface as a noisy point cloud (normals left for the
+/// server to estimate), as a depth camera would give it.
+fn noisy_cloud(scene: &Scene, sigma: f64, rng: &mut ChaCha8Rng) -> pb::PointCloud {
+    let mut positions = Vec::with_capacity(scene.cloud.points().len() * 3);
+    for p in scene.cloud.points().iter().step_by(4) {
+        for c in [p.x, p.y, p.z] {
+            let n: f64 = (0..3).map(|_| rng.random::<f64>() - 0.5).sum::<f64>() * 2.0 * sigma;
+            positions.push((c + n) as f32);
+        }
+    }
+    pb::PointCloud {
+        positions,
+        normals: Vec::new(),
+    }
+}
+
+fn raw(img: &RgbImage) -> Option<pb::Image> {
+    Some(pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: img.width,
+            height: img.height,
+            channels: 3,
+            data: img.data.clone(),
+        })),
+    })
+}
+
+/// The simulated rig of one grasp: contact model, gripper, sensor noise.
+struct Rig<'a> {
+    contact: GraspContact,
+    gripper: Gripper,
+    noise: SensorNoise,
+    sensor: &'a SensorParams,
+}
+
+impl Rig<'_> {
+    /// Advances one tick; returns the left pad's frame and the true force.
+    fn tick(&mut self) -> (RgbImage, f64) {
+        let balance = self.gripper.step(&self.contact);
+        let img = render(
+            self.sensor,
+            &self.contact.left.gel_indentation(balance.delta_left),
+            &mut self.noise,
+        );
+        (img, balance.force)
+    }
+
+    fn closure(&self) -> f64 {
+        (self.contact.object_width - self.gripper.feedback).max(0.0)
+    }
+}
+
+/// Runs one grasp of `scene`. `rng` draws the planner's candidates, the
+/// friction of the day and the lift; `seed` the sensor noise and the goal's
+/// DDIM noise. Fails on a transport error or a server refusal; a grasp that
+/// fails physically is a result, not an error.
+pub async fn run_episode(
+    client: &mut PhytacClient<Channel>,
+    scene: &Scene,
+    cfg: &EpisodeConfig,
+    rng: &mut ChaCha8Rng,
+    seed: u64,
+) -> anyhow::Result<EpisodeResult> {
+    // The planner's candidates, and the slip force each would face.
+    let mut plans: Vec<TrialPlan> = Vec::new();
+    for _ in 0..cfg.candidates.max(1) * 8 {
+        if plans.len() == cfg.candidates.max(1) {
+            break;
+        }
+        if let Some(p) = draw_trial(scene, rng) {
+            plans.push(p);
+        }
+    }
+    if plans.is_empty() {
+        bail!("{}: the planner found no grasp", scene.spec.name);
+    }
+    let ranked = client
+        .rank_grasps(pb::RankGraspsRequest {
+            object: Some(pb::ObjectGeometry {
+                shape: Some(pb::object_geometry::Shape::Cloud(noisy_cloud(
+                    scene,
+                    cfg.cloud_noise_mm,
+                    rng,
+                ))),
+            }),
+            candidates: plans
+                .iter()
+                .map(|p| phytac_server::wire::grasp_to_pb(&p.planned))
+                .collect(),
+            pad: Some(pb::PadGeometry {
+                width_mm: cfg.sensor.pad_width,
+                height_mm: cfg.sensor.pad_height,
+            }),
+            patch: Some(pb::PatchOptions {
+                depth_band_mm: 3.0,
+                image_width: cfg.sensor.width,
+                image_height: cfg.sensor.height,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .map_err(status("RankGrasps"))?
+        .into_inner();
+    let best = ranked
+        .ranked
+        .first()
+        .context("RankGrasps returned no candidate")?;
+    let chosen = best.candidate_index as usize;
+    let plan = plans
+        .get(chosen)
+        .copied()
+        .context("RankGrasps returned an unknown candidate index")?;
+    let depth = best
+        .left
+        .as_ref()
+        .and_then(|l| l.depth.clone())
+        .context("RankGrasps returned no contact depth for the left finger")?;
+
+    let contact = scene.contact(&plan.actual, &cfg.sensor);
+    let load = scene.load(&plan.actual, plan.friction);
+    let slip = grasp_physics::slip_force(&contact, &load, plan.lift_accel, 15.0);
+    let slip_force_n = slip.map_or(f64::INFINITY, |(_, f)| f);
+    let mut rig = Rig {
+        gripper: Gripper::new(cfg.gripper, contact.object_width + 1.5),
+        contact,
+        noise: SensorNoise::new(&cfg.sensor, seed),
+        sensor: &cfg.sensor,
+    };
+
+    // Close to first contact.
+    let mut approach_frames = 0;
+    let first_contact = loop {
+        rig.gripper.command -= cfg.approach_step_mm;
+        let (img, force) = rig.tick();
+        approach_frames += 1;
+        if force > cfg.contact_force_n {
+            break img;
+        }
+        if approach_frames > 400 {
+            bail!("{}: no contact after 400 approach frames", scene.spec.name);
+        }
+    };
+    // Stop closing: hold the command at the contact opening.
+    rig.gripper.command = rig.gripper.feedback;
+
+    // The goal.
+    let t_goal = std::time::Instant::now();
+    let (start, goal_image) = match cfg.goal {
+        GoalSource::Predicted => {
+            let resp = client
+                .predict_tactile_goal(pb::PredictTactileGoalRequest {
+                    first_contact: raw(&first_contact),
+                    contact_depth_map: Some(depth),
+                    depth_band_mm: 3.0,
+                    mass_g: scene.spec.mass_g,
+                    texture: scene.spec.material.clone(),
+                    command_mm: Some(rig.gripper.command),
+                    ddim_steps: Some(cfg.ddim_steps),
+                    seed,
+                    open_session: true,
+                    ..Default::default()
+                })
+                .await
+                .map_err(status("PredictTactileGoal"))?
+                .into_inner();
+            let g = resp.goal.context("no goal image")?;
+            (
+                pb::ServoStart {
+                    session_id: resp.session_id,
+                    ..Default::default()
+                },
+                RgbImage::new(g.width, g.height, g.data)?,
+            )
+        }
+        GoalSource::Oracle => {
+            let Some((_, f)) = slip else {
+                bail!(
+                    "{}: no stable closure exists for the oracle goal",
+                    scene.spec.name
+                );
+            };
+            let c = rig.contact.closure_for_force(1.1 * f);
+            let b = rig.contact.balance(c);
+            // The same sensor as the trial's frames: its background
+            // residual is a property of the sensor, not of a frame.
+            let mut noise = SensorNoise::new(&cfg.sensor, seed);
+            let img = render(
+                &cfg.sensor,
+                &rig.contact.left.gel_indentation(b.delta_left),
+                &mut noise,
+            );
+            (
+                pb::ServoStart {
+                    goal: raw(&img),
+                    ..Default::default()
+                },
+                img,
+            )
+        }
+    };
+    let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
+
+    // Servo, lock-step: each frame's answer moves the gripper before the
+    // next frame is taken (the real loop at 40 Hz does the same within a
+    // tick).
+    let (tx, rx) = mpsc::channel(4);
+    tx.send(pb::ServoRequest {
+        msg: Some(pb::servo_request::Msg::Start(start)),
+    })
+    .await
+    .context("starting the servo stream")?;
+    let mut answers = client
+        .servo_step(ReceiverStream::new(rx))
+        .await
+        .map_err(status("ServoStep"))?
+        .into_inner();
+    let mut frames = Vec::new();
+    let mut frames_to_hold = None;
+    let mut end_mode = pb::ServoMode::Servo;
+    let mut reason = String::new();
+    let mut session_id = String::new();
+    let (mut img, mut force) = rig.tick();
+    let mut settled = 0;
+    let mut step = 0u64;
+    let mut frame_images = Vec::new();
+    while step < u64::from(cfg.max_servo_frames + cfg.settle_frames) {
+        step += 1;
+        let feedback_mm = rig.gripper.feedback;
+        tx.send(pb::ServoRequest {
+            msg: Some(pb::servo_request::Msg::Frame(pb::TactileFrame {
+                step,
+                image: raw(&img),
+                feedback_mm,
+            })),
+        })
+        .await
+        .context("sending a frame")?;
+        if cfg.record_frames {
+            frame_images.push(img.clone());
+        }
+        let cmd = answers
+            .message()
+            .await
+            .map_err(status("ServoStep"))?
+            .context("the server ended the servo stream")?;
+        session_id = cmd.session_id.clone();
+        let mode = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
+        frames.push(ServoFrame {
+            step,
+            error: cmd.error,
+            delta_u_mm: cmd.delta_u_mm,
+            mode,
+            force_n: force,
+            estimated_force_n: cmd.estimated_force_n,
+            feedback_mm,
+        });
+        end_mode = mode;
+        if mode == pb::ServoMode::Abort {
+            reason = cmd.reason;
+            rig.gripper.command = rig.gripper.feedback + 2.0;
+            break;
+        }
+        if mode == pb::ServoMode::Hold {
+            frames_to_hold.get_or_insert(step as u32);
+        }
+        if frames_to_hold.is_some() {
+            settled += 1;
+            if settled > cfg.settle_frames {
+                break;
+            }
+        } else if step >= u64::from(cfg.max_servo_frames) {
+            break;
+        }
+        rig.gripper.command += cmd.delta_u_mm;
+        (img, force) = rig.tick();
+    }
+    drop(tx);
+    if !session_id.is_empty() {
+        client
+            .close_session(pb::CloseSessionRequest {
+                session_id: session_id.clone(),
+            })
+            .await
+            .map_err(status("CloseSession"))?;
+    }
+
+    // Lift at the final command.
+    let final_force_n = rig.contact.balance(rig.closure()).force;
+    let mut lift = Vec::new();
+    for i in 0..cfg.lift_frames {
+        let accel = if i < cfg.lift_frames / 2 {
+            plan.lift_accel
+        } else {
+            0.0
+        };
+        let b = rig.gripper.step(&rig.contact);
+        lift.push(grasp_physics::verdict(
+            &rig.contact,
+            &load,
+            b.closure,
+            accel,
+        ));
+    }
+    let outcome = if end_mode == pb::ServoMode::Abort {
+        Outcome {
+            success: false,
+            stable: false,
+            force_optimal: false,
+        }
+    } else {
+        Outcome::classify(&lift, final_force_n, slip_force_n)
+    };
+    Ok(EpisodeResult {
+        object: scene.spec.name.clone(),
+        category: scene.spec.category.folder().to_string(),
+        chosen,
+        slip_force_n,
+        final_force_n,
+        frames_to_hold,
+        end_mode,
+        reason,
+        frames,
+        outcome,
+        approach_frames,
+        images: [first_contact, goal_image, img],
+        frame_images,
+        goal_ms,
+    })
+}

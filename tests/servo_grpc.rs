@@ -1,0 +1,420 @@
+//! ServoStep over real gRPC on loopback with the shipped weights: a closed
+//! grasp on the simulator reaching HOLD at a force the simulator judges,
+//! reconnecting to a session, and every bad input the issue names —
+//! unknown session, bad frames, NaN feedback, out-of-order steps, a second
+//! stream, a client that disconnects — each followed by a call that shows
+//! the server and the session still serve.
+
+use std::time::Duration;
+
+use phytac_client::episode::{run_episode, EpisodeConfig, GoalSource};
+use phytac_client::inproc::InProcessServer;
+use phytac_client::sim::objects::library;
+use phytac_client::sim::trial::Scene;
+use phytac_e2e::server_and_client;
+use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
+use rand::SeedableRng;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{transport::Channel, Code, Streaming};
+
+/// A 100×175 difference image: the sensor's grey with a disc of `level`
+/// (a flat press of growing depth brightens and widens the imprint).
+fn frame_image(radius: f64) -> Option<pb::Image> {
+    let (w, h) = (100usize, 175usize);
+    let mut d = vec![110u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let r2 = (x as f64 - 50.0).powi(2) + (y as f64 - 88.0).powi(2);
+            if r2 < radius * radius {
+                d[(y * w + x) * 3] = 170;
+                d[(y * w + x) * 3 + 2] = 70;
+            }
+        }
+    }
+    Some(pb::Image {
+        data: Some(Data::Raw(pb::RawImage {
+            width: w as u32,
+            height: h as u32,
+            channels: 3,
+            data: d,
+        })),
+    })
+}
+
+fn start_with_goal() -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Start(pb::ServoStart {
+            goal: frame_image(25.0),
+            ..Default::default()
+        })),
+    }
+}
+
+fn start_session(id: &str) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Start(pb::ServoStart {
+            session_id: id.into(),
+            ..Default::default()
+        })),
+    }
+}
+
+fn frame(step: u64, image: Option<pb::Image>, feedback_mm: f64) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Frame(pb::TactileFrame {
+            step,
+            image,
+            feedback_mm,
+        })),
+    }
+}
+
+/// An open stream: its sender and its answers.
+struct Stream {
+    tx: mpsc::Sender<pb::ServoRequest>,
+    rx: Streaming<pb::ServoCommand>,
+}
+
+async fn open(
+    client: &mut PhytacClient<Channel>,
+    first: pb::ServoRequest,
+) -> Result<Stream, tonic::Status> {
+    let (tx, rx) = mpsc::channel(8);
+    tx.send(first)
+        .await
+        .map_err(|_| tonic::Status::internal("send"))?;
+    let rx = client
+        .servo_step(ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    Ok(Stream { tx, rx })
+}
+
+impl Stream {
+    async fn send(&mut self, msg: pb::ServoRequest) -> Result<pb::ServoCommand, tonic::Status> {
+        self.tx
+            .send(msg)
+            .await
+            .map_err(|_| tonic::Status::internal("stream closed"))?;
+        self.rx
+            .message()
+            .await?
+            .ok_or_else(|| tonic::Status::internal("stream ended"))
+    }
+}
+
+async fn live_sessions(client: &mut PhytacClient<Channel>) -> anyhow::Result<(u32, u32)> {
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await?
+        .into_inner();
+    Ok((info.live_sessions, info.streaming_sessions))
+}
+
+#[tokio::test]
+async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()> {
+    // The simulator judges: the servo must stop inside the band around the
+    // true 1.1·F_slip imprint and the lift must hold the object. One object
+    // per category, fixed seeds.
+    let (server, mut client) = server_and_client().await?;
+    let cfg = EpisodeConfig {
+        goal: GoalSource::Oracle,
+        ..EpisodeConfig::default()
+    };
+    for name in ["Apple", "Carrot", "Egg", "HammerHandle"] {
+        let spec = library()
+            .into_iter()
+            .find(|o| o.name == name)
+            .ok_or_else(|| anyhow::anyhow!("{name} not in the library"))?;
+        let scene = Scene::new(spec)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
+        let held = r
+            .frames_to_hold
+            .ok_or_else(|| anyhow::anyhow!("{name}: never reached HOLD: {:?}", r.reason))?;
+        assert!(held <= 80, "{name}: HOLD after {held} frames");
+        assert!(
+            (0.95..=1.4).contains(&r.force_ratio()),
+            "{name}: final force {:.3} N is {:.2}·F_slip",
+            r.final_force_n,
+            r.force_ratio()
+        );
+        assert!(r.outcome.success, "{name}: dropped in the lift");
+        // The servo closed from first contact (Δu < 0 overall) and never
+        // stepped past its bound.
+        assert!(r.frames.iter().all(|f| f.delta_u_mm.abs() <= 0.2 + 1e-9));
+        assert!(r.frames.iter().map(|f| f.delta_u_mm).sum::<f64>() < 0.0);
+    }
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+#[tokio::test]
+async fn sessions_survive_a_dropped_stream_and_refuse_a_second_one() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    let mut s = open(&mut client, start_with_goal()).await?;
+    let c1 = s.send(frame(1, frame_image(5.0), 40.0)).await?;
+    let id = c1.session_id.clone();
+    assert_eq!(id.len(), 32);
+    assert_eq!(c1.step, 1);
+    // A smaller imprint than the goal's: the servo closes (Δu < 0).
+    assert_eq!(c1.mode, pb::ServoMode::Servo as i32);
+    assert!(c1.delta_u_mm < 0.0, "{c1:?}");
+    let c2 = s.send(frame(2, frame_image(6.0), 39.9)).await?;
+    assert_eq!(c2.session_id, id);
+
+    // A second stream on the same session is refused, the first goes on.
+    let second = open(&mut client, start_session(&id)).await;
+    assert_eq!(
+        second.err().map(|e| e.code()),
+        Some(Code::FailedPrecondition)
+    );
+    let c3 = s.send(frame(3, frame_image(7.0), 39.8)).await?;
+    assert_eq!(c3.step, 3);
+
+    // The client disconnects mid-stream: the session stays.
+    drop(s);
+    let mut waited = 0;
+    while live_sessions(&mut client).await? != (1, 0) && waited < 100 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        waited += 1;
+    }
+    assert_eq!(live_sessions(&mut client).await?, (1, 0));
+
+    // Reconnecting continues: step indices must keep increasing.
+    let mut s = open(&mut client, start_session(&id)).await?;
+    let replay = s.send(frame(3, frame_image(7.0), 39.8)).await;
+    let e = replay
+        .err()
+        .ok_or_else(|| anyhow::anyhow!("a replayed step was accepted"))?;
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("frame.step"), "{}", e.message());
+    let mut s = open(&mut client, start_session(&id)).await?;
+    let c4 = s.send(frame(4, frame_image(8.0), 39.7)).await?;
+    assert_eq!((c4.step, c4.session_id.as_str()), (4, id.as_str()));
+    drop(s);
+
+    let closed = client
+        .close_session(pb::CloseSessionRequest {
+            session_id: id.clone(),
+        })
+        .await?
+        .into_inner();
+    assert_eq!(closed.frames, 4);
+    let gone = open(&mut client, start_session(&id)).await;
+    assert_eq!(gone.err().map(|e| e.code()), Some(Code::NotFound));
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+#[tokio::test]
+async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() -> anyhow::Result<()>
+{
+    let (server, mut client) = server_and_client().await?;
+    let expect = |r: Result<pb::ServoCommand, tonic::Status>, code: Code, needle: &str| {
+        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
+        assert_eq!(e.code(), code, "{needle}: {}", e.message());
+        assert!(e.message().contains(needle), "{needle}: {}", e.message());
+    };
+    let expect_open = |r: Result<Stream, tonic::Status>, code: Code, needle: &str| {
+        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
+        assert_eq!(e.code(), code, "{needle}: {}", e.message());
+        assert!(e.message().contains(needle), "{needle}: {}", e.message());
+    };
+
+    // Bad starts.
+    expect_open(
+        open(&mut client, start_session("0123")).await,
+        Code::NotFound,
+        "0123",
+    );
+    expect_open(
+        open(&mut client, frame(1, frame_image(5.0), 40.0)).await,
+        Code::InvalidArgument,
+        "ServoStart",
+    );
+    expect_open(
+        open(&mut client, pb::ServoRequest { msg: None }).await,
+        Code::InvalidArgument,
+        "msg",
+    );
+    expect_open(
+        open(
+            &mut client,
+            pb::ServoRequest {
+                msg: Some(Msg::Start(pb::ServoStart::default())),
+            },
+        )
+        .await,
+        Code::InvalidArgument,
+        "start.goal",
+    );
+    expect_open(
+        open(
+            &mut client,
+            pb::ServoRequest {
+                msg: Some(Msg::Start(pb::ServoStart {
+                    goal: frame_image(20.0),
+                    options: Some(pb::ServoOptions {
+                        max_step_mm: Some(f64::NAN),
+                        ..Default::default()
+                    }),
+                    ..Default::default()
+                })),
+            },
+        )
+        .await,
+        Code::InvalidArgument,
+        "start.options.max_step_mm",
+    );
+
+    // Bad frames: each ends its stream; the session then continues.
+    let mut s = open(&mut client, start_with_goal()).await?;
+    let first = s.send(frame(1, frame_image(5.0), 40.0)).await?;
+    let id = first.session_id;
+    let raw = |w: u32, h: u32, channels: u32, len: usize| {
+        Some(pb::Image {
+            data: Some(Data::Raw(pb::RawImage {
+                width: w,
+                height: h,
+                channels,
+                data: vec![110; len],
+            })),
+        })
+    };
+    let encoded = |bytes: Vec<u8>| {
+        Some(pb::Image {
+            data: Some(Data::Encoded(bytes)),
+        })
+    };
+    let mut corrupt_png = vec![0x89, b'P', b'N', b'G', 13, 10, 26, 10];
+    corrupt_png.extend_from_slice(&[0; 40]);
+    let cases: Vec<(pb::ServoRequest, &str)> = vec![
+        (frame(2, raw(100, 175, 3, 100), 40.0), "frame.image"),
+        (frame(2, raw(100, 175, 4, 100 * 175 * 4), 40.0), "channels"),
+        (frame(2, raw(0, 0, 3, 0), 40.0), "frame.image"),
+        (frame(2, raw(5000, 5000, 3, 0), 40.0), "exceeds"),
+        (frame(2, encoded(corrupt_png), 40.0), "frame.image"),
+        (
+            frame(2, encoded(b"GIF89a....".to_vec()), 40.0),
+            "frame.image",
+        ),
+        (frame(2, None, 40.0), "frame.image: required"),
+        (frame(2, frame_image(5.0), f64::NAN), "frame.feedback_mm"),
+        (
+            frame(2, frame_image(5.0), f64::INFINITY),
+            "frame.feedback_mm",
+        ),
+        (frame(1, frame_image(5.0), 40.0), "frame.step"),
+        (start_session(&id), "one ServoStart"),
+    ];
+    for (msg, needle) in cases {
+        expect(s.send(msg).await, Code::InvalidArgument, needle);
+        s = open(&mut client, start_session(&id)).await?;
+    }
+    // The session kept the state of its last good frame: step 2 is next.
+    let ok = s.send(frame(2, frame_image(6.0), 39.9)).await?;
+    assert_eq!(ok.step, 2);
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+#[tokio::test]
+async fn session_cap_ttl_and_churn_leave_no_session_behind() -> anyhow::Result<()> {
+    let mut config =
+        phytac_server::Config::with_listen(std::net::SocketAddr::from(([127, 0, 0, 1], 0)));
+    config.max_sessions = 4;
+    config.session_ttl_s = 1.0;
+    let server = InProcessServer::start(config).await?;
+    let mut client = PhytacClient::connect(server.url()).await?;
+
+    // Fill the table with sessions whose clients disconnected.
+    let mut ids = Vec::new();
+    for step in 1..=4 {
+        let mut s = open(&mut client, start_with_goal()).await?;
+        ids.push(
+            s.send(frame(step, frame_image(5.0), 40.0))
+                .await?
+                .session_id,
+        );
+    }
+    let full = open(&mut client, start_with_goal()).await;
+    assert_eq!(full.err().map(|e| e.code()), Some(Code::ResourceExhausted));
+    for id in &ids {
+        client
+            .close_session(pb::CloseSessionRequest {
+                session_id: id.clone(),
+            })
+            .await?;
+    }
+    assert_eq!(live_sessions(&mut client).await?.0, 0);
+
+    // Heavy churn: 60 sessions opened, served, disconnected and closed.
+    for round in 0..60u64 {
+        let mut s = open(&mut client, start_with_goal()).await?;
+        let c = s.send(frame(round + 1, frame_image(5.0), 40.0)).await?;
+        drop(s);
+        client
+            .close_session(pb::CloseSessionRequest {
+                session_id: c.session_id,
+            })
+            .await?;
+    }
+    assert_eq!(live_sessions(&mut client).await?.0, 0);
+
+    // Abandoned sessions expire after the TTL; the count returns to zero.
+    let mut abandoned = Vec::new();
+    for _ in 0..3 {
+        let mut s = open(&mut client, start_with_goal()).await?;
+        abandoned.push(s.send(frame(1, frame_image(5.0), 40.0)).await?.session_id);
+    }
+    assert_eq!(live_sessions(&mut client).await?.0, 3);
+    let mut waited = 0;
+    while live_sessions(&mut client).await? != (0, 0) && waited < 100 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        waited += 1;
+    }
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    for id in abandoned {
+        let gone = open(&mut client, start_session(&id)).await;
+        assert_eq!(gone.err().map(|e| e.code()), Some(Code::NotFound));
+    }
+    // And the server still serves.
+    let mut s = open(&mut client, start_with_goal()).await?;
+    assert_eq!(s.send(frame(1, frame_image(5.0), 40.0)).await?.step, 1);
+    drop(s);
+    server.shutdown().await
+}
+
+#[tokio::test]
+async fn the_demo_writes_its_frames_goal_and_plot() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    let out = std::env::temp_dir().join(format!("phytac-demo-{}", std::process::id()));
+    let r =
+        phytac_client::demo::demo(&mut client, "Carrot", 2, EpisodeConfig::default(), &out).await?;
+    assert!(!r.frames.is_empty());
+    assert_eq!(r.frame_images.len(), r.frames.len());
+    for f in [
+        "first_contact.png",
+        "goal.png",
+        "final.png",
+        "servo.csv",
+        "d_curve.svg",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert!(out.join("frames").join("1.png").is_file());
+    let csv = std::fs::read_to_string(out.join("servo.csv"))?;
+    assert_eq!(csv.lines().count(), r.frames.len() + 1);
+    // The goal is the model's 32 × 56 image; frames are the sensor's.
+    assert_eq!((r.images[1].width, r.images[1].height), (32, 56));
+    assert_eq!((r.images[0].width, r.images[0].height), (100, 175));
+    let _ = std::fs::remove_dir_all(&out);
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}

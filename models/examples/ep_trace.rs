@@ -24,7 +24,7 @@ fn main() -> anyhow::Result<()> {
         let e = model.error(&z, &g);
         let phys = model.physical(&z);
         println!(
-            "{f}: F̂ {:.3} N, advance {:.3} mm, closure {:.3} mm; e = [{:.3}, {:.3}, {:.3}], D = {:.3}",
+            "{f}: F̂ {:.3} N, √area {:.3} mm, peak gel indentation {:.3} mm; e = [{:.3}, {:.3}, {:.3}], D = {:.3}",
             model.force_n(&z),
             phys[1],
             phys[2],

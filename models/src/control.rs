@@ -186,7 +186,7 @@ impl ControlConfig {
 }
 
 /// E_p: three stride-2 3×3 convolutions with SiLU, then a linear head.
-/// About 20k parameters; one frame at 32×56 costs about 1 MFLOP.
+/// 17k parameters; one frame at 32×56 costs about 1 M multiply-adds.
 #[derive(Debug, Clone)]
 pub struct ControlEncoder {
     convs: Vec<Conv2d>,
@@ -293,8 +293,9 @@ impl ControlModel {
         }
     }
 
-    /// z = E_p(x) for frames at the encoder's resolution. About 0.3 ms for
-    /// one frame, sublinear in the batch.
+    /// z = E_p(x) for frames at the encoder's resolution: one pass of the
+    /// network for the batch (a whole ServoStep frame, decode and control
+    /// included, takes 1.3 ms over loopback; see the servo benchmark).
     pub fn encode(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f64>>, ModelError> {
         let (w, h) = (self.config.image_width, self.config.image_height);
         for (i, f) in frames.iter().enumerate() {

@@ -253,7 +253,7 @@ mod tests {
     fn one_stream_per_session_and_state_survives_detach() {
         let store = SessionStore::new(4, Duration::from_secs(60));
         let a = store.open(goal(), SessionOptions::default()).expect("a");
-        assert!(!store.attach(&a).expect("attach").streaming);
+        assert!(store.attach(&a).expect("attach").streaming);
         assert_eq!(store.attach(&a).err(), Some(SessionError::Busy(a.clone())));
         assert_eq!(store.streaming(), 1);
         store.touch_frame(&a).expect("touch");

@@ -174,9 +174,9 @@ impl Controller {
             self.mode = Mode::Abort(reason);
             return self.answer(0.0, d);
         }
-        // Until contact, the closure bound counts from the first frame, and
-        // the approach bound above keeps it finite.
-        let contact = self.contact_opening_mm.unwrap_or(start);
+        // Until contact the closure bound has no reference; the approach
+        // bound above keeps the closing finite.
+        let contact = self.contact_opening_mm;
         let first = *self.first_error.get_or_insert(d);
         if let Some((e_prev, du_prev)) = self.prev.take() {
             let du = DVector::from_element(1, du_prev);
@@ -213,18 +213,20 @@ impl Controller {
         };
         du = du.clamp(-self.config.max_step_mm, self.config.max_step_mm);
         // Closure past first contact after this step must stay in bounds.
-        let closure_after = contact - (feedback_mm + du);
-        if closure_after > self.config.max_closure_mm {
-            let allowed = feedback_mm - (contact - self.config.max_closure_mm);
-            if allowed <= 0.0 && du < 0.0 && self.mode != Mode::Hold {
-                self.mode = Mode::Abort(format!(
-                    "closure bound reached: {:.2} mm past first contact (limit {:.2} mm) with D = {d:.3}",
-                    contact - feedback_mm,
-                    self.config.max_closure_mm
-                ));
-                return self.answer(0.0, d);
+        if let Some(contact) = contact {
+            let closure_after = contact - (feedback_mm + du);
+            if closure_after > self.config.max_closure_mm {
+                let allowed = feedback_mm - (contact - self.config.max_closure_mm);
+                if allowed <= 0.0 && du < 0.0 && self.mode != Mode::Hold {
+                    self.mode = Mode::Abort(format!(
+                        "closure bound reached: {:.2} mm past first contact (limit {:.2} mm) with D = {d:.3}",
+                        contact - feedback_mm,
+                        self.config.max_closure_mm
+                    ));
+                    return self.answer(0.0, d);
+                }
+                du = du.max(-allowed.max(0.0));
             }
-            du = du.max(-allowed.max(0.0));
         }
         self.prev = Some((e.clone(), du));
         self.answer(du, d)

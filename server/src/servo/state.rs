@@ -33,8 +33,8 @@ pub enum FrameError {
     },
 }
 
-/// The servo state of one session. About 1 KB; each frame costs one
-/// Riccati solve (tens of µs at m = 3).
+/// The servo state of one session (a few hundred bytes at m = 3); each
+/// frame costs one RLS update and one Riccati solve of size m.
 #[derive(Debug, Clone)]
 pub struct ServoState {
     goal: Vec<f64>,

@@ -237,6 +237,168 @@ impl Module for ControlEncoder {
     }
 }
 
+/// One stride-2, padding-1 3×3 convolution with SiLU, weights laid out
+/// `[ky][kx][c_in][c_out]` for channel-last activations.
+#[derive(Debug, Clone)]
+struct FastConv {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    c_in: usize,
+    c_out: usize,
+}
+
+/// E_p's forward for inference, in plain Rust on one thread, channel-last.
+///
+/// A frame is about 1 M multiply-adds: split into candle ops, each of which
+/// wakes the thread pool, it costs ~0.45 ms, much of it in wake-ups; here
+/// it runs whole on the calling thread with the inner loop over output
+/// channels (contiguous, vectorised): 0.2–0.3 ms. Numerically the same network as
+/// [`ControlEncoder`] (a test holds them to 1e-4); training uses that one.
+#[derive(Debug, Clone)]
+pub struct FastEncoder {
+    convs: Vec<FastConv>,
+    /// `[m][h·w·c]` in channel-last order of the last feature map.
+    head_w: Vec<f32>,
+    head_b: Vec<f32>,
+    width: usize,
+    height: usize,
+    m: usize,
+}
+
+fn tensor_vec(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+impl FastEncoder {
+    /// Copies the weights of `net` (built for `cfg`) into the fast layout.
+    pub fn new(net: &ControlEncoder, cfg: &ControlConfig) -> candle_core::Result<Self> {
+        let mut convs = Vec::new();
+        for conv in &net.convs {
+            let (c_out, c_in, kh, kw) = conv.weight().dims4()?;
+            if (kh, kw) != (3, 3) {
+                candle_core::bail!("fast encoder needs 3×3 kernels, got {kh}×{kw}");
+            }
+            let src = tensor_vec(conv.weight())?;
+            let mut w = vec![0f32; src.len()];
+            for co in 0..c_out {
+                for ci in 0..c_in {
+                    for k in 0..9 {
+                        w[(k * c_in + ci) * c_out + co] = src[(co * c_in + ci) * 9 + k];
+                    }
+                }
+            }
+            let b = match conv.bias() {
+                Some(b) => tensor_vec(b)?,
+                None => vec![0.0; c_out],
+            };
+            convs.push(FastConv { w, b, c_in, c_out });
+        }
+        let (h, w) = (0..convs.len()).fold((cfg.image_height, cfg.image_width), |(h, w), _| {
+            (halve(h), halve(w))
+        });
+        let c = convs.last().map_or(3, |l| l.c_out);
+        let src = tensor_vec(net.head.weight())?;
+        let m = cfg.latent_dim;
+        if src.len() != m * c * h * w {
+            candle_core::bail!("head has {} weights, expected {}", src.len(), m * c * h * w);
+        }
+        // candle flattens [C, H, W]; the fast path's map is [H, W, C].
+        let mut head_w = vec![0f32; src.len()];
+        for k in 0..m {
+            for ci in 0..c {
+                for y in 0..h {
+                    for x in 0..w {
+                        head_w[k * c * h * w + (y * w + x) * c + ci] =
+                            src[k * c * h * w + (ci * h + y) * w + x];
+                    }
+                }
+            }
+        }
+        let head_b = match net.head.bias() {
+            Some(b) => tensor_vec(b)?,
+            None => vec![0.0; m],
+        };
+        Ok(Self {
+            convs,
+            head_w,
+            head_b,
+            width: cfg.image_width,
+            height: cfg.image_height,
+            m,
+        })
+    }
+
+    /// z = E_p(x) of one RGB8 frame at the encoder's resolution (the caller
+    /// checks the size). Uses AVX2 and FMA where the CPU has them.
+    pub fn encode(&self, rgb: &[u8]) -> Vec<f64> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: the features the function is compiled for were
+                // just detected on this CPU.
+                return unsafe { self.encode_avx2(rgb) };
+            }
+        }
+        self.encode_portable(rgb)
+    }
+
+    /// [`FastEncoder::encode_portable`] compiled for AVX2 + FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn encode_avx2(&self, rgb: &[u8]) -> Vec<f64> {
+        self.encode_portable(rgb)
+    }
+
+    #[inline(always)]
+    fn encode_portable(&self, rgb: &[u8]) -> Vec<f64> {
+        let (mut h, mut w) = (self.height, self.width);
+        let mut x: Vec<f32> = rgb.iter().map(|&v| f32::from(v) / 127.5 - 1.0).collect();
+        for l in &self.convs {
+            let (oh, ow) = (halve(h), halve(w));
+            let mut y = vec![0f32; oh * ow * l.c_out];
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let out = &mut y[(oy * ow + ox) * l.c_out..(oy * ow + ox + 1) * l.c_out];
+                    out.copy_from_slice(&l.b);
+                    for ky in 0..3 {
+                        let iy = (2 * oy + ky) as isize - 1;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        for kx in 0..3 {
+                            let ix = (2 * ox + kx) as isize - 1;
+                            if ix < 0 || ix >= w as isize {
+                                continue;
+                            }
+                            let src = (iy as usize * w + ix as usize) * l.c_in;
+                            let k = ky * 3 + kx;
+                            for ci in 0..l.c_in {
+                                let v = x[src + ci];
+                                let wrow = &l.w[(k * l.c_in + ci) * l.c_out..][..l.c_out];
+                                for (o, wv) in out.iter_mut().zip(wrow) {
+                                    *o += v * wv;
+                                }
+                            }
+                        }
+                    }
+                    for o in out.iter_mut() {
+                        *o /= 1.0 + (-*o).exp();
+                    }
+                }
+            }
+            x = y;
+            (h, w) = (oh, ow);
+        }
+        (0..self.m)
+            .map(|k| {
+                let row = &self.head_w[k * x.len()..(k + 1) * x.len()];
+                let dot: f32 = row.iter().zip(&x).map(|(a, b)| a * b).sum();
+                f64::from(dot + self.head_b[k])
+            })
+            .collect()
+    }
+}
+
 /// The loaded encoder with its config. Immutable: share behind an `Arc`.
 #[derive(Debug)]
 pub struct ControlModel {
@@ -244,6 +406,8 @@ pub struct ControlModel {
     pub config: ControlConfig,
     /// The network.
     pub encoder: ControlEncoder,
+    /// Its inference path.
+    fast: FastEncoder,
     /// Identities of the files loaded.
     pub files: Vec<WeightFileInfo>,
     device: Device,
@@ -272,6 +436,10 @@ impl ControlModel {
             path: weights_path.clone(),
             message: e.to_string(),
         })?;
+        let fast = FastEncoder::new(&encoder, &config).map_err(|e| ModelError::Mismatch {
+            path: weights_path.clone(),
+            message: e.to_string(),
+        })?;
         Ok(Self {
             files: vec![
                 file_info(CONTROL_CONFIG_FILE, &config_bytes),
@@ -279,40 +447,62 @@ impl ControlModel {
             ],
             config,
             encoder,
+            fast,
             device: device.clone(),
         })
     }
 
     /// Builds from a network in memory (training and tests).
-    pub fn from_parts(config: ControlConfig, encoder: ControlEncoder, device: &Device) -> Self {
-        Self {
+    pub fn from_parts(
+        config: ControlConfig,
+        encoder: ControlEncoder,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let fast = FastEncoder::new(&encoder, &config)?;
+        Ok(Self {
             config,
             encoder,
+            fast,
             files: Vec::new(),
             device: device.clone(),
-        }
+        })
     }
 
-    /// z = E_p(x) for frames at the encoder's resolution: one pass of the
-    /// network for the batch (a whole ServoStep frame, decode and control
-    /// included, takes 1.3 ms over loopback; see the servo benchmark).
-    pub fn encode(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f64>>, ModelError> {
+    /// z = E_p(x) by the candle network (the training path), for frames at
+    /// the encoder's resolution. [`ControlModel::encode`] gives the same
+    /// values faster.
+    pub fn encode_reference(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f64>>, ModelError> {
+        self.check_sizes(frames)?;
+        if frames.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (w, h) = (self.config.image_width, self.config.image_height);
+        let data: Vec<&[u8]> = frames.iter().map(|f| f.data.as_slice()).collect();
+        let x = rgb_batch_to_tensor(&data, w, h, &self.device)?;
+        let z = self.encoder.forward(&x)?.to_dtype(DType::F64)?;
+        Ok(z.to_vec2::<f64>()?)
+    }
+
+    fn check_sizes(&self, frames: &[&RgbImage]) -> Result<(), ModelError> {
         let (w, h) = (self.config.image_width, self.config.image_height);
         for (i, f) in frames.iter().enumerate() {
-            if f.width as usize != w || f.height as usize != h {
+            if f.width as usize != w || f.height as usize != h || f.data.len() != w * h * 3 {
                 return Err(ModelError::Input(format!(
                     "frame {i} is {}×{}, the control encoder takes {w}×{h}",
                     f.width, f.height
                 )));
             }
         }
-        if frames.is_empty() {
-            return Ok(Vec::new());
-        }
-        let data: Vec<&[u8]> = frames.iter().map(|f| f.data.as_slice()).collect();
-        let x = rgb_batch_to_tensor(&data, w, h, &self.device)?;
-        let z = self.encoder.forward(&x)?.to_dtype(DType::F64)?;
-        Ok(z.to_vec2::<f64>()?)
+        Ok(())
+    }
+
+    /// z = E_p(x) for frames at the encoder's resolution, by
+    /// [`FastEncoder`] on the calling thread: 0.2–0.3 ms a frame on the
+    /// 2-core machine, against ~0.45 ms through candle (see `cargo run
+    /// --release -p phytac-server --example servo_frame_cost`).
+    pub fn encode(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f64>>, ModelError> {
+        self.check_sizes(frames)?;
+        Ok(frames.iter().map(|f| self.fast.encode(&f.data)).collect())
     }
 
     /// e = diag(1/S_scale)(z − z_g).
@@ -618,7 +808,7 @@ pub fn train_control(
         progress.set_message(format!("MSE {l:.4}"));
         progress.inc(1);
     }
-    let mut model = ControlModel::from_parts(config, encoder, &device);
+    let mut model = ControlModel::from_parts(config, encoder, &device)?;
     model.config.training = serde_json::json!({
         "frames": labelled.len(),
         "steps": opts.steps,

@@ -25,7 +25,7 @@ fn untrained(width: usize, height: usize, s_scale: Vec<f64>) -> ControlModel {
     let vm = VarMap::new();
     let enc = ControlEncoder::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg)
         .expect("encoder");
-    ControlModel::from_parts(cfg, enc, &Device::Cpu)
+    ControlModel::from_parts(cfg, enc, &Device::Cpu).expect("model")
 }
 
 #[test]
@@ -96,6 +96,45 @@ fn identification_recovers_a_known_plant() {
     assert!((&id.a - &a).abs().max() < 1e-6, "A = {}", id.a);
     assert!((&id.b - &b).abs().max() < 1e-6, "B = {}", id.b);
     assert!(id.residual_rms < 1e-6);
+}
+
+#[test]
+fn the_fast_inference_path_equals_the_candle_network() {
+    // Random weights (untrained) and the shipped ones, on frames with an
+    // imprint of growing size and on noise.
+    let shipped = ControlModel::load(&weights_dir(), &Device::Cpu).expect("shipped weights");
+    let random = untrained(32, 56, vec![1.0; 3]);
+    let mut state = 7u64;
+    let mut frames = Vec::new();
+    for k in 0..6u32 {
+        let mut data = vec![0u8; 32 * 56 * 3];
+        for (i, px) in data.chunks_exact_mut(3).enumerate() {
+            let (x, y) = ((i % 32) as f64 - 16.0, (i / 32) as f64 - 28.0);
+            let inside = x * x + y * y < f64::from(k * k * 4);
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+            let noise = (state >> 60) as u8;
+            px.copy_from_slice(&if inside {
+                [180 + noise, 90, 60 + noise]
+            } else {
+                [108 + noise, 110, 111]
+            });
+        }
+        frames.push(RgbImage {
+            width: 32,
+            height: 56,
+            data,
+        });
+    }
+    let refs: Vec<&RgbImage> = frames.iter().collect();
+    for model in [&shipped, &random] {
+        let fast = model.encode(&refs).expect("fast");
+        let reference = model.encode_reference(&refs).expect("candle");
+        for (a, b) in fast.iter().zip(&reference) {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{a:?} vs {b:?}");
+            }
+        }
+    }
 }
 
 #[test]

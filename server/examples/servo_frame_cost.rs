@@ -1,0 +1,65 @@
+//! Where one ServoStep frame's CPU time goes, in process: image check and
+//! resize, E_p (candle's network and the fast inference path), and the
+//! controller (RLS + Riccati). Prints medians in µs.
+//!
+//! `cargo run --release -p phytac-server --example servo_frame_cost`
+
+use std::time::Instant;
+
+use candle_core::Device;
+use phytac_models::control::ControlModel;
+use phytac_proto::v1 as pb;
+use phytac_server::servo::state::ServoState;
+use phytac_server::sessions::SessionOptions;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/weights");
+    let model = ControlModel::load(&dir, &Device::Cpu)?;
+    let (w, h) = (
+        model.config.image_width as u32,
+        model.config.image_height as u32,
+    );
+    for (fw, fh, reference) in [(100u32, 175u32, true), (100, 175, false), (400, 700, false)] {
+        let img = pb::Image {
+            data: Some(pb::image::Data::Raw(pb::RawImage {
+                width: fw,
+                height: fh,
+                channels: 3,
+                data: vec![110; (fw * fh * 3) as usize],
+            })),
+        };
+        let goal = phytac_server::wire::image_from_pb(Some(&img), "g", w, h)?;
+        let z_goal = model.encode(&[&goal])?.remove(0);
+        let mut state = ServoState::new(&model, z_goal, &SessionOptions::default())?;
+        let (mut t_img, mut t_enc, mut t_ctl) = (Vec::new(), Vec::new(), Vec::new());
+        for step in 1..=2000u64 {
+            let t0 = Instant::now();
+            let x = phytac_server::wire::image_from_pb(Some(&img), "f", w, h)?;
+            let t1 = Instant::now();
+            let z = if reference {
+                model.encode_reference(&[&x])?.remove(0)
+            } else {
+                model.encode(&[&x])?.remove(0)
+            };
+            let t2 = Instant::now();
+            let _ = state.frame(&model, &z, 40.0 - step as f64 * 1e-4, step);
+            let t3 = Instant::now();
+            t_img.push((t1 - t0).as_secs_f64() * 1e6);
+            t_enc.push((t2 - t1).as_secs_f64() * 1e6);
+            t_ctl.push((t3 - t2).as_secs_f64() * 1e6);
+        }
+        println!(
+            "{fw}×{fh} ({}): image check + resize {:.0} µs, E_p {:.0} µs, controller {:.0} µs (medians of 2000)",
+            if reference { "E_p by candle" } else { "E_p by the fast path" },
+            median(t_img),
+            median(t_enc),
+            median(t_ctl)
+        );
+    }
+    Ok(())
+}

@@ -251,8 +251,9 @@ struct FastConv {
 ///
 /// A frame is about 1 M multiply-adds: split into candle ops, each of which
 /// wakes the thread pool, it costs ~0.45 ms, much of it in wake-ups; here
-/// it runs whole on the calling thread with the inner loop over output
-/// channels (contiguous, vectorised): 0.2–0.3 ms. Numerically the same network as
+/// it runs whole on the calling thread, with register-resident
+/// accumulators over the output channels and a vectorised exp in the SiLU.
+/// Numerically the same network as
 /// [`ControlEncoder`] (a test holds them to 1e-4); training uses that one.
 #[derive(Debug, Clone)]
 pub struct FastEncoder {
@@ -356,36 +357,12 @@ impl FastEncoder {
         for l in &self.convs {
             let (oh, ow) = (halve(h), halve(w));
             let mut y = vec![0f32; oh * ow * l.c_out];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let out = &mut y[(oy * ow + ox) * l.c_out..(oy * ow + ox + 1) * l.c_out];
-                    out.copy_from_slice(&l.b);
-                    for ky in 0..3 {
-                        let iy = (2 * oy + ky) as isize - 1;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for kx in 0..3 {
-                            let ix = (2 * ox + kx) as isize - 1;
-                            if ix < 0 || ix >= w as isize {
-                                continue;
-                            }
-                            let src = (iy as usize * w + ix as usize) * l.c_in;
-                            let k = ky * 3 + kx;
-                            for ci in 0..l.c_in {
-                                let v = x[src + ci];
-                                let wrow = &l.w[(k * l.c_in + ci) * l.c_out..][..l.c_out];
-                                for (o, wv) in out.iter_mut().zip(wrow) {
-                                    *o += v * wv;
-                                }
-                            }
-                        }
-                    }
-                    for o in out.iter_mut() {
-                        *o /= 1.0 + (-*o).exp();
-                    }
-                }
+            match l.c_out {
+                16 => conv_s2::<16>(l, &x, h, w, &mut y),
+                32 => conv_s2::<32>(l, &x, h, w, &mut y),
+                _ => conv_s2_any(l, &x, h, w, &mut y),
             }
+            silu_in_place(&mut y);
             x = y;
             (h, w) = (oh, ow);
         }
@@ -397,6 +374,106 @@ impl FastEncoder {
             })
             .collect()
     }
+}
+
+/// The input offsets `(channel-last index, tap)` of the 3×3 stride-2 taps
+/// of output pixel `(oy, ox)` that fall inside an `h × w` map (zero
+/// padding elsewhere).
+#[inline(always)]
+fn taps(oy: usize, ox: usize, h: usize, w: usize, c_in: usize) -> ([(usize, usize); 9], usize) {
+    let mut out = [(0, 0); 9];
+    let mut n = 0;
+    for ky in 0..3 {
+        let iy = (2 * oy + ky).wrapping_sub(1);
+        if iy >= h {
+            continue;
+        }
+        for kx in 0..3 {
+            let ix = (2 * ox + kx).wrapping_sub(1);
+            if ix >= w {
+                continue;
+            }
+            out[n] = ((iy * w + ix) * c_in, ky * 3 + kx);
+            n += 1;
+        }
+    }
+    (out, n)
+}
+
+/// 3×3 stride-2 convolution with `C` output channels: the accumulators
+/// are a `[f32; C]` the compiler keeps in vector registers across the
+/// whole reduction, instead of a slice loaded and stored per input channel.
+#[inline(always)]
+fn conv_s2<const C: usize>(l: &FastConv, x: &[f32], h: usize, w: usize, y: &mut [f32]) {
+    let (oh, ow) = (halve(h), halve(w));
+    let mut bias = [0f32; C];
+    bias.copy_from_slice(&l.b[..C]);
+    for oy in 0..oh {
+        for ox in 0..ow {
+            let mut acc = bias;
+            let (taps, n) = taps(oy, ox, h, w, l.c_in);
+            for &(src, k) in &taps[..n] {
+                let xs = &x[src..src + l.c_in];
+                let ws = &l.w[k * l.c_in * C..(k + 1) * l.c_in * C];
+                for (v, wrow) in xs.iter().zip(ws.chunks_exact(C)) {
+                    for (a, wv) in acc.iter_mut().zip(wrow) {
+                        *a += v * wv;
+                    }
+                }
+            }
+            y[(oy * ow + ox) * C..(oy * ow + ox + 1) * C].copy_from_slice(&acc);
+        }
+    }
+}
+
+/// [`conv_s2`] for any channel count.
+fn conv_s2_any(l: &FastConv, x: &[f32], h: usize, w: usize, y: &mut [f32]) {
+    let (oh, ow) = (halve(h), halve(w));
+    let c = l.c_out;
+    for oy in 0..oh {
+        for ox in 0..ow {
+            let out = &mut y[(oy * ow + ox) * c..(oy * ow + ox + 1) * c];
+            out.copy_from_slice(&l.b);
+            let (taps, n) = taps(oy, ox, h, w, l.c_in);
+            for &(src, k) in &taps[..n] {
+                for ci in 0..l.c_in {
+                    let v = x[src + ci];
+                    let wrow = &l.w[(k * l.c_in + ci) * c..][..c];
+                    for (o, wv) in out.iter_mut().zip(wrow) {
+                        *o += v * wv;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// x·σ(x) over a slice with [`exp_approx`], which vectorises where libm's
+/// `exp` does not (it was a third of the frame's time).
+#[inline(always)]
+fn silu_in_place(v: &mut [f32]) {
+    for o in v.iter_mut() {
+        *o /= 1.0 + exp_approx(-*o);
+    }
+}
+
+/// e^x for f32 to about 2 ulp on [-87, 88] (clamped outside, where SiLU is
+/// 0 or x anyway): x = n·ln2 + r with |r| ≤ ln2/2, e^r by a degree-6
+/// polynomial, 2^n through the exponent bits. Branch-free, so a loop over
+/// it vectorises.
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E).round();
+    // ln 2 in two parts (Cody–Waite), so r keeps its precision.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.666_666_7e-1
+                    + r * (4.166_666_8e-2 + r * (8.333_334e-3 + r * 1.388_889e-3)))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
 }
 
 /// The loaded encoder with its config. Immutable: share behind an `Arc`.
@@ -497,9 +574,9 @@ impl ControlModel {
     }
 
     /// z = E_p(x) for frames at the encoder's resolution, by
-    /// [`FastEncoder`] on the calling thread: 0.2–0.3 ms a frame on the
-    /// 2-core machine, against ~0.45 ms through candle (see `cargo run
-    /// --release -p phytac-server --example servo_frame_cost`).
+    /// [`FastEncoder`] on the calling thread. Its cost per frame, beside
+    /// candle's (~0.45 ms on the 2-core machine), is printed by `cargo run
+    /// --release -p phytac-server --example servo_frame_cost`.
     pub fn encode(&self, frames: &[&RgbImage]) -> Result<Vec<Vec<f64>>, ModelError> {
         self.check_sizes(frames)?;
         Ok(frames.iter().map(|f| self.fast.encode(&f.data)).collect())
@@ -730,6 +807,9 @@ pub struct ControlTrainOptions {
     pub lr: f64,
     /// Seed of the initialisation and the batches.
     pub seed: u64,
+    /// Share of the training frames shown through the goal model's VAE
+    /// (D(E(x)), when those images are given), with the same targets.
+    pub decoded_fraction: f64,
 }
 
 impl Default for ControlTrainOptions {
@@ -739,19 +819,38 @@ impl Default for ControlTrainOptions {
             batch: 64,
             lr: 2e-3,
             seed: 7,
+            decoded_fraction: 0.5,
         }
     }
 }
 
 /// Trains E_p on the labelled frames of `set` (MSE on the standardised
 /// targets), then sets S_scale from the in-contact training latents.
+///
+/// `decoded`, when given, holds every frame of `set` through the goal
+/// model's VAE (`decoded[i]` of `set.images[i]`); a share
+/// `opts.decoded_fraction` of each batch is drawn from it with the frame's
+/// own targets. Goals always reach the servo as VAE decodes while live
+/// frames never do: this teaches E_p to read both as the state they show,
+/// rather than the decoder's blur as a lighter touch.
+///
 /// Returns the model, its variables and the loss per step.
 pub fn train_control(
     set: &TrackSet,
+    decoded: Option<&[RgbImage]>,
     opts: &ControlTrainOptions,
     progress: &ProgressBar,
 ) -> Result<(ControlModel, VarMap, Vec<f64>), ModelError> {
     let device = Device::Cpu;
+    if let Some(d) = decoded {
+        if d.len() != set.images.len() {
+            return Err(ModelError::Input(format!(
+                "{} decoded frames for {} frames",
+                d.len(),
+                set.images.len()
+            )));
+        }
+    }
     let labelled = set.labelled();
     if labelled.is_empty() {
         return Err(ModelError::Input(
@@ -788,7 +887,10 @@ pub fn train_control(
             .collect();
         let imgs: Vec<&[u8]> = pick
             .iter()
-            .map(|(i, _)| set.images[*i].data.as_slice())
+            .map(|(i, _)| match decoded {
+                Some(d) if rng.random::<f64>() < opts.decoded_fraction => d[*i].data.as_slice(),
+                _ => set.images[*i].data.as_slice(),
+            })
             .collect();
         let x = rgb_batch_to_tensor(&imgs, set.width, set.height, &device)?;
         let y: Vec<f32> = pick
@@ -815,6 +917,7 @@ pub fn train_control(
         "batch": opts.batch,
         "lr": opts.lr,
         "seed": opts.seed,
+        "decoded_fraction": decoded.map_or(0.0, |_| opts.decoded_fraction),
         "seconds": t0.elapsed().as_secs_f64(),
         "final_mse_standardised": mean_tail(&losses, 100),
     });
@@ -1066,5 +1169,27 @@ mod tests {
             .check(Path::new("control.json"))
             .map_err(|e| e.to_string());
         assert!(err.is_err_and(|e| e.contains("b0 has 2 values")));
+    }
+}
+
+#[cfg(test)]
+mod fast_math_tests {
+    use super::exp_approx;
+
+    #[test]
+    fn exp_approx_matches_libm_to_float_precision() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let exact = f64::from(x).exp();
+            let rel = ((f64::from(exp_approx(x)) - exact) / exact).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        // f32 carries 6e-8 relative; a few ulp of rounding are expected.
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_approx(0.0), 1.0);
+        assert!(exp_approx(-1000.0) > 0.0 && exp_approx(-1000.0) < 1e-37);
+        assert!(exp_approx(1000.0).is_finite());
     }
 }

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 
+use crate::control::ControlModel;
 use crate::image::{viridis, RgbImage};
 use crate::metrics::{image_metrics, masked_metrics, ImageMetrics, PlanarImage};
 use crate::phy_ldm::{GoalInput, ModelError, PhyLdm};
@@ -328,6 +329,160 @@ pub fn markdown(report: &EvalReport) -> String {
                 m.count, whole.mae, whole.rmse, whole.psnr, whole.ssim, imp.mae, imp.rmse, imp.psnr, imp.ssim
             );
         }
+    }
+    s
+}
+
+/// How the goals read through the servo's encoder E_p, for the query the
+/// servo makes: the first-contact frame of each test trajectory. The servo
+/// stops where E_p(frame) meets E_p(goal), so a goal whose E_p force is
+/// off by some factor ends the grasp off by about that factor.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct GoalReadout {
+    /// Trajectories (one query each).
+    pub count: usize,
+    /// Median F̂(goal) / F̂(x_s), E_p's force estimates.
+    pub median_force_ratio: f64,
+    /// Share of goals with F̂(goal) / F̂(x_s) in [1.0, 1.3] / 1.1: the goals
+    /// that, met exactly, end the grasp in the target band of 1.0–1.3·F_slip
+    /// (x_s is the frame at 1.1·F_slip).
+    pub in_band: f64,
+    /// Median control error D between E_p(goal) and E_p(x_s).
+    pub median_d: f64,
+    /// The same three for the VAE round trip D(E(x_s)): the ceiling.
+    pub vae_median_force_ratio: f64,
+    /// In-band share of the VAE round trip.
+    pub vae_in_band: f64,
+    /// Median D of the VAE round trip.
+    pub vae_median_d: f64,
+}
+
+/// Indices of the pairs whose x_c is the earliest frame of its trajectory.
+pub fn first_contact_pairs(set: &TensorSet) -> Vec<usize> {
+    let mut earliest: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    for (i, p) in set.pairs.iter().enumerate() {
+        let e = earliest.entry((p.trial, p.finger)).or_insert(i);
+        if p.frame < set.pairs[*e].frame {
+            *e = i;
+        }
+    }
+    earliest.into_values().collect()
+}
+
+/// [`GoalReadout`] overall and per category, predicting with `steps` DDIM
+/// steps and seed = pair index. Cost: one goal per test trajectory (about
+/// 0.2 s each on two cores at 20 steps) and four E_p passes.
+pub fn goal_readout(
+    model: &PhyLdm,
+    control: &ControlModel,
+    test: &TensorSet,
+    steps: usize,
+    progress: &ProgressBar,
+) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
+    let firsts = first_contact_pairs(test);
+    progress.set_length(firsts.len() as u64);
+    let (w, h) = (test.width as u32, test.height as u32);
+    let img = |i: usize| RgbImage {
+        width: w,
+        height: h,
+        data: test.images[i].clone(),
+    };
+    let mut rows: Vec<ReadoutRow> = Vec::new();
+    for chunk in firsts.chunks(16) {
+        let inputs: Vec<GoalInput> = chunk
+            .iter()
+            .map(|&p| {
+                let pr = &test.pairs[p];
+                GoalInput {
+                    first_contact: img(pr.x_c),
+                    contact_depth: img(pr.depth),
+                    mass_g: pr.mass_g,
+                    texture: pr.texture.clone(),
+                    command_mm: pr.command_mm,
+                    seed: p as u64,
+                }
+            })
+            .collect();
+        let goals = model.predict(&inputs, steps)?;
+        let truths: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
+        let recon = model.reconstruct(&truths.iter().collect::<Vec<_>>())?;
+        for (k, &p) in chunk.iter().enumerate() {
+            let z = control.encode(&[&truths[k], &goals[k].image, &recon[k]])?;
+            let f_true = control.force_n(&z[0]).max(1e-6);
+            rows.push(ReadoutRow {
+                category: test.pairs[p].category.clone(),
+                goal: [
+                    control.force_n(&z[1]) / f_true,
+                    control.error(&z[1], &z[0]).norm(),
+                ],
+                vae: [
+                    control.force_n(&z[2]) / f_true,
+                    control.error(&z[2], &z[0]).norm(),
+                ],
+            });
+        }
+        progress.inc(chunk.len() as u64);
+    }
+    let all: Vec<&ReadoutRow> = rows.iter().collect();
+    let mut per_cat = BTreeMap::new();
+    let mut cats: Vec<&str> = rows.iter().map(|r| r.category.as_str()).collect();
+    cats.sort_unstable();
+    cats.dedup();
+    for cat in cats {
+        let sel: Vec<&ReadoutRow> = rows.iter().filter(|r| r.category == cat).collect();
+        per_cat.insert(cat.to_string(), summarise(&sel));
+    }
+    Ok((summarise(&all), per_cat))
+}
+
+/// One first-contact query: `[F̂ ratio, D]` of the goal and of the VAE
+/// round trip of x_s.
+struct ReadoutRow {
+    category: String,
+    goal: [f64; 2],
+    vae: [f64; 2],
+}
+
+fn summarise(sel: &[&ReadoutRow]) -> GoalReadout {
+    let median = |v: Vec<f64>| {
+        let mut v = v;
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let (lo, hi) = (1.0 / 1.1, 1.3 / 1.1);
+    let band = |v: Vec<f64>| {
+        v.iter().filter(|r| (lo..=hi).contains(*r)).count() as f64 / v.len().max(1) as f64
+    };
+    let col = |f: fn(&ReadoutRow) -> f64| sel.iter().map(|r| f(r)).collect::<Vec<f64>>();
+    GoalReadout {
+        count: sel.len(),
+        median_force_ratio: median(col(|r| r.goal[0])),
+        in_band: band(col(|r| r.goal[0])),
+        median_d: median(col(|r| r.goal[1])),
+        vae_median_force_ratio: median(col(|r| r.vae[0])),
+        vae_in_band: band(col(|r| r.vae[0])),
+        vae_median_d: median(col(|r| r.vae[1])),
+    }
+}
+
+/// A markdown table of [`goal_readout`]'s result.
+pub fn readout_markdown(overall: &GoalReadout, per_cat: &BTreeMap<String, GoalReadout>) -> String {
+    let mut s = String::from(
+        "| set | n | median F̂(goal)/F̂(x_s) | in band | median D | VAE: median ratio | VAE: in band | VAE: median D |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    let rows =
+        std::iter::once(("all", overall)).chain(per_cat.iter().map(|(k, v)| (k.as_str(), v)));
+    for (name, r) in rows {
+        s += &format!(
+            "| {name} | {} | {:.2} | {:.0} % | {:.2} | {:.2} | {:.0} % | {:.2} |\n",
+            r.count,
+            r.median_force_ratio,
+            100.0 * r.in_band,
+            r.median_d,
+            r.vae_median_force_ratio,
+            100.0 * r.vae_in_band,
+            r.vae_median_d
+        );
     }
     s
 }

@@ -53,6 +53,12 @@ pub struct TrainOptions {
     /// The U-Net's target (U-Net only).
     #[serde(default)]
     pub prediction: crate::ddim::Prediction,
+    /// Share of each U-Net batch drawn from the first pair of each
+    /// trajectory (x_c at first contact: the query the servo makes, and
+    /// the one that must be answered from the physics condition alone),
+    /// the rest uniformly from all pairs. U-Net only.
+    #[serde(default)]
+    pub first_pair_fraction: f64,
 }
 
 impl TrainOptions {
@@ -71,6 +77,7 @@ impl TrainOptions {
             texture_dropout: 0.0,
             command_dropout: 0.0,
             prediction: crate::ddim::Prediction::Epsilon,
+            first_pair_fraction: 0.0,
         }
     }
 
@@ -89,6 +96,7 @@ impl TrainOptions {
             texture_dropout: 0.1,
             command_dropout: 0.3,
             prediction: crate::ddim::Prediction::V,
+            first_pair_fraction: 0.5,
         }
     }
 }
@@ -212,12 +220,34 @@ impl Checkpoint {
 }
 
 /// Overwrites every variable with the tensor of the same name in `init`.
-fn load_init(varmap: &mut VarMap, init: Option<&Path>) -> Result<(), ModelError> {
-    if let Some(path) = init {
-        varmap.load(path).map_err(|e| ModelError::Mismatch {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+/// Variables whose names start with one of `new_prefixes` may be absent
+/// from the file (a path added to a trained architecture) and keep their
+/// initialisation; any other absent name, or a shape mismatch, is an error
+/// naming the file.
+fn load_init(
+    varmap: &mut VarMap,
+    init: Option<&Path>,
+    new_prefixes: &[&str],
+) -> Result<(), ModelError> {
+    let Some(path) = init else {
+        return Ok(());
+    };
+    let mismatch = |message: String| ModelError::Mismatch {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file =
+        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| mismatch(e.to_string()))?;
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| mismatch("variable map poisoned".into()))?;
+    for (name, var) in vars.iter() {
+        match file.get(name) {
+            Some(t) => var.set(t).map_err(|e| mismatch(format!("{name}: {e}")))?,
+            None if new_prefixes.iter().any(|p| name.starts_with(p)) => {}
+            None => return Err(mismatch(format!("no tensor {name}"))),
+        }
     }
     Ok(())
 }
@@ -271,7 +301,7 @@ pub fn train_vae(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, init)?;
+    load_init(&mut varmap, init, &[])?;
     let mut adam = AdamW::new(&varmap, 0.0)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -452,7 +482,7 @@ pub fn train_ldm(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, init)?;
+    load_init(&mut varmap, init, &["cond_proj."])?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -469,10 +499,17 @@ pub fn train_ldm(
     let t0 = Instant::now();
     let mut losses = Vec::new();
     let dims = latents.dims().to_vec();
+    let firsts = crate::eval::first_contact_pairs(set);
     for step in start..opts.steps {
         let mut rng = step_rng(opts.seed, step);
         let pairs: Vec<usize> = (0..opts.batch)
-            .map(|_| rng.random_range(0..n_pairs))
+            .map(|_| {
+                if !firsts.is_empty() && rng.random::<f64>() < opts.first_pair_fraction {
+                    firsts[rng.random_range(0..firsts.len())]
+                } else {
+                    rng.random_range(0..n_pairs)
+                }
+            })
             .collect();
         let gather = |f: &dyn Fn(usize) -> usize| -> Result<Tensor, ModelError> {
             let idx: Vec<u32> = pairs.iter().map(|&p| f(p) as u32).collect();
@@ -533,4 +570,43 @@ pub fn unet_from_tensors(
         VarBuilder::from_tensors(t, DType::F32, &Device::Cpu),
         config,
     )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `--init` may lack only the variables of a path added on purpose;
+    /// anything else missing is a mismatch naming the file.
+    #[test]
+    fn init_tolerates_only_the_new_paths_variables() -> Result<(), ModelError> {
+        let dev = Device::Cpu;
+        let dir = std::env::temp_dir().join(format!("phytac-init-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        let file = dir.join("init.safetensors");
+        let old: HashMap<String, Tensor> = [(
+            "a.weight".to_string(),
+            Tensor::new(&[1f32, 2.0, 3.0], &dev)?,
+        )]
+        .into();
+        candle_core::safetensors::save(&old, &file)?;
+        let mut varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let a = vb.get_with_hints(3, "a.weight", candle_nn::Init::Const(0.0))?;
+        let _new = vb.get_with_hints(2, "cond_proj.bias", candle_nn::Init::Const(0.0))?;
+        load_init(&mut varmap, Some(&file), &["cond_proj."])?;
+        assert_eq!(a.to_vec1::<f32>()?, vec![1.0, 2.0, 3.0]);
+        match load_init(&mut varmap, Some(&file), &[]) {
+            Err(ModelError::Mismatch { path, message }) => {
+                assert_eq!(path, file);
+                assert!(message.contains("cond_proj.bias"), "{message}");
+            }
+            other => panic!("expected a mismatch, got {other:?}"),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
 }

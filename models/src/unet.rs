@@ -30,6 +30,12 @@ pub struct UNetConfig {
     pub textures: Vec<String>,
     /// Scale of the command token's input: u_c / command_scale_mm.
     pub command_scale_mm: f64,
+    /// Whether the condition tokens, flattened, are also added to the
+    /// timestep embedding through `cond_proj` (a global path into every
+    /// residual block, as SDXL's vector conditioning), besides
+    /// cross-attention. Absent in older configs: false.
+    #[serde(default)]
+    pub global_condition: bool,
 }
 
 /// The label every texture outside the vocabulary maps to.
@@ -53,6 +59,7 @@ impl UNetConfig {
             time_dim: 64,
             textures: vocab,
             command_scale_mm: 100.0,
+            global_condition: true,
         }
     }
 
@@ -93,6 +100,9 @@ pub struct ConditionEmbedder {
 }
 
 impl ConditionEmbedder {
+    /// Tokens per sample: mass, texture, command.
+    pub const TOKENS: usize = 3;
+
     /// Variables under `vb`.
     pub fn new(vb: VarBuilder, cfg: &UNetConfig) -> Result<Self> {
         let d = cfg.context_dim;
@@ -149,7 +159,7 @@ const SAME: ConvConfig = ConvConfig {
     padding: 1,
 };
 
-/// ε_θ(z_t, t, z_in, z_cdp, C).
+/// ε_θ(z_t, t, z_in, z_cdp, C) (or v_θ, per the model's prediction).
 #[derive(Debug, Clone)]
 pub struct UNet {
     time1: Linear,
@@ -157,6 +167,7 @@ pub struct UNet {
     conv_in: Conv2d,
     down_blocks: Vec<(ResBlock, SpatialTransformer)>,
     downs: Vec<Downsample>,
+    cond_proj: Option<Linear>,
     mid1: ResBlock,
     mid_attn: SpatialTransformer,
     mid2: ResBlock,
@@ -221,8 +232,25 @@ impl UNet {
                 ups.push(Upsample::new(vbl.pp("up"), c)?);
             }
         }
+        // Zero-initialised, so adding the path to trained weights starts
+        // from the same function.
+        let cond_proj = if config.global_condition {
+            let vbc = vb.pp("cond_proj");
+            let n_tokens = ConditionEmbedder::TOKENS;
+            Some(Linear::new(
+                vbc.get_with_hints(
+                    (temb, n_tokens * ctx),
+                    "weight",
+                    candle_nn::Init::Const(0.0),
+                )?,
+                Some(vbc.get_with_hints(temb, "bias", candle_nn::Init::Const(0.0))?),
+            ))
+        } else {
+            None
+        };
         Ok(Self {
             time1: linear(config.time_dim, temb, vb.pp("time1"))?,
+            cond_proj,
             time2: linear(temb, temb, vb.pp("time2"))?,
             conv_in,
             down_blocks,
@@ -252,7 +280,10 @@ impl UNet {
     ) -> Result<Tensor> {
         let device: &Device = z_t.device();
         let temb = timestep_embedding(t, self.config.time_dim, device)?;
-        let temb = self.time2.forward(&silu(&self.time1.forward(&temb)?)?)?;
+        let mut temb = self.time2.forward(&silu(&self.time1.forward(&temb)?)?)?;
+        if let Some(proj) = &self.cond_proj {
+            temb = (temb + proj.forward(&ctx.flatten_from(1)?)?)?;
+        }
         let x = Tensor::cat(&[z_t, z_in, z_cdp], 1)?;
         let mut h = self.conv_in.forward(&x)?;
         let mut skips = Vec::new();

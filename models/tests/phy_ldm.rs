@@ -225,6 +225,65 @@ fn every_unet_variable_gets_a_gradient() -> candle_core::Result<()> {
     Ok(())
 }
 
+/// The global condition path starts at zero, so adding it to trained
+/// weights (fine-tuning with `--add-global-condition`) starts from the very
+/// same function; once trained it must change the output.
+#[test]
+fn a_fresh_global_condition_path_leaves_the_unet_unchanged() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let with = UNet::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+        small_unet_config(),
+    )?;
+    assert!(with.config.global_condition);
+    let tensors: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .filter(|(k, _)| !k.starts_with("cond_proj."))
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let without_cfg = UNetConfig {
+        global_condition: false,
+        ..small_unet_config()
+    };
+    let without = UNet::new(
+        VarBuilder::from_tensors(tensors, DType::F32, &dev),
+        without_cfg,
+    )?;
+    let b = 2;
+    let z = |s: f32| Tensor::randn(0f32, s, (b, 4, 8, 14), &dev);
+    let (z_t, z_in, z_cdp) = (z(1.0)?, z(1.0)?, z(1.0)?);
+    let cond = Condition {
+        mass_g: Tensor::new(&[16.7f32, 300.0], &dev)?,
+        texture: Tensor::new(&[1u32, 2], &dev)?,
+        command: None,
+    };
+    let t = Tensor::new(&[10f32, 700.0], &dev)?;
+    let ctx = with.embedder.forward(&cond)?;
+    let a = with.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+    let b_out = without.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+    let diff = (&a - &b_out)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    assert_eq!(
+        diff, 0.0,
+        "zero-initialised path changed the output by {diff}"
+    );
+    // A non-zero projection reaches every residual block.
+    for (name, var) in varmap.data().lock().expect("varmap lock").iter() {
+        if name.starts_with("cond_proj.") {
+            var.set(&Tensor::ones(var.shape(), DType::F32, &dev)?.affine(0.05, 0.0)?)?;
+        }
+    }
+    let moved = (with.forward(&z_t, &t, &z_in, &z_cdp, &ctx)? - &b_out)?
+        .abs()?
+        .max_all()?
+        .to_scalar::<f32>()?;
+    assert!(moved > 1e-3, "the path has no effect ({moved})");
+    Ok(())
+}
+
 fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
     let dev = Device::Cpu;
     let vm = VarMap::new();

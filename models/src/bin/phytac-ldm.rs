@@ -17,13 +17,14 @@ use candle_core::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use phytac_models::control::{
-    encode_all, identify, monotonicity, save_control, train_control, ControlTrainOptions,
-    TrackMonotonicity, TrackSet,
+    encode_all, identify, monotonicity, save_control, train_control, ControlModel,
+    ControlTrainOptions, TrackMonotonicity, TrackSet,
 };
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
 use phytac_models::eval::{
-    evaluate, grid_image, markdown, mean_target, EvalOptions, EvalReport, GridRow,
+    evaluate, goal_readout, grid_image, markdown, mean_target, readout_markdown, EvalOptions,
+    EvalReport, GridRow,
 };
 use phytac_models::phy_ldm::{
     read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
@@ -145,6 +146,17 @@ enum Command {
         /// What the U-Net predicts: v (velocity) or epsilon.
         #[arg(long, value_enum, default_value = "v")]
         prediction: PredictionArg,
+        /// Share of each U-Net batch drawn from first-contact pairs.
+        #[arg(long, default_value_t = TrainOptions::ldm().first_pair_fraction)]
+        first_pair_fraction: f64,
+        /// With --init: add the global condition path (zero-initialised)
+        /// to a U-Net trained without it.
+        #[arg(long, requires = "init")]
+        add_global_condition: bool,
+        /// Folder of the servo's E_p, to report after training how the
+        /// goals read through it (see `eval --control`).
+        #[arg(long)]
+        control: Option<PathBuf>,
     },
     /// Train the servo's control encoder E_p, identify A0 and B0, measure
     /// the monotonicity of D on the test split (and a real data set), and
@@ -171,6 +183,14 @@ enum Command {
         /// Optimiser steps.
         #[arg(long, default_value_t = ControlTrainOptions::default().steps)]
         steps: usize,
+        /// Phy-LDM weights whose VAE the goals are decoded by: E_p also
+        /// trains on the training frames through it (see
+        /// `--decoded-fraction`). Without it, E_p sees raw frames only.
+        #[arg(long)]
+        goal_model: Option<PathBuf>,
+        /// Share of E_p's training frames shown through the goal model's VAE.
+        #[arg(long, default_value_t = ControlTrainOptions::default().decoded_fraction)]
+        decoded_fraction: f64,
     },
     /// Predict one goal image.
     Predict {
@@ -217,6 +237,11 @@ enum Command {
         /// test set.
         #[arg(long)]
         record: bool,
+        /// Folder of the servo's E_p (`control.json`), to report how the
+        /// goals read through it; default: the weights folder, when it has
+        /// one.
+        #[arg(long)]
+        control: Option<PathBuf>,
     },
 }
 
@@ -327,6 +352,8 @@ fn main() -> Result<()> {
             split: split_args,
             resolution,
             steps,
+            goal_model,
+            decoded_fraction,
         } => control(
             &data,
             real.as_deref(),
@@ -334,7 +361,12 @@ fn main() -> Result<()> {
             &report,
             &split_args,
             &resolution,
-            steps,
+            ControlTrainOptions {
+                steps,
+                decoded_fraction,
+                ..Default::default()
+            },
+            goal_model.as_deref(),
         )?,
         Command::Train {
             stage,
@@ -353,6 +385,9 @@ fn main() -> Result<()> {
             init,
             vae_from,
             prediction,
+            first_pair_fraction,
+            add_global_condition,
+            control,
         } => {
             let t_all = Instant::now();
             let init_config = init.as_deref().map(read_config).transpose()?;
@@ -404,7 +439,8 @@ fn main() -> Result<()> {
             vae_opts.batch = vae_batch;
             vae_opts.lr = vae_lr;
             vae_opts.warmup = vae_opts.warmup.min(vae_steps / 5);
-            if vae_from.is_some() {
+            // Fine-tuning the U-Net of a weights folder keeps its VAE.
+            if vae_from.is_some() || (init.is_some() && matches!(stage, Stage::Ldm)) {
                 vae_opts.steps = 0;
             }
             let (vae, _vm, vae_ema, vae_report) = if matches!(stage, Stage::Vae | Stage::All) {
@@ -457,7 +493,10 @@ fn main() -> Result<()> {
                     latent_channels: vae_cfg.latent_channels,
                     ..UNetConfig::with_textures(&train.textures())
                 },
-                |c| c.unet.clone(),
+                |c| UNetConfig {
+                    global_condition: c.unet.global_condition || add_global_condition,
+                    ..c.unet.clone()
+                },
             );
             let timesteps = 1000;
             let schedule = Schedule::cosine(timesteps);
@@ -466,6 +505,7 @@ fn main() -> Result<()> {
             ldm_opts.batch = ldm_batch;
             ldm_opts.lr = ldm_lr;
             ldm_opts.warmup = ldm_opts.warmup.min(ldm_steps / 5);
+            ldm_opts.first_pair_fraction = first_pair_fraction;
             ldm_opts.prediction = match (&init_config, prediction) {
                 (Some(c), _) => c.prediction,
                 (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,
@@ -525,8 +565,25 @@ fn main() -> Result<()> {
                 stride: eval_stride,
                 grid_rows: 4,
             };
-            for (name, report) in evaluate_tests(&model, &ds, &sp, &train, opts, &out, "eval-")? {
-                config.training["test_metrics"][name] = serde_json::to_value(&report)?;
+            let control = match &control {
+                Some(dir) => load_control_for_readout(dir)?,
+                None => None,
+            };
+            let tests = evaluate_tests(
+                &model,
+                control.as_ref(),
+                &ds,
+                &sp,
+                &train,
+                opts,
+                &out,
+                "eval-",
+            )?;
+            for (name, report, readout) in tests {
+                config.training["test_metrics"][name.as_str()] = serde_json::to_value(&report)?;
+                if let Some(r) = readout {
+                    config.training["goal_readout"][name.as_str()] = r;
+                }
             }
             config.training["test_eval_stride"] = serde_json::json!(eval_stride);
             config.training["total_seconds"] = serde_json::json!(t_all.elapsed().as_secs_f64());
@@ -584,8 +641,10 @@ fn main() -> Result<()> {
             stride,
             out,
             record,
+            control,
         } => {
             let model = PhyLdm::load(&weights, &Device::Cpu)?;
+            let control = load_control_for_readout(control.as_deref().unwrap_or(&weights))?;
             let mut config = model.config.clone();
             let (w, h) = (model.config.image_width, model.config.image_height);
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
@@ -598,8 +657,12 @@ fn main() -> Result<()> {
                 stride,
                 grid_rows: 4,
             };
-            for (name, report) in evaluate_tests(&model, &ds, &sp, &train, opts, &out, "")? {
-                config.training["test_metrics"][name] = serde_json::to_value(&report)?;
+            let tests = evaluate_tests(&model, control.as_ref(), &ds, &sp, &train, opts, &out, "")?;
+            for (name, report, readout) in tests {
+                config.training["test_metrics"][name.as_str()] = serde_json::to_value(&report)?;
+                if let Some(r) = readout {
+                    config.training["goal_readout"][name.as_str()] = r;
+                }
             }
             if record {
                 config.training["test_eval_stride"] = serde_json::json!(stride);
@@ -618,18 +681,37 @@ fn main() -> Result<()> {
     Ok(())
 }
 
+/// The servo's E_p in `dir` for the goal readout, or `None` (with a
+/// message) when `dir` has no `control.json`.
+fn load_control_for_readout(dir: &Path) -> Result<Option<ControlModel>> {
+    if !dir
+        .join(phytac_models::control::CONTROL_CONFIG_FILE)
+        .exists()
+    {
+        println!(
+            "no E_p in {}: the goal readout through the servo's encoder is skipped",
+            dir.display()
+        );
+        return Ok(None);
+    }
+    Ok(Some(ControlModel::load(dir, &Device::Cpu)?))
+}
+
 /// Evaluates every non-empty test set of a split, printing its table and
 /// writing its files to `out/<prefix><name>`; the mean training x_s is the
-/// trivial baseline.
+/// trivial baseline. With `control`, also how the first-contact goals read
+/// through the servo's E_p (`readout.md`, and the JSON value returned).
+#[allow(clippy::too_many_arguments)]
 fn evaluate_tests(
     model: &PhyLdm,
+    control: Option<&ControlModel>,
     ds: &Dataset,
     sp: &Split,
     train: &TensorSet,
     opts: EvalOptions,
     out: &Path,
     prefix: &str,
-) -> Result<Vec<(String, EvalReport)>> {
+) -> Result<Vec<(String, EvalReport, Option<serde_json::Value>)>> {
     let (w, h) = (model.config.image_width, model.config.image_height);
     let mean_x_s = mean_target(train);
     let mut reports = Vec::new();
@@ -643,8 +725,21 @@ fn evaluate_tests(
             test_idx.len(),
             markdown(&report)
         );
-        write_eval(&out.join(format!("{prefix}{name}")), &report, &grid)?;
-        reports.push((name.clone(), report));
+        let dir = out.join(format!("{prefix}{name}"));
+        write_eval(&dir, &report, &grid)?;
+        let readout = match control {
+            Some(ctl) => {
+                let pb = bar(&format!("E_p {name}"));
+                let (all, per_cat) = goal_readout(model, ctl, &test, opts.steps, &pb)?;
+                pb.finish();
+                let md = readout_markdown(&all, &per_cat);
+                println!("first-contact goals through E_p, test set {name}:\n{md}");
+                std::fs::write(dir.join("readout.md"), &md)?;
+                Some(serde_json::json!({ "overall": all, "per_category": per_cat }))
+            }
+            None => None,
+        };
+        reports.push((name.clone(), report, readout));
     }
     Ok(reports)
 }
@@ -721,6 +816,7 @@ fn d_plot(title: &str, tracks: &[TrackMonotonicity], best: impl Fn(&str) -> Opti
     .to_svg()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn control(
     data: &Path,
     real: Option<&Path>,
@@ -728,8 +824,10 @@ fn control(
     report: &Path,
     split_args: &SplitArgs,
     resolution: &str,
-    steps: usize,
+    opts: ControlTrainOptions,
+    goal_model: Option<&Path>,
 ) -> Result<()> {
+    let steps = opts.steps;
     let t_all = Instant::now();
     let (w, h) = parse_resolution(resolution)?;
     let ds = Dataset::open(data).with_context(|| format!("opening {}", data.display()))?;
@@ -743,12 +841,38 @@ fn control(
         train.images.len(),
         t.elapsed().as_secs_f64()
     );
-    let opts = ControlTrainOptions {
-        steps,
-        ..Default::default()
+    let decoded = match goal_model {
+        Some(dir) => {
+            let ldm = PhyLdm::load(dir, &Device::Cpu)?;
+            if (ldm.config.image_width, ldm.config.image_height) != (w, h) {
+                bail!(
+                    "{}: the goal model is {}x{}, E_p's resolution is {w}x{h}",
+                    dir.display(),
+                    ldm.config.image_width,
+                    ldm.config.image_height
+                );
+            }
+            let t = Instant::now();
+            let pb = bar("VAE D(E(x))");
+            pb.set_length(train.images.len() as u64);
+            let mut out = Vec::with_capacity(train.images.len());
+            for chunk in train.images.chunks(64) {
+                out.extend(ldm.reconstruct(&chunk.iter().collect::<Vec<_>>())?);
+                pb.inc(chunk.len() as u64);
+            }
+            pb.finish();
+            println!(
+                "{} frames through the VAE of {} in {:.1} s",
+                out.len(),
+                dir.display(),
+                t.elapsed().as_secs_f64()
+            );
+            Some(out)
+        }
+        None => None,
     };
     let pb = bar("E_p");
-    let (mut model, varmap, losses) = train_control(&train, &opts, &pb)?;
+    let (mut model, varmap, losses) = train_control(&train, decoded.as_deref(), &opts, &pb)?;
     pb.finish();
     let z = encode_all(&model, &train)?;
     let id = identify(&model, &train, &z)?;
@@ -765,8 +889,18 @@ fn control(
     model.config.a0 = id.a.transpose().as_slice().to_vec();
     model.config.b0 = id.b.as_slice().to_vec();
     std::fs::create_dir_all(report).with_context(|| format!("creating {}", report.display()))?;
+    let decoded_note = match goal_model {
+        Some(dir) => format!(
+            " A share {} of each batch was shown through the VAE of {} (D(E(x)), the decoder every goal passes), with the frame's own targets.",
+            opts.decoded_fraction,
+            dir.display()
+        ),
+        None => String::new(),
+    };
+    model.config.training["goal_model"] =
+        serde_json::json!(goal_model.map(|d| d.display().to_string()));
     let mut md = format!(
-        "# Control encoder E_p\n\nTrained on {} frames of {} tracks ({}), {} steps in {:.0} s. One-step fit of e_{{c+1}} = A·e_c + B·Δu_c on {} transitions: residual RMS {:.4} (A = I, B = 0 gives {:.4}).\n\nSpearman ρ between the distance to the best frame and D (frames from first contact to slip). The simulator's protocol closes past the goal force, settles, lifts, then opens until slip, and its best frame lies in that release: the closing phase passes the same force earlier, so there the distance in frames is not a distance in state and ρ over |F − F_best| is the measure. The real trials close once and reopen around their best frame, so ρ over frames is.\n\n",
+        "# Control encoder E_p\n\nTrained on {} frames of {} tracks ({}), {} steps in {:.0} s.{decoded_note} One-step fit of e_{{c+1}} = A·e_c + B·Δu_c on {} transitions: residual RMS {:.4} (A = I, B = 0 gives {:.4}).\n\nSpearman ρ between the distance to the best frame and D (frames from first contact to slip). The simulator's protocol closes past the goal force, settles, lifts, then opens until slip, and its best frame lies in that release: the closing phase passes the same force earlier, so there the distance in frames is not a distance in state and ρ over |F − F_best| is the measure. The real trials close once and reopen around their best frame, so ρ over frames is.\n\n",
         train.images.len(),
         train.tracks.len(),
         sp.description,

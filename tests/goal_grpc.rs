@@ -227,6 +227,16 @@ async fn bad_goal_inputs_are_invalid_argument_and_the_server_keeps_serving() -> 
                 });
             }),
         ),
+        (
+            "session_options.max_force_ratio",
+            Box::new(|r| {
+                r.open_session = true;
+                r.session_options = Some(pb::ServoOptions {
+                    max_force_ratio: Some(0.5),
+                    ..Default::default()
+                });
+            }),
+        ),
     ];
     for (field, mutate) in cases {
         let mut req = good_request();

@@ -24,6 +24,8 @@ pub struct SessionOptions {
     pub max_step_mm: f64,
     /// Largest closure past first contact, mm.
     pub max_closure_mm: f64,
+    /// Closing stops at this multiple of the goal's estimated force.
+    pub max_force_ratio: f64,
 }
 
 impl Default for SessionOptions {
@@ -33,6 +35,7 @@ impl Default for SessionOptions {
             hold_window: 5,
             max_step_mm: 0.2,
             max_closure_mm: 6.0,
+            max_force_ratio: 1.25,
         }
     }
 }

@@ -413,6 +413,15 @@ pub fn session_options(
         hold_window,
         max_step_mm: positive(o.max_step_mm, "max_step_mm", d.max_step_mm)?,
         max_closure_mm: positive(o.max_closure_mm, "max_closure_mm", d.max_closure_mm)?,
+        max_force_ratio: match o.max_force_ratio {
+            None => d.max_force_ratio,
+            Some(x) if x.is_finite() && x >= 1.0 => x,
+            Some(x) => {
+                return Err(Status::invalid_argument(format!(
+                    "{field}.max_force_ratio: {x} (must be finite and >= 1)"
+                )))
+            }
+        },
     })
 }
 

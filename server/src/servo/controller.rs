@@ -47,6 +47,9 @@ pub struct ControllerConfig {
     pub divergence_factor: f64,
     /// Frames before the divergence check applies.
     pub divergence_frames: u64,
+    /// Estimated normal force at or above which the servo no longer
+    /// closes, N (infinite: no limit). Sessions set it from the goal.
+    pub force_limit_n: f64,
     /// State weight Q = q·I and input weight R = r·I of J.
     pub q: f64,
     /// Input weight.
@@ -66,6 +69,7 @@ impl Default for ControllerConfig {
             contact_loss_frames: 3,
             divergence_factor: 3.0,
             divergence_frames: 20,
+            force_limit_n: f64::INFINITY,
             q: 1.0,
             r: 0.1,
         }
@@ -212,6 +216,11 @@ impl Controller {
             -(&self.k * e)[(0, 0)]
         };
         du = du.clamp(-self.config.max_step_mm, self.config.max_step_mm);
+        // A goal this contact cannot reproduce must not be chased by
+        // squeezing ever harder.
+        if force_n >= self.config.force_limit_n {
+            du = du.max(0.0);
+        }
         // Closure past first contact after this step must stay in bounds.
         if let Some(contact) = contact {
             let closure_after = contact - (feedback_mm + du);
@@ -342,6 +351,24 @@ mod tests {
         // Never commanded past the bound: the sum of closing steps ≤ 0.5 mm.
         let closed: f64 = -cmds.iter().map(|c| c.delta_u_mm).sum::<f64>();
         assert!(closed <= 0.5 + 1e-9, "closed {closed} mm");
+    }
+
+    #[test]
+    fn the_force_limit_stops_closing_but_not_opening() {
+        let (a, b) = plant();
+        let cfg = ControllerConfig {
+            force_limit_n: 2.0,
+            ..ControllerConfig::default()
+        };
+        let mut ctrl = Controller::new(&a, &b, cfg, RlsConfig::default()).expect("gain");
+        let e = DVector::from_vec(vec![1.0, 0.5]);
+        let below = ctrl.step(&e, 50.0, 1.0);
+        assert!(below.delta_u_mm < 0.0, "closes below the limit: {below:?}");
+        let at = ctrl.step(&e, 50.0, 2.0);
+        assert_eq!(at.delta_u_mm, 0.0, "{at:?}");
+        assert_eq!(at.mode, Mode::Servo);
+        let opening = ctrl.step(&(-&e), 50.0, 3.0);
+        assert!(opening.delta_u_mm > 0.0, "may still open: {opening:?}");
     }
 
     #[test]

@@ -64,6 +64,7 @@ impl ServoState {
             hold_window: options.hold_window,
             max_step_mm: options.max_step_mm,
             max_closure_mm: options.max_closure_mm,
+            force_limit_n: options.max_force_ratio * model.force_n(&goal_latent),
             ..ControllerConfig::default()
         };
         let controller = Controller::new(

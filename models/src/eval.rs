@@ -161,6 +161,33 @@ pub struct EvalOptions {
     pub grid_rows: usize,
 }
 
+/// Image `i` of a set as an [`RgbImage`].
+fn set_image(set: &TensorSet, i: usize) -> RgbImage {
+    RgbImage {
+        width: set.width as u32,
+        height: set.height as u32,
+        data: set.images[i].clone(),
+    }
+}
+
+/// The goal queries of some pairs, seeded by pair index.
+fn goal_inputs(set: &TensorSet, pairs: &[usize]) -> Vec<GoalInput> {
+    pairs
+        .iter()
+        .map(|&p| {
+            let pr = &set.pairs[p];
+            GoalInput {
+                first_contact: set_image(set, pr.x_c),
+                contact_depth: set_image(set, pr.depth),
+                mass_g: pr.mass_g,
+                texture: pr.texture.clone(),
+                command_mm: pr.command_mm,
+                seed: p as u64,
+            }
+        })
+        .collect()
+}
+
 /// Evaluates `model` on the pairs of `test` picked by `opts.stride`.
 /// Returns the report and, per category, up to `opts.grid_rows` rows for
 /// the picture (the first picked frame of different trajectories).
@@ -180,32 +207,14 @@ pub fn evaluate(
     let t0 = std::time::Instant::now();
     let picked: Vec<usize> = (0..test.pairs.len()).step_by(stride.max(1)).collect();
     progress.set_length(picked.len() as u64);
-    let (w, h) = (test.width as u32, test.height as u32);
-    let img = |i: usize| RgbImage {
-        width: w,
-        height: h,
-        data: test.images[i].clone(),
-    };
+    let img = |i: usize| set_image(test, i);
     let mean_planar = PlanarImage::from_rgb8(test.width, test.height, &mean_x_s.data);
     let mut overall = Accumulator::default();
     let mut per_cat: BTreeMap<String, Accumulator> = BTreeMap::new();
     let mut grid: Vec<GridRow> = Vec::new();
     let mut grid_count: BTreeMap<String, usize> = BTreeMap::new();
     for chunk in picked.chunks(batch.max(1)) {
-        let inputs: Vec<GoalInput> = chunk
-            .iter()
-            .map(|&p| {
-                let pr = &test.pairs[p];
-                GoalInput {
-                    first_contact: img(pr.x_c),
-                    contact_depth: img(pr.depth),
-                    mass_g: pr.mass_g,
-                    texture: pr.texture.clone(),
-                    command_mm: pr.command_mm,
-                    seed: p as u64,
-                }
-            })
-            .collect();
+        let inputs = goal_inputs(test, chunk);
         let outs = model.predict(&inputs, steps)?;
         let targets: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
         let recon = model.reconstruct(&targets.iter().collect::<Vec<_>>())?;
@@ -381,28 +390,10 @@ pub fn goal_readout(
 ) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
     let firsts = first_contact_pairs(test);
     progress.set_length(firsts.len() as u64);
-    let (w, h) = (test.width as u32, test.height as u32);
-    let img = |i: usize| RgbImage {
-        width: w,
-        height: h,
-        data: test.images[i].clone(),
-    };
+    let img = |i: usize| set_image(test, i);
     let mut rows: Vec<ReadoutRow> = Vec::new();
     for chunk in firsts.chunks(16) {
-        let inputs: Vec<GoalInput> = chunk
-            .iter()
-            .map(|&p| {
-                let pr = &test.pairs[p];
-                GoalInput {
-                    first_contact: img(pr.x_c),
-                    contact_depth: img(pr.depth),
-                    mass_g: pr.mass_g,
-                    texture: pr.texture.clone(),
-                    command_mm: pr.command_mm,
-                    seed: p as u64,
-                }
-            })
-            .collect();
+        let inputs = goal_inputs(test, chunk);
         let goals = model.predict(&inputs, steps)?;
         let truths: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
         let recon = model.reconstruct(&truths.iter().collect::<Vec<_>>())?;

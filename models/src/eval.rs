@@ -366,18 +366,6 @@ pub struct GoalReadout {
     pub vae_median_d: f64,
 }
 
-/// Indices of the pairs whose x_c is the earliest frame of its trajectory.
-pub fn first_contact_pairs(set: &TensorSet) -> Vec<usize> {
-    let mut earliest: BTreeMap<(usize, usize), usize> = BTreeMap::new();
-    for (i, p) in set.pairs.iter().enumerate() {
-        let e = earliest.entry((p.trial, p.finger)).or_insert(i);
-        if p.frame < set.pairs[*e].frame {
-            *e = i;
-        }
-    }
-    earliest.into_values().collect()
-}
-
 /// [`GoalReadout`] overall and per category, predicting with `steps` DDIM
 /// steps and seed = pair index. Cost: one goal per test trajectory (about
 /// 0.2 s each on two cores at 20 steps) and four E_p passes.
@@ -388,7 +376,7 @@ pub fn goal_readout(
     steps: usize,
     progress: &ProgressBar,
 ) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
-    let firsts = first_contact_pairs(test);
+    let firsts = test.first_contact_pairs();
     progress.set_length(firsts.len() as u64);
     let img = |i: usize| set_image(test, i);
     let mut rows: Vec<ReadoutRow> = Vec::new();

@@ -95,6 +95,21 @@ pub fn load_resized(path: &Path, width: u32, height: u32) -> Result<RgbImage, Te
 }
 
 impl TensorSet {
+    /// Indices of the pairs whose x_c is the earliest frame of its
+    /// trajectory (trial and finger): the first-contact queries. O(pairs).
+    pub fn first_contact_pairs(&self) -> Vec<usize> {
+        let mut earliest: HashMap<(usize, usize), usize> = HashMap::new();
+        for (i, p) in self.pairs.iter().enumerate() {
+            let e = earliest.entry((p.trial, p.finger)).or_insert(i);
+            if p.frame < self.pairs[*e].frame {
+                *e = i;
+            }
+        }
+        let mut v: Vec<usize> = earliest.into_values().collect();
+        v.sort_unstable();
+        v
+    }
+
     /// Decodes the pairs of `trials` (indices into `ds.trials`) at
     /// `width × height`, in parallel. Each distinct file is decoded once.
     pub fn load(
@@ -212,4 +227,45 @@ pub fn tensor_to_rgb_batch(t: &Tensor) -> CandleResult<Vec<RgbImage>> {
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pair(trial: usize, finger: usize, frame: u32) -> PairRef {
+        PairRef {
+            trial,
+            finger,
+            frame,
+            x_c: 0,
+            x_s: 0,
+            depth: 0,
+            mass_g: 1.0,
+            texture: String::new(),
+            command_mm: None,
+            category: String::new(),
+            object: String::new(),
+        }
+    }
+
+    #[test]
+    fn first_contact_pairs_are_the_earliest_frame_of_each_finger_trial() {
+        let set = TensorSet {
+            width: 1,
+            height: 1,
+            images: Vec::new(),
+            is_depth: Vec::new(),
+            // Out of order within a trajectory, and two fingers of trial 0.
+            pairs: vec![
+                pair(0, 0, 7),
+                pair(0, 0, 5),
+                pair(0, 1, 5),
+                pair(0, 0, 9),
+                pair(3, 0, 12),
+                pair(0, 1, 6),
+            ],
+        };
+        assert_eq!(set.first_contact_pairs(), vec![1, 2, 4]);
+    }
 }

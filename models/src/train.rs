@@ -499,7 +499,7 @@ pub fn train_ldm(
     let t0 = Instant::now();
     let mut losses = Vec::new();
     let dims = latents.dims().to_vec();
-    let firsts = crate::eval::first_contact_pairs(set);
+    let firsts = set.first_contact_pairs();
     for step in start..opts.steps {
         let mut rng = step_rng(opts.seed, step);
         let pairs: Vec<usize> = (0..opts.batch)

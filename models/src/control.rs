@@ -449,7 +449,7 @@ fn conv_s2_any(l: &FastConv, x: &[f32], h: usize, w: usize, y: &mut [f32]) {
 }
 
 /// x·σ(x) over a slice with [`exp_approx`], which vectorises where libm's
-/// `exp` does not (it was a third of the frame's time).
+/// scalar `exp` does not (one call per activation, ~11k a frame).
 #[inline(always)]
 fn silu_in_place(v: &mut [f32]) {
     for o in v.iter_mut() {
@@ -457,8 +457,8 @@ fn silu_in_place(v: &mut [f32]) {
     }
 }
 
-/// e^x for f32 to about 2 ulp on [-87, 88] (clamped outside, where SiLU is
-/// 0 or x anyway): x = n·ln2 + r with |r| ≤ ln2/2, e^r by a degree-6
+/// e^x for f32 within 5e-7 relative on [-87, 88] (a test holds it to libm;
+/// clamped outside, where SiLU is 0 or x anyway): x = n·ln2 + r with |r| ≤ ln2/2, e^r by a degree-6
 /// polynomial, 2^n through the exponent bits. Branch-free, so a loop over
 /// it vectorises.
 #[inline(always)]

@@ -482,7 +482,7 @@ pub fn train_ldm(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, init, &["cond_proj."])?;
+    load_init(&mut varmap, init, &[crate::unet::GLOBAL_CONDITION_VARS])?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {

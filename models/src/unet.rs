@@ -38,6 +38,10 @@ pub struct UNetConfig {
     pub global_condition: bool,
 }
 
+/// Variable prefix of the global condition path: the variables a U-Net
+/// trained without it lacks.
+pub const GLOBAL_CONDITION_VARS: &str = "cond_proj.";
+
 /// The label every texture outside the vocabulary maps to.
 pub const UNKNOWN_TEXTURE: &str = "<unk>";
 
@@ -235,7 +239,7 @@ impl UNet {
         // Zero-initialised, so adding the path to trained weights starts
         // from the same function.
         let cond_proj = if config.global_condition {
-            let vbc = vb.pp("cond_proj");
+            let vbc = vb.pp(GLOBAL_CONDITION_VARS.trim_end_matches('.'));
             let n_tokens = ConditionEmbedder::TOKENS;
             Some(Linear::new(
                 vbc.get_with_hints(

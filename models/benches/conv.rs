@@ -25,6 +25,12 @@ fn median_ms(mut f: impl FnMut(), reps: usize) -> f64 {
 }
 
 fn main() -> candle_core::Result<()> {
+    phytac_models::compute::pin_thread_count();
+    phytac_models::compute::run(run)
+}
+
+/// The benchmark, on a worker of the compute pool (as the library runs).
+fn run() -> candle_core::Result<()> {
     let dev = Device::Cpu;
     // (name, c_in, c_out, k, stride, h, w)
     let shapes = [

@@ -33,6 +33,12 @@ fn median_ms(
 }
 
 fn main() -> candle_core::Result<()> {
+    phytac_models::compute::pin_thread_count();
+    phytac_models::compute::run(run)
+}
+
+/// The benchmark, on a worker of the compute pool (as the library runs).
+fn run() -> candle_core::Result<()> {
     let quick = std::env::args().any(|a| a == "quick");
     let reps = if quick { 3 } else { 9 };
     let dev = Device::Cpu;

@@ -33,6 +33,8 @@ use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+
+use crate::fastmath::exp_approx;
 use serde::{Deserialize, Serialize};
 
 use crate::conv::{Conv2d, ConvConfig};
@@ -455,25 +457,6 @@ fn silu_in_place(v: &mut [f32]) {
     for o in v.iter_mut() {
         *o /= 1.0 + exp_approx(-*o);
     }
-}
-
-/// e^x for f32 within 5e-7 relative on [-87, 88] (a test holds it to libm;
-/// clamped outside, where SiLU is 0 or x anyway): x = n·ln2 + r with |r| ≤ ln2/2, e^r by a degree-6
-/// polynomial, 2^n through the exponent bits. Branch-free, so a loop over
-/// it vectorises.
-#[inline(always)]
-fn exp_approx(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E).round();
-    // ln 2 in two parts (Cody–Waite), so r keeps its precision.
-    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.666_666_7e-1
-                    + r * (4.166_666_8e-2 + r * (8.333_334e-3 + r * 1.388_889e-3)))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
-    p * scale
 }
 
 /// The loaded encoder with its config. Immutable: share behind an `Arc`.
@@ -1169,27 +1152,5 @@ mod tests {
             .check(Path::new("control.json"))
             .map_err(|e| e.to_string());
         assert!(err.is_err_and(|e| e.contains("b0 has 2 values")));
-    }
-}
-
-#[cfg(test)]
-mod fast_math_tests {
-    use super::exp_approx;
-
-    #[test]
-    fn exp_approx_matches_libm_to_float_precision() {
-        let mut worst = 0f64;
-        let mut x = -87.0f32;
-        while x < 88.0 {
-            let exact = f64::from(x).exp();
-            let rel = ((f64::from(exp_approx(x)) - exact) / exact).abs();
-            worst = worst.max(rel);
-            x += 0.0137;
-        }
-        // f32 carries 6e-8 relative; a few ulp of rounding are expected.
-        assert!(worst < 5e-7, "worst relative error {worst:e}");
-        assert_eq!(exp_approx(0.0), 1.0);
-        assert!(exp_approx(-1000.0) > 0.0 && exp_approx(-1000.0) < 1e-37);
-        assert!(exp_approx(1000.0).is_finite());
     }
 }

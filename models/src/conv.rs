@@ -158,14 +158,8 @@ fn gemm_into<T: Float>(
     rhs: &[T],
     rhs_strides: (isize, isize),
 ) {
-    let threads = candle_core::utils::get_num_threads();
-    let parallelism = if threads > 1 {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
     gemm_with(
-        parallelism,
+        gemm_parallelism(),
         m,
         n,
         k,
@@ -176,6 +170,14 @@ fn gemm_into<T: Float>(
         rhs,
         rhs_strides,
     );
+}
+
+/// The GEMM's parallelism on the compute threads.
+fn gemm_parallelism() -> gemm::Parallelism {
+    match crate::compute::threads() {
+        1 => gemm::Parallelism::None,
+        t => gemm::Parallelism::Rayon(t),
+    }
 }
 
 /// [`gemm_into`] with an explicit parallelism.
@@ -351,7 +353,7 @@ fn im2col_rows<T: Float>(x: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
 const BLOCK: usize = 512;
 
 fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
-    let (k, n, bn) = (g.k(), g.n(), g.batch * g.n());
+    let (k, n) = (g.k(), g.n());
     if g.pointwise() {
         // The columns are the input itself: per sample Y_b = W · X_b,
         // straight into [B, C_out, N] (measured 1.6 ms against 2.9 ms through
@@ -372,43 +374,42 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         }
         return y;
     }
-    // Wᵀ [K, C_out], contiguous: the GEMM's rhs runs fastest so.
-    let mut w_t = vec![T::zero(); k * g.c_out];
-    for c in 0..g.c_out {
-        for kk in 0..k {
-            w_t[kk * g.c_out + c] = w[c * k + kk];
-        }
-    }
-    let mut y_t = vec![T::zero(); bn * g.c_out];
-    // Blocks in parallel, each im2col + a single-threaded GEMM on one core.
-    y_t.par_chunks_mut(BLOCK * g.c_out)
-        .enumerate()
-        .for_each(|(blk, y_blk)| {
-            let rows = y_blk.len() / g.c_out;
+    // Each sample's output [C_out, N] is written in place, the GEMM's
+    // destination read column-major (position fastest), and W is read as
+    // Wᵀ [K, C_out] through its strides: no transposed copy of either.
+    let sample_out = g.c_out * n;
+    let mut y = vec![T::zero(); g.batch * sample_out];
+    let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
+        for first in (0..n).step_by(BLOCK) {
+            let rows = BLOCK.min(n - first);
             T::with_scratch(rows * k, |cols: &mut [T]| {
-                im2col_rows(x, g, blk * BLOCK, cols);
+                im2col_rows(x, g, b * n + first, cols);
                 gemm_with(
-                    gemm::Parallelism::None,
+                    parallelism,
                     rows,
                     g.c_out,
                     k,
-                    y_blk,
-                    (g.c_out as isize, 1),
+                    &mut y_b[first..],
+                    (1, n as isize),
                     cols,
                     (k as isize, 1),
-                    &w_t,
-                    (g.c_out as isize, 1),
+                    w,
+                    (1, k as isize),
                 );
             });
-        });
-    // [B·N, C_out] → [B, C_out, N].
-    let mut y = vec![T::zero(); bn * g.c_out];
-    y.par_chunks_mut(n).enumerate().for_each(|(row, out)| {
-        let (b, c) = (row / g.c_out, row % g.c_out);
-        for (i, o) in out.iter_mut().enumerate() {
-            *o = y_t[(b * n + i) * g.c_out + c];
         }
-    });
+    };
+    if g.batch >= crate::compute::threads() {
+        // Samples in parallel, each im2col + single-threaded GEMMs on one core.
+        y.par_chunks_mut(sample_out)
+            .enumerate()
+            .for_each(|(b, y_b)| one_sample(b, y_b, gemm::Parallelism::None));
+    } else {
+        let parallelism = gemm_parallelism();
+        for (b, y_b) in y.chunks_mut(sample_out).enumerate() {
+            one_sample(b, y_b, parallelism);
+        }
+    }
     y
 }
 

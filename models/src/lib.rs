@@ -10,15 +10,19 @@
 //!   prediction);
 //! - [`train`], [`optim`]: resumable training with AdamW and EMA;
 //! - [`metrics`]: MAE, RMSE, PSNR and scikit-image-compatible SSIM;
+//! - [`compute`]: the thread pool every network runs on;
 //! - [`dataset`], [`tensors`], [`image`]: the on-disk data set format (real
 //!   and simulated), its in-memory form at model resolution, PNG coding and
 //!   resizing.
 
+pub mod act;
+pub mod compute;
 pub mod control;
 pub mod conv;
 pub mod dataset;
 pub mod ddim;
 pub mod eval;
+pub mod fastmath;
 pub mod image;
 pub mod metrics;
 pub mod nn;

@@ -2,11 +2,12 @@
 //! attention with a backward through every op, resampling, time embedding.
 //!
 //! Every block is built only from ops that record a backward in candle
-//! (`ops::softmax`, `layer_norm_slow`, the fused group norm of
-//! [`crate::norm`], the GEMM convolution of [`crate::conv`]): candle's fused
-//! `softmax_last_dim` and fast layer norm silently drop gradients.
+//! (`layer_norm_slow`, the fused GELU and softmax of [`crate::act`], the
+//! fused group norm of [`crate::norm`], the GEMM convolution of
+//! [`crate::conv`]): candle's fused `softmax_last_dim` and fast layer norm
+//! silently drop gradients.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::conv::{Conv2d, ConvConfig};
@@ -201,7 +202,7 @@ impl Attention {
         let v = self.split_heads(&self.v.forward(ctx)?)?;
         let scale = 1.0 / ((c / self.heads) as f64).sqrt();
         let att = (q.matmul(&k.t()?)? * scale)?;
-        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let att = crate::act::softmax_last_dim(&att)?;
         let y = att.matmul(&v)?;
         let y = y
             .reshape((b, self.heads, n, c / self.heads))?
@@ -258,9 +259,9 @@ impl SpatialTransformer {
         let t = self.proj_in.forward(&t)?;
         let t = (&t + self.self_attn.forward(&self.ln1.forward(&t)?, None)?)?;
         let t = (&t + self.cross_attn.forward(&self.ln2.forward(&t)?, Some(ctx))?)?;
-        let ff = self
-            .ff2
-            .forward(&self.ff1.forward(&self.ln3.forward(&t)?)?.gelu()?)?;
+        let ff = self.ff2.forward(&crate::act::gelu(
+            &self.ff1.forward(&self.ln3.forward(&t)?)?,
+        )?)?;
         let t = self.proj_out.forward(&(t + ff)?)?;
         let t = t.transpose(1, 2)?.reshape((b, c, h, w))?;
         x + t

@@ -347,6 +347,15 @@ impl PhyLdm {
         inputs: &[GoalInput],
         steps: usize,
     ) -> Result<Vec<GoalOutput>, ModelError> {
+        crate::compute::run(|| self.predict_on_this_thread(inputs, steps))
+    }
+
+    /// [`Self::predict`] on the calling thread.
+    fn predict_on_this_thread(
+        &self,
+        inputs: &[GoalInput],
+        steps: usize,
+    ) -> Result<Vec<GoalOutput>, ModelError> {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }

@@ -8,7 +8,9 @@ use phytac_models::conv::{conv2d, Conv2d, ConvConfig};
 /// (batch, c_in, h, w, c_out, kernel, stride, padding)
 type ConvShape = (usize, usize, usize, usize, usize, usize, usize, usize);
 
-const SHAPES: [ConvShape; 8] = [
+/// The last two have more output positions per sample than one forward
+/// block (512), at batch 1 and 2.
+const SHAPES: [ConvShape; 10] = [
     (1, 3, 7, 9, 4, 3, 1, 1),
     (2, 5, 8, 8, 6, 1, 1, 0),
     (3, 4, 9, 7, 5, 3, 2, 1),
@@ -17,6 +19,8 @@ const SHAPES: [ConvShape; 8] = [
     (4, 2, 6, 6, 3, 3, 1, 0),
     (2, 16, 16, 28, 32, 3, 1, 1),
     (1, 7, 13, 5, 3, 5, 1, 2),
+    (1, 3, 30, 40, 4, 3, 1, 1),
+    (2, 3, 24, 45, 5, 3, 1, 1),
 ];
 
 fn rel_err(a: &Tensor, b: &Tensor) -> f32 {

@@ -342,7 +342,14 @@ fn split(ds: &Dataset, args: &SplitArgs) -> Result<Split> {
 }
 
 fn main() -> Result<()> {
+    phytac_models::compute::pin_thread_count();
     let cli = Cli::parse();
+    // Every command is network work: run it on a compute worker, so the
+    // parallel ops inside split in place.
+    phytac_models::compute::run(|| dispatch(cli))
+}
+
+fn dispatch(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Control {
             data,

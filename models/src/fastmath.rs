@@ -1,0 +1,73 @@
+//! Branch-free f32 math that vectorises where libm's scalar calls do not:
+//! the activations and normalisations of every network call these once per
+//! element.
+
+/// e^x for f32 within 5e-7 relative on [-87, 88] (a test holds it to libm),
+/// clamped outside that range (so never 0 or ∞): x = n·ln2 + r with
+/// |r| ≤ ln2/2, e^r by a degree-6 polynomial, 2^n through the exponent
+/// bits. Branch-free, so a loop over it vectorises.
+#[inline(always)]
+pub fn exp_approx(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E).round();
+    // ln 2 in two parts (Cody–Waite), so r keeps its precision.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.666_666_7e-1
+                    + r * (4.166_666_8e-2 + r * (8.333_334e-3 + r * 1.388_889e-3)))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// tanh for f32 through [`exp_approx`]: 1 − 2/(e^{2x} + 1), within 1e-6
+/// absolute (a test holds it to libm); exactly ±1 far out.
+#[inline(always)]
+pub fn tanh_approx(x: f32) -> f32 {
+    1.0 - 2.0 / (exp_approx(2.0 * x) + 1.0)
+}
+
+/// The logistic σ(x) = 1/(1 + e^{−x}) through [`exp_approx`].
+#[inline(always)]
+pub fn sigmoid_approx(x: f32) -> f32 {
+    1.0 / (1.0 + exp_approx(-x))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_approx_matches_libm_to_float_precision() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let exact = f64::from(x).exp();
+            let rel = ((f64::from(exp_approx(x)) - exact) / exact).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        // f32 carries 6e-8 relative; a few ulp of rounding are expected.
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_approx(0.0), 1.0);
+        assert!(exp_approx(-1000.0) > 0.0 && exp_approx(-1000.0) < 1e-37);
+        assert!(exp_approx(1000.0).is_finite());
+    }
+
+    #[test]
+    fn tanh_and_sigmoid_match_libm() {
+        let mut worst = (0f64, 0f64);
+        let mut x = -30.0f32;
+        while x < 30.0 {
+            let t = (f64::from(tanh_approx(x)) - f64::from(x).tanh()).abs();
+            let s = (f64::from(sigmoid_approx(x)) - 1.0 / (1.0 + (-f64::from(x)).exp())).abs();
+            worst = (worst.0.max(t), worst.1.max(s));
+            x += 0.0071;
+        }
+        assert!(worst.0 < 1e-6, "tanh worst absolute error {:e}", worst.0);
+        assert!(worst.1 < 1e-6, "sigmoid worst absolute error {:e}", worst.1);
+        assert_eq!(tanh_approx(100.0), 1.0);
+        assert_eq!(tanh_approx(-100.0), -1.0);
+    }
+}

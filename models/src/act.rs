@@ -219,20 +219,70 @@ fn for_rows<T: Send>(out: &mut [T], len: usize, f: impl Fn(usize, &mut [T]) + Sy
     }
 }
 
+/// Lanes of the reductions below: independent partial sums and maxima the
+/// compiler keeps in one vector register, where a single accumulator would
+/// chain every add on the one before.
+const LANES: usize = 8;
+
+/// max of a non-empty slice, in [`LANES`] independent lanes.
+#[inline(always)]
+fn max_lanes<T: ActFloat>(xs: &[T]) -> T {
+    let mut acc = [xs[0]; LANES];
+    let mut chunks = xs.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    let mut m = acc[0];
+    for &v in acc[1..].iter().chain(chunks.remainder()) {
+        m = if v > m { v } else { m };
+    }
+    m
+}
+
+/// Σ a_i·b_i (Σ a_i when `b` is `None`), in [`LANES`] independent lanes.
+#[inline(always)]
+fn sum_lanes<T: ActFloat>(a: &[T], b: Option<&[T]>) -> T {
+    let mut acc = [T::zero(); LANES];
+    let mut tail = T::zero();
+    match b {
+        None => {
+            let mut chunks = a.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (s, &v) in acc.iter_mut().zip(c) {
+                    *s += v;
+                }
+            }
+            for &v in chunks.remainder() {
+                tail += v;
+            }
+        }
+        Some(b) => {
+            let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+            for (x, y) in (&mut ca).zip(&mut cb) {
+                for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
+                    *s += u * v;
+                }
+            }
+            for (&u, &v) in ca.remainder().iter().zip(cb.remainder()) {
+                tail += u * v;
+            }
+        }
+    }
+    acc.iter().fold(tail, |s, &v| s + v)
+}
+
 fn softmax_fwd<T: ActFloat>(x: &[T], len: usize) -> Vec<T> {
     let mut y = vec![T::zero(); x.len()];
     for_rows(&mut y, len, |i, row| {
         let xs = &x[i * len..][..len];
-        let max = xs
-            .iter()
-            .copied()
-            .fold(xs[0], |m, v| if v > m { v } else { m });
-        let mut sum = T::zero();
+        let max = max_lanes(xs);
+        // Separate passes, so the exponentials vectorise.
         for (o, &v) in row.iter_mut().zip(xs) {
             *o = (v - max).exp_k();
-            sum += *o;
         }
-        let inv = T::one() / sum;
+        let inv = T::one() / sum_lanes(row, None);
         for o in row.iter_mut() {
             *o *= inv;
         }
@@ -245,10 +295,7 @@ fn softmax_bwd<T: ActFloat>(y: &[T], dy: &[T], len: usize) -> Vec<T> {
     let mut dx = vec![T::zero(); y.len()];
     for_rows(&mut dx, len, |i, row| {
         let (ys, gs) = (&y[i * len..][..len], &dy[i * len..][..len]);
-        let dot = ys
-            .iter()
-            .zip(gs)
-            .fold(T::zero(), |acc, (&a, &b)| acc + a * b);
+        let dot = sum_lanes(ys, Some(gs));
         for ((o, &a), &g) in row.iter_mut().zip(ys).zip(gs) {
             *o = a * (g - dot);
         }

@@ -13,8 +13,8 @@
 //!
 //! A 1×1, stride-1, unpadded convolution skips im2col: its columns are the
 //! input itself. im2col and col2im run in parallel across rows and planes
-//! (rayon); the GEMMs parallelise themselves. The bias is added with
-//! candle's broadcast add, whose backward is a reduction.
+//! (rayon); the GEMMs parallelise themselves. The bias is its own fused op
+//! ([`add_channel_bias`]).
 //!
 //! Cost: the GEMM's `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops plus two memory
 //! passes over the columns (`C_in·k_h·k_w·B·H_o·W_o` floats of scratch).
@@ -329,7 +329,14 @@ fn im2col_rows<T: Float>(x: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
                     continue;
                 }
                 let src_row = &plane[iy as usize * g.w..][..g.w];
-                if inside_x {
+                if inside_x && g.kw == 3 {
+                    // Three elements: a `copy_from_slice` of a runtime
+                    // length is a memmove call, most of this loop's time.
+                    let s = &src_row[x0 as usize..][..3];
+                    dst[0] = s[0];
+                    dst[1] = s[1];
+                    dst[2] = s[2];
+                } else if inside_x {
                     dst.copy_from_slice(&src_row[x0 as usize..][..g.kw]);
                 } else {
                     for (kx, d) in dst.iter_mut().enumerate() {
@@ -588,6 +595,118 @@ pub fn conv2d(x: &Tensor, w: &Tensor, cfg: ConvConfig) -> Result<Tensor> {
     x.apply_op2(&w, ConvForward(cfg))
 }
 
+/// `y + b` with the bias broadcast over the positions of each channel:
+/// `y` `[B, C, …]`, `b` `[C]` (a convolution's bias) or `[B, C]` (a
+/// per-sample embedding). One contiguous pass forward; backward, dy passes
+/// to `y` untouched and `b` gets its sums over positions (and samples), one
+/// pass. candle's `broadcast_add` reaches the same result through a strided
+/// reduction in its backward, 6 % of a U-Net training step.
+pub fn add_channel_bias(y: &Tensor, b: &Tensor) -> Result<Tensor> {
+    y.contiguous()?.apply_op2(&b.contiguous()?, ChannelBias)
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ChannelBias;
+
+/// (samples, channels, positions per channel, whether the bias is per
+/// sample) of `y` and `b` for [`add_channel_bias`].
+fn bias_geometry(y: &[usize], b: &[usize]) -> Result<(usize, usize, usize, bool)> {
+    if y.len() < 2 {
+        candle_core::bail!("channel bias: input {y:?} has no channel axis");
+    }
+    let (batch, c) = (y[0], y[1]);
+    let n = y[2..].iter().product();
+    match b {
+        [bc] if *bc == c => Ok((batch, c, n, false)),
+        [bb, bc] if *bb == batch && *bc == c => Ok((batch, c, n, true)),
+        _ => candle_core::bail!("channel bias: {b:?} is neither [{c}] nor [{batch}, {c}]"),
+    }
+}
+
+fn channel_bias_typed<T: Float>(y: &[T], b: &[T], geo: (usize, usize, usize, bool)) -> Vec<T> {
+    let (_, c, n, per_sample) = geo;
+    let mut out = y.to_vec();
+    for (row, plane) in out.chunks_mut(n.max(1)).enumerate() {
+        let v = if per_sample { b[row] } else { b[row % c] };
+        for o in plane.iter_mut() {
+            *o += v;
+        }
+    }
+    out
+}
+
+fn channel_sum_typed<T: Float>(dy: &[T], geo: (usize, usize, usize, bool)) -> Vec<T> {
+    let (batch, c, n, per_sample) = geo;
+    let mut db = vec![T::zero(); if per_sample { batch * c } else { c }];
+    for (row, plane) in dy.chunks(n.max(1)).enumerate() {
+        let mut s = T::zero();
+        for &v in plane {
+            s += v;
+        }
+        db[if per_sample { row } else { row % c }] += s;
+    }
+    db
+}
+
+impl CustomOp2 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "phytac-channel-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let geo = bias_geometry(l1.dims(), l2.dims())?;
+        let out = run_typed!(channel_bias_typed, s1, l1, "input", s2, l2, "bias", geo);
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        y: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let geo = bias_geometry(y.dims(), b.dims())?;
+        let db = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum(geo))?;
+        Ok((Some(grad.clone()), Some(db.reshape(b.shape())?)))
+    }
+}
+
+/// dY → the bias gradient of [`ChannelBias`].
+#[derive(Debug, Clone, Copy)]
+struct ChannelSum((usize, usize, usize, bool));
+
+impl candle_core::CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "phytac-channel-sum"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (batch, c, _, per_sample) = self.0;
+        let out = match s {
+            CpuStorage::F32(v) => {
+                CpuStorage::F32(channel_sum_typed(contiguous(v, l, "gradient")?, self.0))
+            }
+            CpuStorage::F64(v) => {
+                CpuStorage::F64(channel_sum_typed(contiguous(v, l, "gradient")?, self.0))
+            }
+            _ => candle_core::bail!("channel bias: only f32 and f64 are supported"),
+        };
+        let shape = if per_sample {
+            Shape::from((batch, c))
+        } else {
+            Shape::from(c)
+        };
+        Ok((out, shape))
+    }
+}
+
 /// Forward flops (2 per multiply-add) of `conv2d` on these shapes.
 pub fn conv2d_flops(x_dims: &[usize], w_dims: &[usize], cfg: ConvConfig) -> Result<f64> {
     Ok(Geometry::new(x_dims, w_dims, cfg)?.flops())
@@ -665,7 +784,7 @@ impl Module for Conv2d {
             conv2d(x, &self.weight, self.cfg)?
         };
         match &self.bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            Some(b) => add_channel_bias(&y, b),
             None => Ok(y),
         }
     }

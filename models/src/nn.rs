@@ -2,10 +2,10 @@
 //! attention with a backward through every op, resampling, time embedding.
 //!
 //! Every block is built only from ops that record a backward in candle
-//! (`layer_norm_slow`, the fused GELU and softmax of [`crate::act`], the
-//! fused group norm of [`crate::norm`], the GEMM convolution of
-//! [`crate::conv`]): candle's fused `softmax_last_dim` and fast layer norm
-//! silently drop gradients.
+//! (the fused GELU and softmax of [`crate::act`], the fused group and layer
+//! norms of [`crate::norm`], the GEMM convolution of [`crate::conv`]):
+//! candle's fused `softmax_last_dim` and fast layer norm silently drop
+//! gradients.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
@@ -34,8 +34,7 @@ pub fn linear(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Linear> {
     candle_nn::linear(c_in, c_out, vb)
 }
 
-/// Layer norm over the last dimension through `layer_norm_slow`, whose ops
-/// all have a backward.
+/// Layer norm over the last dimension, fused ([`crate::norm::layer_norm`]).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -54,7 +53,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        crate::norm::layer_norm(x, &self.weight, &self.bias, 1e-5)
     }
 }
 
@@ -100,7 +99,7 @@ impl ResBlock {
         let h = match (&self.emb, emb) {
             (Some(proj), Some(e)) => {
                 let e = proj.forward(&silu(e)?)?;
-                h.broadcast_add(&e.unsqueeze(2)?.unsqueeze(3)?)?
+                crate::conv::add_channel_bias(&h, &e)?
             }
             _ => h,
         };

@@ -1,5 +1,6 @@
-//! Group normalisation with an optional SiLU, fused into one pass forward and
-//! one pass backward (candle custom ops), f32 and f64 on the CPU.
+//! Group normalisation with an optional SiLU, and layer normalisation, each
+//! fused into one pass forward and one pass backward (candle custom ops),
+//! f32 and f64 on the CPU.
 //!
 //! candle-nn's `GroupNorm` is eight primitive ops (mean, subtract, square,
 //! mean, add, sqrt, divide, affine), each a full pass over the activation
@@ -92,8 +93,22 @@ struct GroupNormOp {
     silu: bool,
 }
 
-fn sigmoid(a: f64) -> f64 {
-    1.0 / (1.0 + (-a).exp())
+/// σ(a), through the branch-free f32 exponential when the tensor is f32
+/// (libm's f64 `exp` was most of the forward's time) and libm for f64.
+#[inline(always)]
+fn sigmoid<T: candle_core::WithDType>(a: f64) -> f64 {
+    if T::DTYPE == candle_core::DType::F32 {
+        f64::from(crate::fastmath::sigmoid_approx(a as f32))
+    } else {
+        1.0 / (1.0 + (-a).exp())
+    }
+}
+
+/// Groups per parallel job for groups of `group_len` elements, so a job
+/// has at least 16k elements: the U-Net's groups at batch 1 are a few
+/// hundred, where splitting costs more than it saves.
+fn groups_per_job(group_len: usize) -> usize {
+    (16 * 1024usize).div_ceil(group_len.max(1))
 }
 
 /// (batch, channels, elements per channel) of a contiguous `[B, C, …]`.
@@ -148,6 +163,7 @@ fn forward_typed<T: candle_core::WithDType>(
     let mut out = vec![T::from_f64(0.0); x.len()];
     out.par_chunks_mut(group_len)
         .zip(x.par_chunks(group_len))
+        .with_min_len(groups_per_job(group_len))
         .enumerate()
         .for_each(|(bg, (o, xs))| {
             let g = bg % op.groups;
@@ -160,7 +176,7 @@ fn forward_typed<T: candle_core::WithDType>(
                 let shift = be - mean * scale;
                 for k in ci * hw..(ci + 1) * hw {
                     let a = xs[k].to_f64() * scale + shift;
-                    let y = if op.silu { a * sigmoid(a) } else { a };
+                    let y = if op.silu { a * sigmoid::<T>(a) } else { a };
                     o[k] = T::from_f64(y);
                 }
             }
@@ -187,6 +203,7 @@ fn backward_typed<T: candle_core::WithDType>(
         .par_chunks_mut(group_len)
         .zip(x.par_chunks(group_len))
         .zip(dy.par_chunks(group_len))
+        .with_min_len(groups_per_job(group_len))
         .enumerate()
         .map(|(bg, ((dxs, xs), dys))| {
             let g = bg % op.groups;
@@ -206,7 +223,7 @@ fn backward_typed<T: candle_core::WithDType>(
                     let a = ga * xhat + be;
                     let d = dys[k].to_f64();
                     let da = if op.silu {
-                        let s = sigmoid(a);
+                        let s = sigmoid::<T>(a);
                         d * s * (1.0 + a * (1.0 - s))
                     } else {
                         d
@@ -311,6 +328,193 @@ impl CustomOp3 for GroupNormOp {
             candle_core::DType::F32 => run!(f32),
             candle_core::DType::F64 => run!(f64),
             d => candle_core::bail!("group norm: unsupported dtype {d:?}"),
+        };
+        Ok((Some(dx), Some(dg), Some(db)))
+    }
+}
+
+/// Layer norm over the last dimension, `γ_i · (x_i − μ)/√(σ² + ε) + β_i` per
+/// row, as `candle_nn::ops::layer_norm_slow` computes it, in one pass forward
+/// and one backward (that function is eight recorded ops, and more in its
+/// backward). Statistics accumulate in f64. Cost: O(elements), rows split
+/// over the compute threads when there are more than 32k elements.
+pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &gamma.contiguous()?,
+        &beta.contiguous()?,
+        LayerNormOp { eps },
+    )
+}
+
+#[derive(Debug, Clone, Copy)]
+struct LayerNormOp {
+    eps: f64,
+}
+
+/// Elements per parallel job of the layer norm.
+const LAYER_NORM_JOB: usize = 16 * 1024;
+
+/// Rows per parallel job for rows of `len` (1 row when rows are long).
+fn layer_norm_rows_per_job(len: usize) -> usize {
+    LAYER_NORM_JOB.div_ceil(len.max(1))
+}
+
+fn layer_norm_fwd<T: candle_core::WithDType>(x: &[T], gamma: &[T], beta: &[T], eps: f64) -> Vec<T> {
+    let len = gamma.len();
+    let mut y = vec![T::from_f64(0.0); x.len()];
+    let rows_per_job = layer_norm_rows_per_job(len);
+    let job = |(i, out): (usize, &mut [T])| {
+        let xs = &x[i * rows_per_job * len..][..out.len()];
+        for (o, r) in out.chunks_exact_mut(len).zip(xs.chunks_exact(len)) {
+            let (mean, inv) = stats(r, eps);
+            for ((o, &v), (&g, &b)) in o.iter_mut().zip(r).zip(gamma.iter().zip(beta)) {
+                *o = T::from_f64((v.to_f64() - mean) * inv * g.to_f64() + b.to_f64());
+            }
+        }
+    };
+    if x.len() < 2 * LAYER_NORM_JOB {
+        y.chunks_mut(rows_per_job * len).enumerate().for_each(job);
+    } else {
+        y.par_chunks_mut(rows_per_job * len)
+            .enumerate()
+            .for_each(job);
+    }
+    y
+}
+
+/// Gradients (dx, dγ, dβ): with x̂ the normalised row and g = dy·γ,
+/// dx = (g − mean(g) − x̂·mean(g·x̂))/σ, dγ = Σ_rows dy·x̂, dβ = Σ_rows dy.
+fn layer_norm_bwd<T: candle_core::WithDType>(
+    x: &[T],
+    gamma: &[T],
+    dy: &[T],
+    eps: f64,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let len = gamma.len();
+    let n = len as f64;
+    let mut dx = vec![T::from_f64(0.0); x.len()];
+    let rows_per_job = layer_norm_rows_per_job(len);
+    let job = |(i, out): (usize, &mut [T])| -> (Vec<f64>, Vec<f64>) {
+        let start = i * rows_per_job * len;
+        let (xs, gs) = (&x[start..][..out.len()], &dy[start..][..out.len()]);
+        let mut dgamma = vec![0.0; len];
+        let mut dbeta = vec![0.0; len];
+        for ((o, r), d) in out
+            .chunks_exact_mut(len)
+            .zip(xs.chunks_exact(len))
+            .zip(gs.chunks_exact(len))
+        {
+            let (mean, inv) = stats(r, eps);
+            let (mut sum_g, mut sum_gx) = (0.0, 0.0);
+            for j in 0..len {
+                let xhat = (r[j].to_f64() - mean) * inv;
+                let dyj = d[j].to_f64();
+                dgamma[j] += dyj * xhat;
+                dbeta[j] += dyj;
+                let g = dyj * gamma[j].to_f64();
+                sum_g += g;
+                sum_gx += g * xhat;
+            }
+            let (m1, m2) = (sum_g / n, sum_gx / n);
+            for j in 0..len {
+                let xhat = (r[j].to_f64() - mean) * inv;
+                let g = d[j].to_f64() * gamma[j].to_f64();
+                o[j] = T::from_f64(inv * (g - m1 - xhat * m2));
+            }
+        }
+        (dgamma, dbeta)
+    };
+    let partials: Vec<(Vec<f64>, Vec<f64>)> = if x.len() < 2 * LAYER_NORM_JOB {
+        dx.chunks_mut(rows_per_job * len)
+            .enumerate()
+            .map(job)
+            .collect()
+    } else {
+        dx.par_chunks_mut(rows_per_job * len)
+            .enumerate()
+            .map(job)
+            .collect()
+    };
+    let mut dgamma = vec![0.0f64; len];
+    let mut dbeta = vec![0.0f64; len];
+    for (dg, db) in partials {
+        for j in 0..len {
+            dgamma[j] += dg[j];
+            dbeta[j] += db[j];
+        }
+    }
+    let cast = |v: Vec<f64>| v.into_iter().map(|x| T::from_f64(x)).collect();
+    (dx, cast(dgamma), cast(dbeta))
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "phytac-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let Some(&len) = l1.dims().last() else {
+            candle_core::bail!("layer norm: the input has no dimensions");
+        };
+        if len == 0 || l2.dims() != [len] || l3.dims() != [len] {
+            candle_core::bail!(
+                "layer norm: scale {:?} and shift {:?} must be [{len}], non-empty",
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(layer_norm_fwd::<f32>(
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "scale")?,
+                slice(s3, l3, "shift")?,
+                self.eps,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(layer_norm_fwd::<f64>(
+                slice(s1, l1, "input")?,
+                slice(s2, l2, "scale")?,
+                slice(s3, l3, "shift")?,
+                self.eps,
+            )),
+            _ => candle_core::bail!("layer norm: only f32 and f64 are supported"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        macro_rules! run {
+            ($t:ty) => {{
+                let xs = x.flatten_all()?.to_vec1::<$t>()?;
+                let ga = gamma.to_vec1::<$t>()?;
+                let dy = grad.flatten_all()?.to_vec1::<$t>()?;
+                let (dx, dg, db) = layer_norm_bwd::<$t>(&xs, &ga, &dy, self.eps);
+                (
+                    Tensor::from_vec(dx, x.shape(), x.device())?,
+                    Tensor::from_vec(dg, gamma.shape(), x.device())?,
+                    Tensor::from_vec(db, beta.shape(), x.device())?,
+                )
+            }};
+        }
+        let (dx, dg, db) = match x.dtype() {
+            candle_core::DType::F32 => run!(f32),
+            candle_core::DType::F64 => run!(f64),
+            d => candle_core::bail!("layer norm: unsupported dtype {d:?}"),
         };
         Ok((Some(dx), Some(dg), Some(db)))
     }

@@ -212,3 +212,46 @@ fn conv2d_layer_adds_its_bias_and_every_variable_gets_a_gradient() -> candle_cor
     opt.backward_step(&y.sqr()?.mean_all()?)?;
     Ok(())
 }
+
+/// The fused channel bias against candle's broadcast add, per channel and
+/// per (sample, channel), forward and both gradients.
+#[test]
+fn channel_bias_matches_broadcast_add() -> candle_core::Result<()> {
+    use phytac_models::conv::add_channel_bias;
+    let dev = Device::Cpu;
+    let shape = (3usize, 5usize, 4usize, 7usize);
+    for per_sample in [false, true] {
+        let y = Var::randn(0f64, 1.0, shape, &dev)?;
+        let b = if per_sample {
+            Var::randn(0f64, 1.0, (3, 5), &dev)?
+        } else {
+            Var::randn(0f64, 1.0, 5, &dev)?
+        };
+        let wts = Tensor::randn(0f64, 1.0, shape, &dev)?;
+        let b4 = if per_sample {
+            b.as_tensor().reshape((3, 5, 1, 1))?
+        } else {
+            b.as_tensor().reshape((1, 5, 1, 1))?
+        };
+        let ours = add_channel_bias(&y, &b)?;
+        let theirs = y.broadcast_add(&b4)?;
+        let err = (&ours - &theirs)?.abs()?.max_all()?.to_scalar::<f64>()?;
+        assert!(
+            err < 1e-12,
+            "per_sample {per_sample}: forward differs by {err}"
+        );
+        let go = (ours * &wts)?.sum_all()?.backward()?;
+        let gt = (theirs * &wts)?.sum_all()?.backward()?;
+        for (v, name) in [(&y, "input"), (&b, "bias")] {
+            let (Some(a), Some(r)) = (go.get(v), gt.get(v)) else {
+                panic!("per_sample {per_sample}: no {name} gradient");
+            };
+            let err = (a - r)?.abs()?.max_all()?.to_scalar::<f64>()?;
+            assert!(
+                err < 1e-12,
+                "per_sample {per_sample}: d{name} differs by {err}"
+            );
+        }
+    }
+    Ok(())
+}

@@ -209,7 +209,7 @@ fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
 }
 
 fn main() -> anyhow::Result<()> {
-    phytac_models::compute::pin_thread_count();
+    phytac_models::compute::init_process();
     let cli = Cli::parse();
     match cli.command {
         Command::Dataset {

@@ -27,7 +27,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
+
+use crate::nn::Linear;
 use indicatif::ProgressBar;
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};

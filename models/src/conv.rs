@@ -596,8 +596,8 @@ pub fn conv2d(x: &Tensor, w: &Tensor, cfg: ConvConfig) -> Result<Tensor> {
 }
 
 /// `y + b` with the bias broadcast over the positions of each channel:
-/// `y` `[B, C, …]`, `b` `[C]` (a convolution's bias) or `[B, C]` (a
-/// per-sample embedding). One contiguous pass forward; backward, dy passes
+/// `y` `[B, C, …]`, `b` `[C]` (a convolution's bias, or a linear layer's
+/// on `[rows, C]`) or `[B, C]` (a per-sample embedding). One contiguous pass forward; backward, dy passes
 /// to `y` untouched and `b` gets its sums over positions (and samples), one
 /// pass. candle's `broadcast_add` reaches the same result through a strided
 /// reduction in its backward, 6 % of a U-Net training step.
@@ -626,6 +626,15 @@ fn bias_geometry(y: &[usize], b: &[usize]) -> Result<(usize, usize, usize, bool)
 fn channel_bias_typed<T: Float>(y: &[T], b: &[T], geo: (usize, usize, usize, bool)) -> Vec<T> {
     let (_, c, n, per_sample) = geo;
     let mut out = y.to_vec();
+    if n == 1 && !per_sample {
+        // [rows, C] with the bias on the last axis (a linear layer's).
+        for row in out.chunks_exact_mut(c) {
+            for (o, &v) in row.iter_mut().zip(b) {
+                *o += v;
+            }
+        }
+        return out;
+    }
     for (row, plane) in out.chunks_mut(n.max(1)).enumerate() {
         let v = if per_sample { b[row] } else { b[row % c] };
         for o in plane.iter_mut() {
@@ -638,6 +647,14 @@ fn channel_bias_typed<T: Float>(y: &[T], b: &[T], geo: (usize, usize, usize, boo
 fn channel_sum_typed<T: Float>(dy: &[T], geo: (usize, usize, usize, bool)) -> Vec<T> {
     let (batch, c, n, per_sample) = geo;
     let mut db = vec![T::zero(); if per_sample { batch * c } else { c }];
+    if n == 1 && !per_sample {
+        for row in dy.chunks_exact(c) {
+            for (d, &v) in db.iter_mut().zip(row) {
+                *d += v;
+            }
+        }
+        return db;
+    }
     for (row, plane) in dy.chunks(n.max(1)).enumerate() {
         let mut s = T::zero();
         for &v in plane {

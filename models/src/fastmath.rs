@@ -10,9 +10,13 @@
 pub fn exp_approx(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     // Round to nearest by the 1.5·2²³ shift (exact for |n| < 2²²): `round`
-    // is a libm call on baseline x86-64 and would stop the loop vectorising.
+    // is a libm call on baseline x86-64, and `n as i32` a saturating
+    // conversion with per-lane branches; both would stop loops vectorising.
+    // The shifted float holds n in its low mantissa bits, so 2ⁿ comes from
+    // integer ops alone.
     const SHIFT: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let shifted = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = shifted - SHIFT;
     // ln 2 in two parts (Cody–Waite), so r keeps its precision.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
@@ -20,7 +24,9 @@ pub fn exp_approx(x: f32) -> f32 {
             + r * (0.5
                 + r * (1.666_666_7e-1
                     + r * (4.166_666_8e-2 + r * (8.333_334e-3 + r * 1.388_889e-3)))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // n ∈ [−126, 127] after the clamp, so 127 + n is a normal exponent.
+    let n_bits = shifted.to_bits().wrapping_sub(SHIFT.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
     p * scale
 }
 

@@ -8,7 +8,7 @@
 //! gradients.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
 use crate::conv::{Conv2d, ConvConfig};
 use crate::norm::GroupNormAct;
@@ -29,9 +29,68 @@ pub fn group_norm_silu(channels: usize, vb: VarBuilder) -> Result<GroupNormAct> 
     GroupNormAct::new(vb, channels, NORM_GROUPS.min(channels), 1e-6, true)
 }
 
-/// A linear layer initialised as candle-nn's (uniform ±1/√fan_in).
+/// A linear layer on the last dimension of an input of any rank, as one
+/// 2-D matmul over all leading positions. candle-nn's `Linear` broadcasts
+/// its weight over the batch of a 3-D input instead, and the backward of
+/// that broadcast is a strided sum: 9× the forward's time for 32 → 128
+/// features on 16 × 112 tokens. Variables as candle-nn's (`weight`
+/// `[C_out, C_in]`, `bias` `[C_out]`), so weight files are interchangeable.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// From a weight `[C_out, C_in]` and an optional bias `[C_out]`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    /// The weight `[C_out, C_in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias, when the layer has one.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let Some((&c_in, lead)) = dims.split_last() else {
+            candle_core::bail!("linear: the input has no dimensions");
+        };
+        let rows: usize = lead.iter().product();
+        let y = x.reshape((rows, c_in))?.matmul(&self.weight.t()?)?;
+        // The fused bias: candle's broadcast add sums its gradient over
+        // rows by a strided reduction, 60 % of this layer's training time.
+        let y = match &self.bias {
+            Some(b) => crate::conv::add_channel_bias(&y, b)?,
+            None => y,
+        };
+        let mut out = lead.to_vec();
+        out.push(self.weight.dim(0)?);
+        y.reshape(out)
+    }
+}
+
+/// A linear layer initialised as candle-nn's (Kaiming-normal weight,
+/// uniform ±1/√fan_in bias).
 pub fn linear(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Linear> {
-    candle_nn::linear(c_in, c_out, vb)
+    let l = candle_nn::linear(c_in, c_out, vb)?;
+    Ok(Linear::new(l.weight().clone(), l.bias().cloned()))
+}
+
+/// [`linear`] without a bias.
+pub fn linear_no_bias(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Linear> {
+    Ok(Linear::new(
+        candle_nn::linear_no_bias(c_in, c_out, vb)?.weight().clone(),
+        None,
+    ))
 }
 
 /// Layer norm over the last dimension, fused ([`crate::norm::layer_norm`]).
@@ -176,9 +235,9 @@ impl Attention {
             candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
         }
         Ok(Self {
-            q: candle_nn::linear_no_bias(dim, dim, vb.pp("q"))?,
-            k: candle_nn::linear_no_bias(ctx_dim, dim, vb.pp("k"))?,
-            v: candle_nn::linear_no_bias(ctx_dim, dim, vb.pp("v"))?,
+            q: linear_no_bias(dim, dim, vb.pp("q"))?,
+            k: linear_no_bias(ctx_dim, dim, vb.pp("k"))?,
+            v: linear_no_bias(ctx_dim, dim, vb.pp("v"))?,
             out: linear(dim, dim, vb.pp("out"))?,
             heads,
         })

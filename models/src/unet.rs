@@ -2,13 +2,13 @@
 //! embedding and cross-attention to the physics tokens `C = [e_M, e_T, e_u]`.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::conv::{Conv2d, ConvConfig};
 use crate::nn::{
-    group_norm_silu, linear, silu, timestep_embedding, Downsample, ResBlock, SpatialTransformer,
-    Upsample,
+    group_norm_silu, linear, silu, timestep_embedding, Downsample, Linear, ResBlock,
+    SpatialTransformer, Upsample,
 };
 use crate::norm::GroupNormAct;
 

@@ -219,6 +219,19 @@ fn conv2d_layer_adds_its_bias_and_every_variable_gets_a_gradient() -> candle_cor
 fn channel_bias_matches_broadcast_add() -> candle_core::Result<()> {
     use phytac_models::conv::add_channel_bias;
     let dev = Device::Cpu;
+    // A linear layer's bias: [rows, C] with the bias on the last axis.
+    let y2 = Var::randn(0f64, 1.0, (6, 5), &dev)?;
+    let b2 = Var::randn(0f64, 1.0, 5, &dev)?;
+    let w2 = Tensor::randn(0f64, 1.0, (6, 5), &dev)?;
+    let ours = add_channel_bias(&y2, &b2)?;
+    let theirs = y2.broadcast_add(&b2)?;
+    assert!((&ours - &theirs)?.abs()?.max_all()?.to_scalar::<f64>()? < 1e-12);
+    let go = (ours * &w2)?.sum_all()?.backward()?;
+    let gt = (theirs * &w2)?.sum_all()?.backward()?;
+    let (Some(a), Some(r)) = (go.get(&b2), gt.get(&b2)) else {
+        panic!("no bias gradient on [rows, C]");
+    };
+    assert!((a - r)?.abs()?.max_all()?.to_scalar::<f64>()? < 1e-12);
     let shape = (3usize, 5usize, 4usize, 7usize);
     for per_sample in [false, true] {
         let y = Var::randn(0f64, 1.0, shape, &dev)?;

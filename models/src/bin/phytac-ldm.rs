@@ -342,7 +342,7 @@ fn split(ds: &Dataset, args: &SplitArgs) -> Result<Split> {
 }
 
 fn main() -> Result<()> {
-    phytac_models::compute::pin_thread_count();
+    phytac_models::compute::init_process();
     let cli = Cli::parse();
     // Every command is network work: run it on a compute worker, so the
     // parallel ops inside split in place.

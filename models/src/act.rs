@@ -13,7 +13,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::fastmath::{exp_approx, tanh_approx};
+use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
 
 /// Elements per parallel job: below two of these the op runs on one
 /// thread, as splitting costs more than it saves.
@@ -23,44 +23,6 @@ const CHUNK: usize = 16 * 1024;
 const GELU_SCALE: f64 = 0.797_884_560_802_865_4;
 /// The cubic coefficient of the tanh-GELU.
 const GELU_CUBIC: f64 = 0.044_715;
-
-/// The element types the kernels run on: f32 through the fast math, f64
-/// through libm.
-trait ActFloat: candle_core::WithDType + Send + Sync {
-    fn exp_k(self) -> Self;
-    fn tanh_k(self) -> Self;
-    fn from_const(v: f64) -> Self;
-}
-
-impl ActFloat for f32 {
-    #[inline(always)]
-    fn exp_k(self) -> Self {
-        exp_approx(self)
-    }
-    #[inline(always)]
-    fn tanh_k(self) -> Self {
-        tanh_approx(self)
-    }
-    #[inline(always)]
-    fn from_const(v: f64) -> Self {
-        v as f32
-    }
-}
-
-impl ActFloat for f64 {
-    #[inline(always)]
-    fn exp_k(self) -> Self {
-        self.exp()
-    }
-    #[inline(always)]
-    fn tanh_k(self) -> Self {
-        self.tanh()
-    }
-    #[inline(always)]
-    fn from_const(v: f64) -> Self {
-        v
-    }
-}
 
 /// Applies `f` to `out` chunk by chunk, with the chunk's offset, in
 /// parallel when there is enough work.
@@ -95,7 +57,7 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 #[derive(Debug, Clone, Copy)]
 struct Gelu;
 
-fn gelu_fwd<T: ActFloat>(x: &[T]) -> Vec<T> {
+fn gelu_fwd<T: FastFloat>(x: &[T]) -> Vec<T> {
     let (c, k, half, one) = (
         T::from_const(GELU_SCALE),
         T::from_const(GELU_CUBIC),
@@ -113,7 +75,7 @@ fn gelu_fwd<T: ActFloat>(x: &[T]) -> Vec<T> {
 }
 
 /// dL/dx = dy·(0.5·(1 + t) + 0.5·x·(1 − t²)·√(2/π)·(1 + 3·0.044715·x²)).
-fn gelu_bwd<T: ActFloat>(x: &[T], dy: &[T]) -> Vec<T> {
+fn gelu_bwd<T: FastFloat>(x: &[T], dy: &[T]) -> Vec<T> {
     let (c, k, half, one, three) = (
         T::from_const(GELU_SCALE),
         T::from_const(GELU_CUBIC),
@@ -219,61 +181,7 @@ fn for_rows<T: Send>(out: &mut [T], len: usize, f: impl Fn(usize, &mut [T]) + Sy
     }
 }
 
-/// Lanes of the reductions below: independent partial sums and maxima the
-/// compiler keeps in one vector register, where a single accumulator would
-/// chain every add on the one before.
-const LANES: usize = 8;
-
-/// max of a non-empty slice, in [`LANES`] independent lanes.
-#[inline(always)]
-fn max_lanes<T: ActFloat>(xs: &[T]) -> T {
-    let mut acc = [xs[0]; LANES];
-    let mut chunks = xs.chunks_exact(LANES);
-    for c in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a = if v > *a { v } else { *a };
-        }
-    }
-    let mut m = acc[0];
-    for &v in acc[1..].iter().chain(chunks.remainder()) {
-        m = if v > m { v } else { m };
-    }
-    m
-}
-
-/// Σ a_i·b_i (Σ a_i when `b` is `None`), in [`LANES`] independent lanes.
-#[inline(always)]
-fn sum_lanes<T: ActFloat>(a: &[T], b: Option<&[T]>) -> T {
-    let mut acc = [T::zero(); LANES];
-    let mut tail = T::zero();
-    match b {
-        None => {
-            let mut chunks = a.chunks_exact(LANES);
-            for c in &mut chunks {
-                for (s, &v) in acc.iter_mut().zip(c) {
-                    *s += v;
-                }
-            }
-            for &v in chunks.remainder() {
-                tail += v;
-            }
-        }
-        Some(b) => {
-            let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-            for (x, y) in (&mut ca).zip(&mut cb) {
-                for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
-                    *s += u * v;
-                }
-            }
-            for (&u, &v) in ca.remainder().iter().zip(cb.remainder()) {
-                tail += u * v;
-            }
-        }
-    }
-    acc.iter().fold(tail, |s, &v| s + v)
-}
-
-fn softmax_fwd<T: ActFloat>(x: &[T], len: usize) -> Vec<T> {
+fn softmax_fwd<T: FastFloat>(x: &[T], len: usize) -> Vec<T> {
     let mut y = vec![T::zero(); x.len()];
     for_rows(&mut y, len, |i, row| {
         let xs = &x[i * len..][..len];
@@ -291,7 +199,7 @@ fn softmax_fwd<T: ActFloat>(x: &[T], len: usize) -> Vec<T> {
 }
 
 /// dx_i = y_i·(dy_i − Σ_j dy_j·y_j), row by row.
-fn softmax_bwd<T: ActFloat>(y: &[T], dy: &[T], len: usize) -> Vec<T> {
+fn softmax_bwd<T: FastFloat>(y: &[T], dy: &[T], len: usize) -> Vec<T> {
     let mut dx = vec![T::zero(); y.len()];
     for_rows(&mut dx, len, |i, row| {
         let (ys, gs) = (&y[i * len..][..len], &dy[i * len..][..len]);

@@ -1,6 +1,7 @@
-//! Branch-free f32 math that vectorises where libm's scalar calls do not:
-//! the activations and normalisations of every network call these once per
-//! element.
+//! Branch-free f32 math that vectorises where libm's scalar calls do not
+//! (the activations, normalisations and attention of every network call
+//! these once per element), and the lane-split reductions the fused kernels
+//! share.
 
 /// e^x for f32 within 5e-7 relative on [-87, 88] (a test holds it to libm),
 /// clamped outside that range (so never 0 or ∞): x = n·ln2 + r with
@@ -41,6 +42,101 @@ pub fn tanh_approx(x: f32) -> f32 {
 #[inline(always)]
 pub fn sigmoid_approx(x: f32) -> f32 {
     1.0 / (1.0 + exp_approx(-x))
+}
+
+/// The element types the kernels run on: f32 through the fast math, f64
+/// through libm.
+pub(crate) trait FastFloat: candle_core::WithDType + Send + Sync {
+    /// e^x.
+    fn exp_k(self) -> Self;
+    /// tanh x.
+    fn tanh_k(self) -> Self;
+    /// A constant of the type.
+    fn from_const(v: f64) -> Self;
+}
+
+impl FastFloat for f32 {
+    #[inline(always)]
+    fn exp_k(self) -> Self {
+        exp_approx(self)
+    }
+    #[inline(always)]
+    fn tanh_k(self) -> Self {
+        tanh_approx(self)
+    }
+    #[inline(always)]
+    fn from_const(v: f64) -> Self {
+        v as f32
+    }
+}
+
+impl FastFloat for f64 {
+    #[inline(always)]
+    fn exp_k(self) -> Self {
+        self.exp()
+    }
+    #[inline(always)]
+    fn tanh_k(self) -> Self {
+        self.tanh()
+    }
+    #[inline(always)]
+    fn from_const(v: f64) -> Self {
+        v
+    }
+}
+
+/// Lanes of the reductions below: independent partial sums and maxima the
+/// compiler keeps in one vector register, where a single accumulator would
+/// chain every add on the one before.
+const LANES: usize = 8;
+
+/// max of a non-empty slice, in [`LANES`] independent lanes.
+#[inline(always)]
+pub(crate) fn max_lanes<T: FastFloat>(xs: &[T]) -> T {
+    let mut acc = [xs[0]; LANES];
+    let mut chunks = xs.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    let mut m = acc[0];
+    for &v in acc[1..].iter().chain(chunks.remainder()) {
+        m = if v > m { v } else { m };
+    }
+    m
+}
+
+/// Σ a_i·b_i (Σ a_i when `b` is `None`), in [`LANES`] independent lanes.
+#[inline(always)]
+pub(crate) fn sum_lanes<T: FastFloat>(a: &[T], b: Option<&[T]>) -> T {
+    let mut acc = [T::zero(); LANES];
+    let mut tail = T::zero();
+    match b {
+        None => {
+            let mut chunks = a.chunks_exact(LANES);
+            for c in &mut chunks {
+                for (s, &v) in acc.iter_mut().zip(c) {
+                    *s += v;
+                }
+            }
+            for &v in chunks.remainder() {
+                tail += v;
+            }
+        }
+        Some(b) => {
+            let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+            for (x, y) in (&mut ca).zip(&mut cb) {
+                for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
+                    *s += u * v;
+                }
+            }
+            for (&u, &v) in ca.remainder().iter().zip(cb.remainder()) {
+                tail += u * v;
+            }
+        }
+    }
+    acc.iter().fold(tail, |s, &v| s + v)
 }
 
 #[cfg(test)]

@@ -10,12 +10,15 @@
 //!   prediction);
 //! - [`train`], [`optim`]: resumable training with AdamW and EMA;
 //! - [`metrics`]: MAE, RMSE, PSNR and scikit-image-compatible SSIM;
+//! - [`act`], [`attention`], [`norm`], [`fastmath`]: fused CPU kernels with
+//!   their own backward (GELU, softmax, attention, group and layer norm);
 //! - [`compute`]: the thread pool every network runs on;
 //! - [`dataset`], [`tensors`], [`image`]: the on-disk data set format (real
 //!   and simulated), its in-memory form at model resolution, PNG coding and
 //!   resizing.
 
 pub mod act;
+pub mod attention;
 pub mod compute;
 pub mod control;
 pub mod conv;

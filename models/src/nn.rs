@@ -2,8 +2,9 @@
 //! attention with a backward through every op, resampling, time embedding.
 //!
 //! Every block is built only from ops that record a backward in candle
-//! (the fused GELU and softmax of [`crate::act`], the fused group and layer
-//! norms of [`crate::norm`], the GEMM convolution of [`crate::conv`]):
+//! (the fused GELU and softmax of [`crate::act`], the fused attention of
+//! [`crate::attention`], the fused group and layer norms of
+//! [`crate::norm`], the GEMM convolution of [`crate::conv`]):
 //! candle's fused `softmax_last_dim` and fast layer norm silently drop
 //! gradients.
 
@@ -243,29 +244,16 @@ impl Attention {
         })
     }
 
-    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, n, c) = x.dims3()?;
-        x.reshape((b, n, self.heads, c / self.heads))?
-            .transpose(1, 2)?
-            .reshape((b * self.heads, n, c / self.heads))?
-            .contiguous()
-    }
-
-    /// Attends `x` to `ctx` (or to itself).
+    /// Attends `x` to `ctx` (or to itself), through the fused kernel of
+    /// [`crate::attention`].
     pub fn forward(&self, x: &Tensor, ctx: Option<&Tensor>) -> Result<Tensor> {
-        let (b, n, c) = x.dims3()?;
         let ctx = ctx.unwrap_or(x);
-        let q = self.split_heads(&self.q.forward(x)?)?;
-        let k = self.split_heads(&self.k.forward(ctx)?)?;
-        let v = self.split_heads(&self.v.forward(ctx)?)?;
-        let scale = 1.0 / ((c / self.heads) as f64).sqrt();
-        let att = (q.matmul(&k.t()?)? * scale)?;
-        let att = crate::act::softmax_last_dim(&att)?;
-        let y = att.matmul(&v)?;
-        let y = y
-            .reshape((b, self.heads, n, c / self.heads))?
-            .transpose(1, 2)?
-            .reshape((b, n, c))?;
+        let y = crate::attention::attention(
+            &self.q.forward(x)?,
+            &self.k.forward(ctx)?,
+            &self.v.forward(ctx)?,
+            self.heads,
+        )?;
         self.out.forward(&y)
     }
 }

@@ -1,0 +1,287 @@
+//! Multi-head scaled dot-product attention as one fused op (a candle
+//! custom op with its own backward), f32 and f64 on the CPU.
+//!
+//! The U-Net attends over 112 positions with 8-wide heads. Composed from
+//! candle ops, that is a head split (a copy each for q, k and v), 64 tiny
+//! batched matmuls, a softmax, another 64 matmuls and a merge, each
+//! recorded for a backward of twice as many ops: 3 ms forward and 11–18 ms
+//! forward + backward at batch 16, for 26 MFLOP. Here each (sample, head)
+//! is one job that reads its columns of `[B, N, C]` in place and keeps the
+//! 112 × 112 scores in a row buffer; the backward recomputes the
+//! probabilities row by row instead of storing them (as FlashAttention
+//! does), so memory is O(N·C), not O(N·M) per head.
+//!
+//! Cost: 4·N·M·d flops per head forward, about 2.5× that backward, split
+//! over the compute threads by (sample, head).
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
+
+/// `softmax(q·kᵀ/√d)·v` per head, with the heads as `heads` equal slices
+/// of the channels: `q` `[B, N, C]`, `k` and `v` `[B, M, C]`, out
+/// `[B, N, C]`, d = C / heads. The same function as splitting the heads,
+/// two batched matmuls and a softmax over the last axis.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor> {
+    q.contiguous()?
+        .apply_op3(&k.contiguous()?, &v.contiguous()?, Attention { heads })
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Attention {
+    heads: usize,
+}
+
+/// Sizes of one call.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    batch: usize,
+    /// Query positions.
+    n: usize,
+    /// Key positions.
+    m: usize,
+    /// Channels.
+    c: usize,
+    heads: usize,
+}
+
+impl Dims {
+    fn new(q: &[usize], k: &[usize], v: &[usize], heads: usize) -> Result<Self> {
+        let (&[batch, n, c], &[kb, m, kc]) = (q, k) else {
+            candle_core::bail!("attention: q {q:?} and k {k:?} must be [B, N, C]");
+        };
+        if kb != batch || kc != c || v != k {
+            candle_core::bail!("attention: q {q:?}, k {k:?}, v {v:?} disagree");
+        }
+        if heads == 0 || !c.is_multiple_of(heads) || m == 0 {
+            candle_core::bail!("attention: {c} channels, {heads} heads, {m} keys");
+        }
+        Ok(Self {
+            batch,
+            n,
+            m,
+            c,
+            heads,
+        })
+    }
+
+    fn d(&self) -> usize {
+        self.c / self.heads
+    }
+}
+
+/// One head's slice of a `[B, L, C]` tensor, transposed to `[d, L]` (so the
+/// loops over positions run on contiguous memory).
+fn gather_t<T: FastFloat>(x: &[T], b: usize, h: usize, len: usize, dims: &Dims) -> Vec<T> {
+    let d = dims.d();
+    let mut out = vec![T::zero(); d * len];
+    for j in 0..len {
+        let row = &x[(b * len + j) * dims.c + h * d..][..d];
+        for (dd, &v) in row.iter().enumerate() {
+            out[dd * len + j] = v;
+        }
+    }
+    out
+}
+
+/// The softmax-normalised scores of query row `qi` (d values) against the
+/// keys `kt` `[d, M]`, into `p`.
+#[inline(always)]
+fn probabilities<T: FastFloat>(qi: &[T], kt: &[T], scale: T, p: &mut [T]) {
+    let m = p.len();
+    p.fill(T::zero());
+    for (dd, &qv) in qi.iter().enumerate() {
+        let a = qv * scale;
+        for (s, &kv) in p.iter_mut().zip(&kt[dd * m..][..m]) {
+            *s += a * kv;
+        }
+    }
+    let max = max_lanes(p);
+    for s in p.iter_mut() {
+        *s = (*s - max).exp_k();
+    }
+    let inv = T::one() / sum_lanes(p, None);
+    for s in p.iter_mut() {
+        *s *= inv;
+    }
+}
+
+/// Runs `job(b, h)` for every (sample, head), in parallel when there is
+/// more than one, and returns the results in (b, h) order.
+fn per_head<R: Send>(dims: &Dims, job: impl Fn(usize, usize) -> R + Sync) -> Vec<R> {
+    let jobs = dims.batch * dims.heads;
+    let run = |i: usize| job(i / dims.heads, i % dims.heads);
+    if jobs > 1 {
+        (0..jobs).into_par_iter().map(run).collect()
+    } else {
+        (0..jobs).map(run).collect()
+    }
+}
+
+fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T> {
+    let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
+    let scale = T::from_const(1.0 / (d as f64).sqrt());
+    let heads = per_head(dims, |b, h| {
+        let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+        let mut p = vec![T::zero(); m];
+        let mut o = vec![T::zero(); n * d];
+        for i in 0..n {
+            probabilities(&q[(b * n + i) * c + h * d..][..d], &kt, scale, &mut p);
+            for (dd, out) in o[i * d..][..d].iter_mut().enumerate() {
+                *out = sum_lanes(&p, Some(&vt[dd * m..][..m]));
+            }
+        }
+        o
+    });
+    let mut out = vec![T::zero(); dims.batch * n * c];
+    for (i, o) in heads.iter().enumerate() {
+        let (b, h) = (i / dims.heads, i % dims.heads);
+        for r in 0..n {
+            out[(b * n + r) * c + h * d..][..d].copy_from_slice(&o[r * d..][..d]);
+        }
+    }
+    out
+}
+
+/// (dq, dk, dv) from the inputs and the output gradient `dy` `[B, N, C]`:
+/// with P the probabilities, dV = Pᵀ·dY, dP = dY·Vᵀ,
+/// dS = P ⊙ (dP − rowsum(dP ⊙ P)), dQ = dS·K/√d, dK = dSᵀ·Q/√d.
+fn backward_typed<T: FastFloat>(
+    q: &[T],
+    k: &[T],
+    v: &[T],
+    dy: &[T],
+    dims: &Dims,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
+    let scale = T::from_const(1.0 / (d as f64).sqrt());
+    let heads = per_head(dims, |b, h| {
+        let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+        let mut p = vec![T::zero(); m];
+        let mut ds = vec![T::zero(); m];
+        let mut dq = vec![T::zero(); n * d];
+        let mut dkt = vec![T::zero(); d * m];
+        let mut dvt = vec![T::zero(); d * m];
+        for i in 0..n {
+            let qi = &q[(b * n + i) * c + h * d..][..d];
+            let gi = &dy[(b * n + i) * c + h * d..][..d];
+            probabilities(qi, &kt, scale, &mut p);
+            // dP_j = Σ_dd dY_dd·V_j,dd, then dS.
+            ds.fill(T::zero());
+            for (dd, &g) in gi.iter().enumerate() {
+                for (s, &vv) in ds.iter_mut().zip(&vt[dd * m..][..m]) {
+                    *s += g * vv;
+                }
+            }
+            let dot = sum_lanes(&p, Some(&ds));
+            for (s, &pj) in ds.iter_mut().zip(&p) {
+                *s = pj * (*s - dot);
+            }
+            for dd in 0..d {
+                dq[i * d + dd] = scale * sum_lanes(&ds, Some(&kt[dd * m..][..m]));
+                let (a, g) = (scale * qi[dd], gi[dd]);
+                for ((dk, dv), (&s, &pj)) in dkt[dd * m..][..m]
+                    .iter_mut()
+                    .zip(&mut dvt[dd * m..][..m])
+                    .zip(ds.iter().zip(&p))
+                {
+                    *dk += a * s;
+                    *dv += g * pj;
+                }
+            }
+        }
+        (dq, dkt, dvt)
+    });
+    let mut dq = vec![T::zero(); q.len()];
+    let mut dk = vec![T::zero(); k.len()];
+    let mut dv = vec![T::zero(); v.len()];
+    for (i, (hq, hk, hv)) in heads.iter().enumerate() {
+        let (b, h) = (i / dims.heads, i % dims.heads);
+        for r in 0..n {
+            dq[(b * n + r) * c + h * d..][..d].copy_from_slice(&hq[r * d..][..d]);
+        }
+        for j in 0..m {
+            for dd in 0..d {
+                dk[(b * m + j) * c + h * d + dd] = hk[dd * m + j];
+                dv[(b * m + j) * c + h * d + dd] = hv[dd * m + j];
+            }
+        }
+    }
+    (dq, dk, dv)
+}
+
+fn contiguous<'a, T: candle_core::WithDType>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
+    let data = s.as_slice::<T>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("attention: {what} is not contiguous"),
+    }
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "phytac-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let dims = Dims::new(l1.dims(), l2.dims(), l3.dims(), self.heads)?;
+        macro_rules! run {
+            ($t:ty, $variant:ident) => {
+                CpuStorage::$variant(forward_typed::<$t>(
+                    contiguous(s1, l1, "q")?,
+                    contiguous(s2, l2, "k")?,
+                    contiguous(s3, l3, "v")?,
+                    &dims,
+                ))
+            };
+        }
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => run!(f32, F32),
+            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => run!(f64, F64),
+            _ => candle_core::bail!("attention: q, k and v must be all f32 or all f64"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dims = Dims::new(q.dims(), k.dims(), v.dims(), self.heads)?;
+        macro_rules! run {
+            ($t:ty) => {{
+                let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<$t>();
+                let (dq, dk, dv) =
+                    backward_typed::<$t>(&flat(q)?, &flat(k)?, &flat(v)?, &flat(grad)?, &dims);
+                (
+                    Tensor::from_vec(dq, q.shape(), q.device())?,
+                    Tensor::from_vec(dk, k.shape(), k.device())?,
+                    Tensor::from_vec(dv, v.shape(), v.device())?,
+                )
+            }};
+        }
+        let (dq, dk, dv) = match q.dtype() {
+            candle_core::DType::F32 => run!(f32),
+            candle_core::DType::F64 => run!(f64),
+            d => candle_core::bail!("attention: unsupported dtype {d:?}"),
+        };
+        Ok((Some(dq), Some(dk), Some(dv)))
+    }
+}

@@ -221,6 +221,17 @@ fn gemm_with<T: Float>(
     }
 }
 
+/// The output columns `ox` whose input column `ox·stride + offset` lies in
+/// `0..w`, as a range (empty when none does).
+fn valid_columns(offset: isize, stride: usize, w: usize, wo: usize) -> std::ops::Range<usize> {
+    let s = stride as isize;
+    // Smallest ox with ox·s + offset ≥ 0, largest with ox·s + offset ≤ w − 1.
+    let lo = if offset >= 0 { 0 } else { (-offset + s - 1) / s };
+    let hi = (w as isize - 1 - offset).div_euclid(s) + 1;
+    let (lo, hi) = (lo.max(0) as usize, hi.clamp(0, wo as isize) as usize);
+    lo..hi.max(lo)
+}
+
 /// Column matrix `[K, B·N]` of the batch.
 fn im2col<T: Float>(x: &[T], g: &Geometry) -> Vec<T> {
     let (n, bn) = (g.n(), g.batch * g.n());
@@ -229,20 +240,29 @@ fn im2col<T: Float>(x: &[T], g: &Geometry) -> Vec<T> {
         let c = row / (g.kh * g.kw);
         let ky = (row / g.kw) % g.kh;
         let kx = row % g.kw;
+        let offset = kx as isize - g.pad as isize;
+        let valid = valid_columns(offset, g.stride, g.w, g.wo);
         for b in 0..g.batch {
             let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
             let dst = &mut out[b * n..][..n];
             for oy in 0..g.ho {
                 let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                if iy < 0 || iy >= g.h as isize {
+                if iy < 0 || iy >= g.h as isize || valid.is_empty() {
                     continue;
                 }
                 let src_row = &plane[iy as usize * g.w..][..g.w];
-                let dst_row = &mut dst[oy * g.wo..][..g.wo];
-                for (ox, d) in dst_row.iter_mut().enumerate() {
-                    let ix = (ox * g.stride + kx) as isize - g.pad as isize;
-                    if ix >= 0 && ix < g.w as isize {
-                        *d = src_row[ix as usize];
+                let dst_row = &mut dst[oy * g.wo..][..g.wo][valid.clone()];
+                // Bounds are settled by `valid`: plain copies, contiguous at
+                // stride 1.
+                let first = (valid.start as isize * g.stride as isize + offset) as usize;
+                if g.stride == 1 {
+                    dst_row.copy_from_slice(&src_row[first..][..dst_row.len()]);
+                } else {
+                    for (d, &v) in dst_row
+                        .iter_mut()
+                        .zip(src_row[first..].iter().step_by(g.stride))
+                    {
+                        *d = v;
                     }
                 }
             }
@@ -263,17 +283,26 @@ fn col2im<T: Float>(cols: &[T], g: &Geometry) -> Vec<T> {
                 for kx in 0..g.kw {
                     let row = (c * g.kh + ky) * g.kw + kx;
                     let src = &cols[row * bn + b * n..][..n];
+                    let offset = kx as isize - g.pad as isize;
+                    let valid = valid_columns(offset, g.stride, g.w, g.wo);
+                    if valid.is_empty() {
+                        continue;
+                    }
+                    let first = (valid.start as isize * g.stride as isize + offset) as usize;
                     for oy in 0..g.ho {
                         let iy = (oy * g.stride + ky) as isize - g.pad as isize;
                         if iy < 0 || iy >= g.h as isize {
                             continue;
                         }
-                        let dst_row = &mut plane[iy as usize * g.w..][..g.w];
-                        let src_row = &src[oy * g.wo..][..g.wo];
-                        for (ox, &v) in src_row.iter().enumerate() {
-                            let ix = (ox * g.stride + kx) as isize - g.pad as isize;
-                            if ix >= 0 && ix < g.w as isize {
-                                dst_row[ix as usize] += v;
+                        let dst_row = &mut plane[iy as usize * g.w..][..g.w][first..];
+                        let src_row = &src[oy * g.wo..][..g.wo][valid.clone()];
+                        if g.stride == 1 {
+                            for (d, &v) in dst_row.iter_mut().zip(src_row) {
+                                *d += v;
+                            }
+                        } else {
+                            for (d, &v) in dst_row.iter_mut().step_by(g.stride).zip(src_row) {
+                                *d += v;
                             }
                         }
                     }

@@ -4,7 +4,9 @@
 VAE: 3x56x32 -> 8x14x8, channels 32/64/64, one residual block per level.
 U-Net: [z_t, z_in, z_cdp] (24 channels) at 14x8, channels 32/64, a spatial
 transformer (self-attention, cross-attention to 3 tokens of 64, GELU FF) after
-every residual block, 4 heads.
+every residual block, 4 heads, the global condition path. The condition
+embedder (mass and command MLPs, texture table: 8,896 parameters in Rust) is
+left out: its tokens are given, as random tensors.
 
 Run (CPU, 2 threads): /tmp/torchenv/bin/python bench/pytorch_networks.py
 PyTorch from PyPI: python3 -m venv /tmp/torchenv && /tmp/torchenv/bin/pip install torch==2.15.0
@@ -112,6 +114,9 @@ class UNet(nn.Module):
         super().__init__()
         te = 4 * td
         self.td, self.t1, self.t2 = td, nn.Linear(td, te), nn.Linear(te, te)
+        # The global condition path (UNetConfig.global_condition): the three
+        # condition tokens, flattened, added to the timestep embedding.
+        self.cp = nn.Linear(3 * cd, te)
         self.ci = nn.Conv2d(3 * zc, ch[0], 3, padding=1)
         self.down, self.ds, skips, c = nn.ModuleList(), nn.ModuleList(), [], ch[0]
         for i, co in enumerate(ch):
@@ -128,7 +133,7 @@ class UNet(nn.Module):
         half = self.td // 2
         f = torch.exp(-math.log(10000) * torch.arange(half) / half)
         a = t[:, None] * f[None]
-        e = self.t2(F.silu(self.t1(torch.cat([a.sin(), a.cos()], 1))))
+        e = self.t2(F.silu(self.t1(torch.cat([a.sin(), a.cos()], 1)))) + self.cp(ctx.flatten(1))
         h, skips = self.ci(torch.cat([zt, zin, zcdp], 1)), []
         for i, (r, s) in enumerate(self.down):
             h = s(r(h, e), ctx); skips.append(h)

@@ -335,51 +335,55 @@ fn swap_batch_channel<T: Float>(
     dst
 }
 
-/// Patch-major columns for output positions `first..first + count` (over
-/// the whole batch, position j = b·N + oy·W_o + ox): `count` rows of
-/// K = C_in·k_h·k_w values. The forward GEMM wants this layout (its long m
-/// dimension contiguous): 155 against 60 GFLOP/s for `[K, B·N]` at the
-/// U-Net's 32→32 shape.
-fn im2col_rows<T: Float>(x: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
-    let (k, n) = (g.k(), g.n());
-    for (r, patch) in cols.chunks_exact_mut(k).enumerate() {
-        let j = first + r;
-        let (b, pos) = (j / n, j % n);
-        let (oy, ox) = (pos / g.wo, pos % g.wo);
-        let sample = &x[b * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w];
-        let x0 = (ox * g.stride) as isize - g.pad as isize;
-        let inside_x = x0 >= 0 && x0 as usize + g.kw <= g.w;
-        for (c, plane_patch) in patch.chunks_exact_mut(g.kh * g.kw).enumerate() {
-            let plane = &sample[c * g.h * g.w..][..g.h * g.w];
-            for (ky, dst) in plane_patch.chunks_exact_mut(g.kw).enumerate() {
-                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                if iy < 0 || iy >= g.h as isize {
-                    dst.fill(T::zero());
-                    continue;
-                }
-                let src_row = &plane[iy as usize * g.w..][..g.w];
-                if inside_x && g.kw == 3 {
-                    // Three elements: a `copy_from_slice` of a runtime
-                    // length is a memmove call, most of this loop's time.
-                    let s = &src_row[x0 as usize..][..3];
-                    dst[0] = s[0];
-                    dst[1] = s[1];
-                    dst[2] = s[2];
-                } else if inside_x {
-                    dst.copy_from_slice(&src_row[x0 as usize..][..g.kw]);
-                } else {
-                    for (kx, d) in dst.iter_mut().enumerate() {
-                        let ix = x0 + kx as isize;
-                        *d = if ix >= 0 && ix < g.w as isize {
-                            src_row[ix as usize]
-                        } else {
-                            T::zero()
-                        };
-                    }
-                }
+/// One sample's input, zero-padded and channels-last: `[H + 2p, W + 2p,
+/// C_in]`, so that the k_w·C_in values a patch takes from one input row are
+/// contiguous.
+fn padded_nhwc<T: Float>(x: &[T], g: &Geometry, b: usize) -> Vec<T> {
+    let (wp, c) = (g.w + 2 * g.pad, g.c_in);
+    let mut out = vec![T::zero(); (g.h + 2 * g.pad) * wp * c];
+    let sample = &x[b * c * g.h * g.w..][..c * g.h * g.w];
+    for (ci, plane) in sample.chunks_exact(g.h * g.w).enumerate() {
+        for (y, row) in plane.chunks_exact(g.w).enumerate() {
+            let base = ((y + g.pad) * wp + g.pad) * c + ci;
+            for (xx, &v) in row.iter().enumerate() {
+                out[base + xx * c] = v;
             }
         }
     }
+    out
+}
+
+/// Patch-major columns for output positions `first..first + count` of one
+/// sample, from its [`padded_nhwc`] copy: `count` rows of K values in
+/// (k_y, k_x, c) order, each row k_h contiguous runs of k_w·C_in. The
+/// forward GEMM wants this layout (its long m dimension contiguous): 155
+/// against 60 GFLOP/s for `[K, B·N]` at the U-Net's 32→32 shape. Gathering
+/// from the planar input instead moved k_w values at a time and took 12 %
+/// of a U-Net forward.
+fn im2col_rows<T: Float>(xp: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
+    let (wp, run) = (g.w + 2 * g.pad, g.kw * g.c_in);
+    for (r, patch) in cols.chunks_exact_mut(g.k()).enumerate() {
+        let (oy, ox) = ((first + r) / g.wo, (first + r) % g.wo);
+        for (ky, dst) in patch.chunks_exact_mut(run).enumerate() {
+            let start = ((oy * g.stride + ky) * wp + ox * g.stride) * g.c_in;
+            dst.copy_from_slice(&xp[start..][..run]);
+        }
+    }
+}
+
+/// The kernel `[C_out, C_in, k_h, k_w]` in the columns' (k_y, k_x, c)
+/// order: `[C_out, k_h·k_w·C_in]`.
+fn kernel_hwc<T: Float>(w: &[T], g: &Geometry) -> Vec<T> {
+    let (k, taps) = (g.k(), g.kh * g.kw);
+    let mut out = vec![T::zero(); g.c_out * k];
+    for (co, dst) in out.chunks_exact_mut(k).enumerate() {
+        for c in 0..g.c_in {
+            for t in 0..taps {
+                dst[t * g.c_in + c] = w[(co * g.c_in + c) * taps + t];
+            }
+        }
+    }
+    out
 }
 
 /// Output positions per block of the forward pass: the block's columns
@@ -411,15 +415,19 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         return y;
     }
     // Each sample's output [C_out, N] is written in place, the GEMM's
-    // destination read column-major (position fastest), and W is read as
-    // Wᵀ [K, C_out] through its strides: no transposed copy of either.
+    // destination read column-major (position fastest), and the kernel is
+    // read as Wᵀ [K, C_out] through its strides: no transposed copy of
+    // either.
     let sample_out = g.c_out * n;
     let mut y = vec![T::zero(); g.batch * sample_out];
+    let w = kernel_hwc(w, g);
+    let w = &w[..];
     let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
+        let xp = padded_nhwc(x, g, b);
         for first in (0..n).step_by(BLOCK) {
             let rows = BLOCK.min(n - first);
             T::with_scratch(rows * k, |cols: &mut [T]| {
-                im2col_rows(x, g, b * n + first, cols);
+                im2col_rows(&xp, g, first, cols);
                 gemm_with(
                     parallelism,
                     rows,

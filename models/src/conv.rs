@@ -1,23 +1,30 @@
 //! 2-D convolution at GEMM speed on the CPU, forward and backward.
 //!
 //! candle's CPU conv2d runs a direct loop (about 31 GFLOP/s on the 2-core
-//! machine where its matmul reaches 186), and its input gradient goes
-//! through an even slower `conv_transpose2d`. Here every pass is one large
-//! GEMM on the same `gemm` crate candle's matmul uses:
+//! machine where its matmul reaches 110–186), and its input gradient goes
+//! through an even slower `conv_transpose2d`. Here every pass is GEMMs on
+//! the same `gemm` crate candle's matmul uses, sample by sample and block
+//! by block of output positions, so each block's columns stay in cache:
 //!
-//! - forward: patch-major columns `[B·H_o·W_o, C_in·k_h·k_w]` built and
-//!   multiplied by `Wᵀ` block by block (each block in cache, one GEMM per
-//!   block per core), then a permutation to `[B, C_out, H_o, W_o]`;
-//! - weight gradient: `dW = dY · colsᵀ` (one GEMM over the whole batch);
-//! - input gradient: `dcols = Wᵀ · dY`, scattered back by `col2im`.
+//! - each sample is first copied zero-padded and channels-last, so a
+//!   patch's values from one input row are one contiguous run and the
+//!   patch-major columns `[positions, k_h·k_w·C_in]` are k_h copies per
+//!   row;
+//! - forward: `Y_b = W_hwc · cols_bᵀ`, written straight into
+//!   `[B, C_out, H_o, W_o]` through the GEMM's strides;
+//! - weight gradient: `dW_hwc = Σ_b dY_b · cols_b`, one partial sum per
+//!   thread;
+//! - input gradient: `dcols_b = dY_bᵀ · W_hwc`, scatter-added back by the
+//!   same contiguous runs.
 //!
-//! A 1×1, stride-1, unpadded convolution skips im2col: its columns are the
-//! input itself. im2col and col2im run in parallel across rows and planes
-//! (rayon); the GEMMs parallelise themselves. The bias is its own fused op
-//! ([`add_channel_bias`]).
+//! A 1×1, stride-1, unpadded convolution skips the columns: they are the
+//! input itself. Samples run in parallel (rayon) when there are at least
+//! two per thread, otherwise the GEMMs parallelise themselves. The bias is
+//! its own fused op ([`add_channel_bias`]).
 //!
-//! Cost: the GEMM's `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops plus two memory
-//! passes over the columns (`C_in·k_h·k_w·B·H_o·W_o` floats of scratch).
+//! Cost: the GEMMs' `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops per pass, plus
+//! per block one pass over its columns (`BLOCK·C_in·k_h·k_w` floats of
+//! per-thread scratch) and per sample a padded copy of its input.
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -188,14 +195,54 @@ fn gemm_with<T: Float>(
     n: usize,
     k: usize,
     dst: &mut [T],
+    dst_strides: (isize, isize),
+    lhs: &[T],
+    lhs_strides: (isize, isize),
+    rhs: &[T],
+    rhs_strides: (isize, isize),
+) {
+    gemm_acc(
+        parallelism,
+        false,
+        (m, n, k),
+        dst,
+        dst_strides,
+        lhs,
+        lhs_strides,
+        rhs,
+        rhs_strides,
+    );
+}
+
+/// One past the largest index a `rows × cols` matrix with these
+/// (non-negative) strides addresses.
+fn extent(rows: usize, cols: usize, (rs, cs): (isize, isize)) -> usize {
+    if rows == 0 || cols == 0 {
+        return 0;
+    }
+    (rows - 1) * rs.unsigned_abs() + (cols - 1) * cs.unsigned_abs() + 1
+}
+
+/// `dst = lhs · rhs`, or `dst += lhs · rhs` when `accumulate`, for an
+/// `m × k` lhs and `k × n` rhs with arbitrary (row, column) strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm_acc<T: Float>(
+    parallelism: gemm::Parallelism,
+    accumulate: bool,
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [T],
     (dst_rs, dst_cs): (isize, isize),
     lhs: &[T],
     (lhs_rs, lhs_cs): (isize, isize),
     rhs: &[T],
     (rhs_rs, rhs_cs): (isize, isize),
 ) {
+    debug_assert!(extent(m, n, (dst_rs, dst_cs)) <= dst.len());
+    debug_assert!(extent(m, k, (lhs_rs, lhs_cs)) <= lhs.len());
+    debug_assert!(extent(k, n, (rhs_rs, rhs_cs)) <= rhs.len());
     // SAFETY: the callers size `dst`, `lhs` and `rhs` to hold every element
-    // the (m, n, k) extents and strides address; the buffers do not alias.
+    // the (m, n, k) extents and strides address (checked in debug builds);
+    // the buffers do not alias.
     unsafe {
         gemm::gemm(
             m,
@@ -204,14 +251,14 @@ fn gemm_with<T: Float>(
             dst.as_mut_ptr(),
             dst_cs,
             dst_rs,
-            false,
+            accumulate,
             lhs.as_ptr(),
             lhs_cs,
             lhs_rs,
             rhs.as_ptr(),
             rhs_cs,
             rhs_rs,
-            T::zero(),
+            if accumulate { T::one() } else { T::zero() },
             T::one(),
             false,
             false,
@@ -219,120 +266,6 @@ fn gemm_with<T: Float>(
             parallelism,
         )
     }
-}
-
-/// The output columns `ox` whose input column `ox·stride + offset` lies in
-/// `0..w`, as a range (empty when none does).
-fn valid_columns(offset: isize, stride: usize, w: usize, wo: usize) -> std::ops::Range<usize> {
-    let s = stride as isize;
-    // Smallest ox with ox·s + offset ≥ 0, largest with ox·s + offset ≤ w − 1.
-    let lo = if offset >= 0 { 0 } else { (-offset + s - 1) / s };
-    let hi = (w as isize - 1 - offset).div_euclid(s) + 1;
-    let (lo, hi) = (lo.max(0) as usize, hi.clamp(0, wo as isize) as usize);
-    lo..hi.max(lo)
-}
-
-/// Column matrix `[K, B·N]` of the batch.
-fn im2col<T: Float>(x: &[T], g: &Geometry) -> Vec<T> {
-    let (n, bn) = (g.n(), g.batch * g.n());
-    let mut cols = vec![T::zero(); g.k() * bn];
-    cols.par_chunks_mut(bn).enumerate().for_each(|(row, out)| {
-        let c = row / (g.kh * g.kw);
-        let ky = (row / g.kw) % g.kh;
-        let kx = row % g.kw;
-        let offset = kx as isize - g.pad as isize;
-        let valid = valid_columns(offset, g.stride, g.w, g.wo);
-        for b in 0..g.batch {
-            let plane = &x[(b * g.c_in + c) * g.h * g.w..][..g.h * g.w];
-            let dst = &mut out[b * n..][..n];
-            for oy in 0..g.ho {
-                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                if iy < 0 || iy >= g.h as isize || valid.is_empty() {
-                    continue;
-                }
-                let src_row = &plane[iy as usize * g.w..][..g.w];
-                let dst_row = &mut dst[oy * g.wo..][..g.wo][valid.clone()];
-                // Bounds are settled by `valid`: plain copies, contiguous at
-                // stride 1.
-                let first = (valid.start as isize * g.stride as isize + offset) as usize;
-                if g.stride == 1 {
-                    dst_row.copy_from_slice(&src_row[first..][..dst_row.len()]);
-                } else {
-                    for (d, &v) in dst_row
-                        .iter_mut()
-                        .zip(src_row[first..].iter().step_by(g.stride))
-                    {
-                        *d = v;
-                    }
-                }
-            }
-        }
-    });
-    cols
-}
-
-/// Scatter-adds columns `[K, B·N]` back into an input-shaped gradient.
-fn col2im<T: Float>(cols: &[T], g: &Geometry) -> Vec<T> {
-    let (n, bn) = (g.n(), g.batch * g.n());
-    let mut dx = vec![T::zero(); g.batch * g.c_in * g.h * g.w];
-    dx.par_chunks_mut(g.h * g.w)
-        .enumerate()
-        .for_each(|(plane_idx, plane)| {
-            let (b, c) = (plane_idx / g.c_in, plane_idx % g.c_in);
-            for ky in 0..g.kh {
-                for kx in 0..g.kw {
-                    let row = (c * g.kh + ky) * g.kw + kx;
-                    let src = &cols[row * bn + b * n..][..n];
-                    let offset = kx as isize - g.pad as isize;
-                    let valid = valid_columns(offset, g.stride, g.w, g.wo);
-                    if valid.is_empty() {
-                        continue;
-                    }
-                    let first = (valid.start as isize * g.stride as isize + offset) as usize;
-                    for oy in 0..g.ho {
-                        let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                        if iy < 0 || iy >= g.h as isize {
-                            continue;
-                        }
-                        let dst_row = &mut plane[iy as usize * g.w..][..g.w][first..];
-                        let src_row = &src[oy * g.wo..][..g.wo][valid.clone()];
-                        if g.stride == 1 {
-                            for (d, &v) in dst_row.iter_mut().zip(src_row) {
-                                *d += v;
-                            }
-                        } else {
-                            for (d, &v) in dst_row.iter_mut().step_by(g.stride).zip(src_row) {
-                                *d += v;
-                            }
-                        }
-                    }
-                }
-            }
-        });
-    dx
-}
-
-/// Moves between `[B, C, N]` and `[C, B, N]` (the latter read as the
-/// `[C, B·N]` matrix a batched GEMM works on).
-fn swap_batch_channel<T: Float>(
-    src: &[T],
-    batch: usize,
-    channels: usize,
-    n: usize,
-    to_batch_major: bool,
-) -> Vec<T> {
-    let mut dst = vec![T::zero(); src.len()];
-    dst.par_chunks_mut(n).enumerate().for_each(|(i, out)| {
-        let src_chunk = if to_batch_major {
-            let (b, c) = (i / channels, i % channels);
-            c * batch + b
-        } else {
-            let (c, b) = (i / batch, i % batch);
-            b * channels + c
-        };
-        out.copy_from_slice(&src[src_chunk * n..][..n]);
-    });
-    dst
 }
 
 /// One sample's input, zero-padded and channels-last: `[H + 2p, W + 2p,
@@ -457,58 +390,175 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     y
 }
 
-fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
-    let (k, bn) = (g.k(), g.batch * g.n());
-    let dy_cbn = swap_batch_channel(dy, g.batch, g.c_out, g.n(), false);
-    let cols = if g.pointwise() {
-        swap_batch_channel(x, g.batch, g.c_in, g.n(), false)
+/// Samples per parallel job of the backward passes: the batch split into
+/// one run per compute thread (all of it on one job below two samples a
+/// thread, where the GEMMs parallelise themselves instead).
+fn sample_jobs(batch: usize) -> (usize, gemm::Parallelism) {
+    let threads = crate::compute::threads();
+    if batch >= 2 * threads {
+        (batch.div_ceil(threads), gemm::Parallelism::None)
     } else {
-        im2col(x, g)
+        (batch.max(1), gemm_parallelism())
+    }
+}
+
+/// dW, sample by sample from the same patch-major columns as the forward:
+/// `dW_hwc [C_out, K] = Σ_b dY_b [C_out, N] · cols_b [N, K]`, one partial
+/// sum per job, then the kernel's (c, k_y, k_x) order restored. Each
+/// block's columns stay in cache, and dY is read in place (a batched
+/// `[K, B·N]` column matrix was 33 MB at the VAE's 32 → 32 shape).
+fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
+    let (k, n) = (g.k(), g.n());
+    let (per_job, parallelism) = sample_jobs(g.batch);
+    let job = |samples: std::ops::Range<usize>| -> Vec<T> {
+        let mut dw = vec![T::zero(); g.c_out * k];
+        for b in samples {
+            let dy_b = &dy[b * g.c_out * n..][..g.c_out * n];
+            if g.pointwise() {
+                // dW [C_out, C_in] += dY_b · X_bᵀ, X_b read by strides.
+                let x_b = &x[b * k * n..][..k * n];
+                gemm_acc(
+                    parallelism,
+                    true,
+                    (g.c_out, k, n),
+                    &mut dw,
+                    (k as isize, 1),
+                    dy_b,
+                    (n as isize, 1),
+                    x_b,
+                    (1, n as isize),
+                );
+                continue;
+            }
+            let xp = padded_nhwc(x, g, b);
+            for first in (0..n).step_by(BLOCK) {
+                let rows = BLOCK.min(n - first);
+                T::with_scratch(rows * k, |cols: &mut [T]| {
+                    im2col_rows(&xp, g, first, cols);
+                    gemm_acc(
+                        parallelism,
+                        true,
+                        (g.c_out, k, rows),
+                        &mut dw,
+                        (k as isize, 1),
+                        &dy_b[first..],
+                        (n as isize, 1),
+                        cols,
+                        (k as isize, 1),
+                    );
+                });
+            }
+        }
+        dw
     };
-    // dWᵀ[k, c_out] = cols[k, bn] · dYᵀ[bn, c_out] (dY read by strides):
-    // the orientation that keeps the GEMM's lhs contiguous (115 GFLOP/s
-    // against 81 for dW = dY · colsᵀ at the U-Net's 32→32 shape).
-    let mut dw_t = vec![T::zero(); k * g.c_out];
-    gemm_into(
-        k,
-        g.c_out,
-        bn,
-        &mut dw_t,
-        (g.c_out as isize, 1),
-        &cols,
-        (bn as isize, 1),
-        &dy_cbn,
-        (1, bn as isize),
-    );
+    let starts: Vec<usize> = (0..g.batch).step_by(per_job).collect();
+    let partials: Vec<Vec<T>> = if starts.len() > 1 {
+        starts
+            .par_iter()
+            .map(|&s| job(s..(s + per_job).min(g.batch)))
+            .collect()
+    } else {
+        vec![job(0..g.batch)]
+    };
+    let mut sum = vec![T::zero(); g.c_out * k];
+    for p in partials {
+        for (a, v) in sum.iter_mut().zip(p) {
+            *a += v;
+        }
+    }
+    if g.pointwise() {
+        return sum;
+    }
+    // (k_y, k_x, c) → (c, k_y, k_x).
+    let taps = g.kh * g.kw;
     let mut dw = vec![T::zero(); g.c_out * k];
-    for c in 0..g.c_out {
-        for kk in 0..k {
-            dw[c * k + kk] = dw_t[kk * g.c_out + c];
+    for (co, src) in sum.chunks_exact(k).enumerate() {
+        for c in 0..g.c_in {
+            for t in 0..taps {
+                dw[(co * g.c_in + c) * taps + t] = src[t * g.c_in + c];
+            }
         }
     }
     dw
 }
 
+/// dX, sample by sample: `dcols [N, K] = dY_bᵀ · W_hwc`, block by block,
+/// scatter-added into a padded channels-last gradient (k_h contiguous runs
+/// per patch, the transpose of the forward's gather), then moved back to
+/// `[C_in, H, W]`.
 fn input_grad_typed<T: Float>(dy: &[T], w: &[T], g: &Geometry) -> Vec<T> {
-    let (k, bn) = (g.k(), g.batch * g.n());
-    let dy_cbn = swap_batch_channel(dy, g.batch, g.c_out, g.n(), false);
-    let mut dcols = vec![T::zero(); k * bn];
-    // dcols[k, bn] = Wᵀ[k, c_out] · dY[c_out, bn]: Wᵀ read by strides.
-    gemm_into(
-        k,
-        bn,
-        g.c_out,
-        &mut dcols,
-        (bn as isize, 1),
-        w,
-        (1, k as isize),
-        &dy_cbn,
-        (bn as isize, 1),
-    );
-    if g.pointwise() {
-        return swap_batch_channel(&dcols, g.batch, g.c_in, g.n(), true);
+    let (k, n) = (g.k(), g.n());
+    let plane = g.c_in * g.h * g.w;
+    let mut dx = vec![T::zero(); g.batch * plane];
+    let (per_job, parallelism) = sample_jobs(g.batch);
+    let w_hwc = if g.pointwise() {
+        Vec::new()
+    } else {
+        kernel_hwc(w, g)
+    };
+    let one_sample = |b: usize, dx_b: &mut [T]| {
+        let dy_b = &dy[b * g.c_out * n..][..g.c_out * n];
+        if g.pointwise() {
+            // dX_b [C_in, N] = Wᵀ · dY_b, W read by strides.
+            gemm_acc(
+                parallelism,
+                false,
+                (k, n, g.c_out),
+                dx_b,
+                (n as isize, 1),
+                w,
+                (1, k as isize),
+                dy_b,
+                (n as isize, 1),
+            );
+            return;
+        }
+        let (wp, run) = (g.w + 2 * g.pad, g.kw * g.c_in);
+        let mut dxp = vec![T::zero(); (g.h + 2 * g.pad) * wp * g.c_in];
+        for first in (0..n).step_by(BLOCK) {
+            let rows = BLOCK.min(n - first);
+            T::with_scratch(rows * k, |dcols: &mut [T]| {
+                gemm_acc(
+                    parallelism,
+                    false,
+                    (rows, k, g.c_out),
+                    dcols,
+                    (k as isize, 1),
+                    &dy_b[first..],
+                    (1, n as isize),
+                    &w_hwc,
+                    (k as isize, 1),
+                );
+                for (r, patch) in dcols.chunks_exact(k).enumerate() {
+                    let (oy, ox) = ((first + r) / g.wo, (first + r) % g.wo);
+                    for (ky, src) in patch.chunks_exact(run).enumerate() {
+                        let start = ((oy * g.stride + ky) * wp + ox * g.stride) * g.c_in;
+                        for (d, &v) in dxp[start..][..run].iter_mut().zip(src) {
+                            *d += v;
+                        }
+                    }
+                }
+            });
+        }
+        for (c, out) in dx_b.chunks_exact_mut(g.h * g.w).enumerate() {
+            for (y, row) in out.chunks_exact_mut(g.w).enumerate() {
+                let base = ((y + g.pad) * wp + g.pad) * g.c_in + c;
+                for (xx, o) in row.iter_mut().enumerate() {
+                    *o = dxp[base + xx * g.c_in];
+                }
+            }
+        }
+    };
+    if per_job < g.batch {
+        dx.par_chunks_mut(plane)
+            .enumerate()
+            .for_each(|(b, dx_b)| one_sample(b, dx_b));
+    } else {
+        for (b, dx_b) in dx.chunks_mut(plane).enumerate() {
+            one_sample(b, dx_b);
+        }
     }
-    col2im(&dcols, g)
+    dx
 }
 
 /// Runs a kernel on two CPU storages of one float type (f32 or f64),

@@ -33,7 +33,7 @@ fn median_ms(
 }
 
 fn main() -> candle_core::Result<()> {
-    phytac_models::compute::pin_thread_count();
+    phytac_models::compute::init_process();
     phytac_models::compute::run(run)
 }
 

@@ -38,8 +38,16 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // As the server binary does, before the runtime starts its threads.
+    phytac_models::compute::init_process();
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(run())
+}
+
+async fn run() -> anyhow::Result<()> {
     let (server, client) = server_and_client().await?;
     let reps = 9;
     println!("PredictTactileGoal over loopback gRPC (400×700 RGB input), medians of {reps}");

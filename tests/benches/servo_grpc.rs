@@ -99,8 +99,16 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     v[((v.len() as f64 - 1.0) * q).round() as usize]
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // As the server binary does, before the runtime starts its threads.
+    phytac_models::compute::init_process();
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(run())
+}
+
+async fn run() -> anyhow::Result<()> {
     let quick = std::env::args().any(|a| a == "quick");
     let duration = Duration::from_secs(if quick { 1 } else { 4 });
     let (server, client) = server_and_client().await?;

@@ -1,5 +1,5 @@
 //! Whole-network timings of the shipped Phy-LDM architecture (default
-//! configs: VAE 3×56×32 → 4×14×8, U-Net 64/128 channels), old (candle's
+//! configs: VAE 3×56×32 → 8×14×8, U-Net 32/64 channels), old (candle's
 //! conv2d) and new (the GEMM convolution) side by side in one process, and
 //! goal prediction end to end at 10, 20 and 50 DDIM steps, batch 1 and 8.
 //! Prints medians in ms; training rows also in samples/s.

@@ -14,6 +14,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
+use crate::storage::contiguous;
 
 /// Elements per parallel job: below two of these the op runs on one
 /// thread, as splitting costs more than it saves.
@@ -33,18 +34,6 @@ fn for_chunks<T: Send>(out: &mut [T], f: impl Fn(usize, &mut [T]) + Sync) {
         out.par_chunks_mut(CHUNK)
             .enumerate()
             .for_each(|(i, o)| f(i * CHUNK, o));
-    }
-}
-
-fn contiguous<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    op: &str,
-) -> Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
     }
 }
 
@@ -102,8 +91,12 @@ impl CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let out = match s {
-            CpuStorage::F32(_) => CpuStorage::F32(gelu_fwd::<f32>(contiguous(s, l, "gelu")?)),
-            CpuStorage::F64(_) => CpuStorage::F64(gelu_fwd::<f64>(contiguous(s, l, "gelu")?)),
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(gelu_fwd::<f32>(contiguous(s, l, "gelu", "input")?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(gelu_fwd::<f64>(contiguous(s, l, "gelu", "input")?))
+            }
             _ => candle_core::bail!("gelu: only f32 and f64 are supported"),
         };
         Ok((out, l.shape().clone()))
@@ -137,12 +130,12 @@ impl CustomOp2 for GeluGrad {
         let op = "gelu grad";
         let out = match (s1, s2) {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(gelu_bwd::<f32>(
-                contiguous(s1, l1, op)?,
-                contiguous(s2, l2, op)?,
+                contiguous(s1, l1, op, "first input")?,
+                contiguous(s2, l2, op, "gradient")?,
             )),
             (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(gelu_bwd::<f64>(
-                contiguous(s1, l1, op)?,
-                contiguous(s2, l2, op)?,
+                contiguous(s1, l1, op, "first input")?,
+                contiguous(s2, l2, op, "gradient")?,
             )),
             _ => candle_core::bail!("gelu grad: f32 or f64, both alike"),
         };
@@ -226,12 +219,14 @@ impl CustomOp1 for Softmax {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let len = last_dim(l, "softmax")?;
         let out = match s {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(softmax_fwd::<f32>(contiguous(s, l, "softmax")?, len))
-            }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(softmax_fwd::<f64>(contiguous(s, l, "softmax")?, len))
-            }
+            CpuStorage::F32(_) => CpuStorage::F32(softmax_fwd::<f32>(
+                contiguous(s, l, "softmax", "input")?,
+                len,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(softmax_fwd::<f64>(
+                contiguous(s, l, "softmax", "input")?,
+                len,
+            )),
             _ => candle_core::bail!("softmax: only f32 and f64 are supported"),
         };
         Ok((out, l.shape().clone()))
@@ -267,13 +262,13 @@ impl CustomOp2 for SoftmaxGrad {
         let (op, len) = ("softmax grad", last_dim(l1, "softmax grad")?);
         let out = match (s1, s2) {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(softmax_bwd::<f32>(
-                contiguous(s1, l1, op)?,
-                contiguous(s2, l2, op)?,
+                contiguous(s1, l1, op, "first input")?,
+                contiguous(s2, l2, op, "gradient")?,
                 len,
             )),
             (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(softmax_bwd::<f64>(
-                contiguous(s1, l1, op)?,
-                contiguous(s2, l2, op)?,
+                contiguous(s1, l1, op, "first input")?,
+                contiguous(s2, l2, op, "gradient")?,
                 len,
             )),
             _ => candle_core::bail!("softmax grad: f32 or f64, both alike"),

@@ -18,6 +18,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
+use crate::storage::contiguous;
 
 /// `softmax(q·kᵀ/√d)·v` per head, with the heads as `heads` equal slices
 /// of the channels: `q` `[B, N, C]`, `k` and `v` `[B, M, C]`, out
@@ -211,18 +212,6 @@ fn backward_typed<T: FastFloat>(
     (dq, dk, dv)
 }
 
-fn contiguous<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("attention: {what} is not contiguous"),
-    }
-}
-
 impl CustomOp3 for Attention {
     fn name(&self) -> &'static str {
         "phytac-attention"
@@ -241,9 +230,9 @@ impl CustomOp3 for Attention {
         macro_rules! run {
             ($t:ty, $variant:ident) => {
                 CpuStorage::$variant(forward_typed::<$t>(
-                    contiguous(s1, l1, "q")?,
-                    contiguous(s2, l2, "k")?,
-                    contiguous(s3, l3, "v")?,
+                    contiguous(s1, l1, "attention", "q")?,
+                    contiguous(s2, l2, "attention", "k")?,
+                    contiguous(s3, l3, "attention", "v")?,
                     &dims,
                 ))
             };

@@ -325,6 +325,21 @@ fn kernel_hwc<T: Float>(w: &[T], g: &Geometry) -> Vec<T> {
 /// expanded matrix never travels to memory.
 const BLOCK: usize = 512;
 
+/// Calls `f(first, rows, cols)` for each block of up to [`BLOCK`] output
+/// positions of one sample, `cols` being the block's patch-major columns
+/// built from the sample's [`padded_nhwc`] copy `xp` (in this thread's
+/// scratch buffer).
+fn for_each_block<T: Float>(xp: &[T], g: &Geometry, mut f: impl FnMut(usize, usize, &[T])) {
+    let (k, n) = (g.k(), g.n());
+    for first in (0..n).step_by(BLOCK) {
+        let rows = BLOCK.min(n - first);
+        T::with_scratch(rows * k, |cols: &mut [T]| {
+            im2col_rows(xp, g, first, cols);
+            f(first, rows, cols);
+        });
+    }
+}
+
 fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     let (k, n) = (g.k(), g.n());
     if g.pointwise() {
@@ -357,24 +372,20 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     let w = &w[..];
     let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
         let xp = padded_nhwc(x, g, b);
-        for first in (0..n).step_by(BLOCK) {
-            let rows = BLOCK.min(n - first);
-            T::with_scratch(rows * k, |cols: &mut [T]| {
-                im2col_rows(&xp, g, first, cols);
-                gemm_with(
-                    parallelism,
-                    rows,
-                    g.c_out,
-                    k,
-                    &mut y_b[first..],
-                    (1, n as isize),
-                    cols,
-                    (k as isize, 1),
-                    w,
-                    (1, k as isize),
-                );
-            });
-        }
+        for_each_block(&xp, g, |first, rows, cols| {
+            gemm_with(
+                parallelism,
+                rows,
+                g.c_out,
+                k,
+                &mut y_b[first..],
+                (1, n as isize),
+                cols,
+                (k as isize, 1),
+                w,
+                (1, k as isize),
+            );
+        });
     };
     if g.batch >= crate::compute::threads() {
         // Samples in parallel, each im2col + single-threaded GEMMs on one core.
@@ -431,23 +442,19 @@ fn weight_grad_typed<T: Float>(dy: &[T], x: &[T], g: &Geometry) -> Vec<T> {
                 continue;
             }
             let xp = padded_nhwc(x, g, b);
-            for first in (0..n).step_by(BLOCK) {
-                let rows = BLOCK.min(n - first);
-                T::with_scratch(rows * k, |cols: &mut [T]| {
-                    im2col_rows(&xp, g, first, cols);
-                    gemm_acc(
-                        parallelism,
-                        true,
-                        (g.c_out, k, rows),
-                        &mut dw,
-                        (k as isize, 1),
-                        &dy_b[first..],
-                        (n as isize, 1),
-                        cols,
-                        (k as isize, 1),
-                    );
-                });
-            }
+            for_each_block(&xp, g, |first, rows, cols| {
+                gemm_acc(
+                    parallelism,
+                    true,
+                    (g.c_out, k, rows),
+                    &mut dw,
+                    (k as isize, 1),
+                    &dy_b[first..],
+                    (n as isize, 1),
+                    cols,
+                    (k as isize, 1),
+                );
+            });
         }
         dw
     };

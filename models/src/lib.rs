@@ -33,6 +33,7 @@ pub mod norm;
 pub mod optim;
 pub mod phy_ldm;
 pub mod plot;
+mod storage;
 pub mod tensors;
 pub mod train;
 pub mod unet;

@@ -13,6 +13,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
+use crate::storage::contiguous;
+
 /// Group norm over `[B, C, …]` with per-channel scale and shift, then SiLU
 /// when `silu` is set.
 #[derive(Debug, Clone)]
@@ -136,18 +138,6 @@ fn stats<T: candle_core::WithDType>(v: &[T], eps: f64) -> (f64, f64) {
     let mean = s / n;
     let var = (ss / n - mean * mean).max(0.0);
     (mean, 1.0 / (var + eps).sqrt())
-}
-
-fn slice<'a, T: candle_core::WithDType>(
-    s: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> Result<&'a [T]> {
-    let data = s.as_slice::<T>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("group norm: {what} is not contiguous"),
-    }
 }
 
 fn forward_typed<T: candle_core::WithDType>(
@@ -282,16 +272,16 @@ impl CustomOp3 for GroupNormOp {
         }
         let out = match s1 {
             CpuStorage::F32(_) => CpuStorage::F32(forward_typed::<f32>(
-                slice(s1, l1, "input")?,
-                slice(s2, l2, "scale")?,
-                slice(s3, l3, "shift")?,
+                contiguous(s1, l1, "group norm", "input")?,
+                contiguous(s2, l2, "group norm", "scale")?,
+                contiguous(s3, l3, "group norm", "shift")?,
                 dims,
                 *self,
             )),
             CpuStorage::F64(_) => CpuStorage::F64(forward_typed::<f64>(
-                slice(s1, l1, "input")?,
-                slice(s2, l2, "scale")?,
-                slice(s3, l3, "shift")?,
+                contiguous(s1, l1, "group norm", "input")?,
+                contiguous(s2, l2, "group norm", "scale")?,
+                contiguous(s3, l3, "group norm", "shift")?,
                 dims,
                 *self,
             )),
@@ -473,15 +463,15 @@ impl CustomOp3 for LayerNormOp {
         }
         let out = match s1 {
             CpuStorage::F32(_) => CpuStorage::F32(layer_norm_fwd::<f32>(
-                slice(s1, l1, "input")?,
-                slice(s2, l2, "scale")?,
-                slice(s3, l3, "shift")?,
+                contiguous(s1, l1, "layer norm", "input")?,
+                contiguous(s2, l2, "layer norm", "scale")?,
+                contiguous(s3, l3, "layer norm", "shift")?,
                 self.eps,
             )),
             CpuStorage::F64(_) => CpuStorage::F64(layer_norm_fwd::<f64>(
-                slice(s1, l1, "input")?,
-                slice(s2, l2, "scale")?,
-                slice(s3, l3, "shift")?,
+                contiguous(s1, l1, "layer norm", "input")?,
+                contiguous(s2, l2, "layer norm", "scale")?,
+                contiguous(s3, l3, "layer norm", "shift")?,
                 self.eps,
             )),
             _ => candle_core::bail!("layer norm: only f32 and f64 are supported"),

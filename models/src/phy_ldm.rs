@@ -338,10 +338,10 @@ impl PhyLdm {
         Ok(tensor_to_rgb_batch(&x)?)
     }
 
-    /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
-    /// encode of 2B images, `steps` U-Net passes at batch B, one decode
-    /// (about 5–10 ms per step at batch 1 on two cores for the default
-    /// config).
+    /// Predicts the goals of a batch with `steps` DDIM steps, on the compute
+    /// pool ([`crate::compute::run`]). Cost: one VAE encode of 2B images,
+    /// `steps` U-Net passes at batch B, one decode (20 steps at batch 1:
+    /// about 100 ms on two cores for the default config).
     pub fn predict(
         &self,
         inputs: &[GoalInput],

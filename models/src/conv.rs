@@ -151,67 +151,12 @@ macro_rules! float_with_scratch {
 float_with_scratch!(f32);
 float_with_scratch!(f64);
 
-/// `dst[m×n] = lhs[m×k] · rhs[k×n]` with arbitrary strides (row, column),
-/// on candle's thread count.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into<T: Float>(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [T],
-    dst_strides: (isize, isize),
-    lhs: &[T],
-    lhs_strides: (isize, isize),
-    rhs: &[T],
-    rhs_strides: (isize, isize),
-) {
-    gemm_with(
-        gemm_parallelism(),
-        m,
-        n,
-        k,
-        dst,
-        dst_strides,
-        lhs,
-        lhs_strides,
-        rhs,
-        rhs_strides,
-    );
-}
-
 /// The GEMM's parallelism on the compute threads.
 fn gemm_parallelism() -> gemm::Parallelism {
     match crate::compute::threads() {
         1 => gemm::Parallelism::None,
         t => gemm::Parallelism::Rayon(t),
     }
-}
-
-/// [`gemm_into`] with an explicit parallelism.
-#[allow(clippy::too_many_arguments)]
-fn gemm_with<T: Float>(
-    parallelism: gemm::Parallelism,
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [T],
-    dst_strides: (isize, isize),
-    lhs: &[T],
-    lhs_strides: (isize, isize),
-    rhs: &[T],
-    rhs_strides: (isize, isize),
-) {
-    gemm_acc(
-        parallelism,
-        false,
-        (m, n, k),
-        dst,
-        dst_strides,
-        lhs,
-        lhs_strides,
-        rhs,
-        rhs_strides,
-    );
 }
 
 /// One past the largest index a `rows × cols` matrix with these
@@ -348,10 +293,10 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         // the patch-major path for 96→32 at batch 16 on 16 × 28).
         let mut y = vec![T::zero(); g.batch * g.c_out * n];
         for b in 0..g.batch {
-            gemm_into(
-                g.c_out,
-                n,
-                k,
+            gemm_acc(
+                gemm_parallelism(),
+                false,
+                (g.c_out, n, k),
                 &mut y[b * g.c_out * n..][..g.c_out * n],
                 (n as isize, 1),
                 w,
@@ -373,11 +318,10 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
         let xp = padded_nhwc(x, g, b);
         for_each_block(&xp, g, |first, rows, cols| {
-            gemm_with(
+            gemm_acc(
                 parallelism,
-                rows,
-                g.c_out,
-                k,
+                false,
+                (rows, g.c_out, k),
                 &mut y_b[first..],
                 (1, n as isize),
                 cols,

@@ -37,6 +37,32 @@ fn for_chunks<T: Send>(out: &mut [T], f: impl Fn(usize, &mut [T]) + Sync) {
     }
 }
 
+/// The forward of a gradient op: `(saved, dy) → dx` by the kernel of the
+/// storages' type, for two same-shaped contiguous f32 or f64 storages.
+fn grad_fwd(
+    op: &str,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    f32_kernel: impl Fn(&[f32], &[f32]) -> Vec<f32>,
+    f64_kernel: impl Fn(&[f64], &[f64]) -> Vec<f64>,
+) -> Result<(CpuStorage, Shape)> {
+    if l1.dims() != l2.dims() {
+        candle_core::bail!("{op}: {:?} against {:?}", l1.dims(), l2.dims());
+    }
+    let out = match (s1, s2) {
+        (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(f32_kernel(
+            contiguous(s1, l1, op, "first input")?,
+            contiguous(s2, l2, op, "gradient")?,
+        )),
+        (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(f64_kernel(
+            contiguous(s1, l1, op, "first input")?,
+            contiguous(s2, l2, op, "gradient")?,
+        )),
+        _ => candle_core::bail!("{op}: f32 or f64, both alike"),
+    };
+    Ok((out, l1.shape().clone()))
+}
+
 /// The tanh-GELU, `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`: the same
 /// function as candle's `Tensor::gelu`, within 1e-6 in f32.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
@@ -124,22 +150,13 @@ impl CustomOp2 for GeluGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            candle_core::bail!("gelu grad: {:?} against {:?}", l1.dims(), l2.dims());
-        }
-        let op = "gelu grad";
-        let out = match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(gelu_bwd::<f32>(
-                contiguous(s1, l1, op, "first input")?,
-                contiguous(s2, l2, op, "gradient")?,
-            )),
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(gelu_bwd::<f64>(
-                contiguous(s1, l1, op, "first input")?,
-                contiguous(s2, l2, op, "gradient")?,
-            )),
-            _ => candle_core::bail!("gelu grad: f32 or f64, both alike"),
-        };
-        Ok((out, l1.shape().clone()))
+        grad_fwd(
+            "gelu grad",
+            (s1, l1),
+            (s2, l2),
+            gelu_bwd::<f32>,
+            gelu_bwd::<f64>,
+        )
     }
 }
 
@@ -256,24 +273,14 @@ impl CustomOp2 for SoftmaxGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            candle_core::bail!("softmax grad: {:?} against {:?}", l1.dims(), l2.dims());
-        }
-        let (op, len) = ("softmax grad", last_dim(l1, "softmax grad")?);
-        let out = match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => CpuStorage::F32(softmax_bwd::<f32>(
-                contiguous(s1, l1, op, "first input")?,
-                contiguous(s2, l2, op, "gradient")?,
-                len,
-            )),
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => CpuStorage::F64(softmax_bwd::<f64>(
-                contiguous(s1, l1, op, "first input")?,
-                contiguous(s2, l2, op, "gradient")?,
-                len,
-            )),
-            _ => candle_core::bail!("softmax grad: f32 or f64, both alike"),
-        };
-        Ok((out, l1.shape().clone()))
+        let len = last_dim(l1, "softmax grad")?;
+        grad_fwd(
+            "softmax grad",
+            (s1, l1),
+            (s2, l2),
+            |y, dy| softmax_bwd::<f32>(y, dy, len),
+            |y, dy| softmax_bwd::<f64>(y, dy, len),
+        )
     }
 }
 

@@ -195,6 +195,8 @@ fn run() -> candle_core::Result<()> {
         latent_scale: 1.0,
         timesteps: 1000,
         prediction: Default::default(),
+        // As shipped: two decodes per goal.
+        decode: phytac_models::phy_ldm::GoalDecode::Residual,
         training: serde_json::Value::Null,
     };
     let model = PhyLdm::from_parts(

@@ -291,19 +291,31 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         // The columns are the input itself: per sample Y_b = W · X_b,
         // straight into [B, C_out, N] (measured 1.6 ms against 2.9 ms through
         // the patch-major path for 96→32 at batch 16 on 16 × 28).
-        let mut y = vec![T::zero(); g.batch * g.c_out * n];
-        for b in 0..g.batch {
+        let sample_out = g.c_out * n;
+        let mut y = vec![T::zero(); g.batch * sample_out];
+        let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
             gemm_acc(
-                gemm_parallelism(),
+                parallelism,
                 false,
                 (g.c_out, n, k),
-                &mut y[b * g.c_out * n..][..g.c_out * n],
+                y_b,
                 (n as isize, 1),
                 w,
                 (k as isize, 1),
                 &x[b * k * n..][..k * n],
                 (n as isize, 1),
             );
+        };
+        if g.batch >= crate::compute::threads() {
+            // Samples in parallel: gemm's own threads lose to one thread on
+            // these small products (448 × 576 × 64: 146 against 89 GFLOP/s).
+            y.par_chunks_mut(sample_out)
+                .enumerate()
+                .for_each(|(b, y_b)| one_sample(b, y_b, gemm::Parallelism::None));
+        } else {
+            for (b, y_b) in y.chunks_mut(sample_out).enumerate() {
+                one_sample(b, y_b, gemm_parallelism());
+            }
         }
         return y;
     }

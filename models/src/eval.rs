@@ -37,9 +37,13 @@ pub struct MetricSet {
     pub copy_first_contact_imprint: ImageMetrics,
     /// Mean x_s over the imprint region.
     pub mean_target_imprint: ImageMetrics,
-    /// x_s through the VAE alone, D(E(x_s)): the ceiling of any prediction
-    /// decoded by this VAE.
+    /// x_s through the VAE and the model's goal decoding
+    /// ([`PhyLdm::round_trip`]): the ceiling of any prediction decoded by
+    /// this VAE.
     pub vae_reconstruction: ImageMetrics,
+    /// The VAE round trip over the imprint region (absent in older reports).
+    #[serde(default)]
+    pub vae_reconstruction_imprint: ImageMetrics,
 }
 
 /// The whole evaluation.
@@ -57,8 +61,8 @@ pub struct EvalReport {
 
 #[derive(Default)]
 struct Accumulator {
-    n: [usize; 7],
-    sums: [[f64; 4]; 7],
+    n: [usize; 8],
+    sums: [[f64; 4]; 8],
 }
 
 impl Accumulator {
@@ -94,6 +98,7 @@ impl Accumulator {
             copy_first_contact_imprint: mean(4),
             mean_target_imprint: mean(5),
             vae_reconstruction: mean(6),
+            vae_reconstruction_imprint: mean(7),
         }
     }
 }
@@ -217,7 +222,11 @@ pub fn evaluate(
         let inputs = goal_inputs(test, chunk);
         let outs = model.predict(&inputs, steps)?;
         let targets: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
-        let recon = model.reconstruct(&targets.iter().collect::<Vec<_>>())?;
+        let firsts: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();
+        let recon = model.round_trip(
+            &targets.iter().collect::<Vec<_>>(),
+            &firsts.iter().collect::<Vec<_>>(),
+        )?;
         for ((&p, out), rec) in chunk.iter().zip(outs).zip(recon) {
             let pr = &test.pairs[p];
             let truth = PlanarImage::from_rgb8(test.width, test.height, &test.images[pr.x_s]);
@@ -242,6 +251,10 @@ pub fn evaluate(
                     masked_metrics(&mean_planar, &truth, &imprint_mask(&truth, &mean_planar)),
                 );
                 a.add(6, Some(image_metrics(&rec_planar, &truth)));
+                a.add(
+                    7,
+                    masked_metrics(&rec_planar, &truth, &imprint_mask(&truth, &rec_planar)),
+                );
             }
             let shown = grid_count.entry(pr.category.clone()).or_default();
             // One row per trajectory: the first picked frame of each finger trial.
@@ -328,9 +341,9 @@ pub fn markdown(report: &EvalReport) -> String {
             ),
             ("mean x_s", m.mean_target, m.mean_target_imprint),
             (
-                "VAE D(E(x_s))",
+                "VAE round trip",
                 m.vae_reconstruction,
-                ImageMetrics::default(),
+                m.vae_reconstruction_imprint,
             ),
         ] {
             s += &format!(
@@ -358,7 +371,7 @@ pub struct GoalReadout {
     pub in_band: f64,
     /// Median control error D between E_p(goal) and E_p(x_s).
     pub median_d: f64,
-    /// The same three for the VAE round trip D(E(x_s)): the ceiling.
+    /// The same three for the VAE round trip of x_s ([`PhyLdm::round_trip`]): the ceiling.
     pub vae_median_force_ratio: f64,
     /// In-band share of the VAE round trip.
     pub vae_in_band: f64,
@@ -384,7 +397,11 @@ pub fn goal_readout(
         let inputs = goal_inputs(test, chunk);
         let goals = model.predict(&inputs, steps)?;
         let truths: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
-        let recon = model.reconstruct(&truths.iter().collect::<Vec<_>>())?;
+        let firsts: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();
+        let recon = model.round_trip(
+            &truths.iter().collect::<Vec<_>>(),
+            &firsts.iter().collect::<Vec<_>>(),
+        )?;
         for (k, &p) in chunk.iter().enumerate() {
             let z = control.encode(&[&truths[k], &goals[k].image, &recon[k]])?;
             let f_true = control.force_n(&z[0]).max(1e-6);

@@ -52,9 +52,28 @@ pub struct ModelConfig {
     /// What the U-Net predicts (absent in older configs: ε).
     #[serde(default)]
     pub prediction: crate::ddim::Prediction,
+    /// How the sampled latent becomes the goal image (absent in older
+    /// configs: direct).
+    #[serde(default)]
+    pub decode: GoalDecode,
     /// Training data, settings, losses, measured metrics, times.
     #[serde(default)]
     pub training: serde_json::Value,
+}
+
+/// How a sampled goal latent becomes the goal image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GoalDecode {
+    /// x̂_s = D(ẑ_s).
+    #[default]
+    Direct,
+    /// x̂_s = x_c + D(ẑ_s) − D(z_in): only the change from first contact
+    /// goes through the decoder, so the detail of x_c the VAE cannot
+    /// reproduce (texture, markers, the sensor's own pattern) is kept
+    /// and the decoder's error largely cancels between the two terms.
+    /// Costs a second decode per goal.
+    Residual,
 }
 
 impl ModelConfig {
@@ -338,6 +357,51 @@ impl PhyLdm {
         Ok(tensor_to_rgb_batch(&x)?)
     }
 
+    /// The true goals x_s put through the goal decoding of this config,
+    /// from their encodings: `D(E(x_s))`, or `x_c + D(E(x_s)) − D(E(x_c))`
+    /// for [`GoalDecode::Residual`]. The ceiling of any prediction this
+    /// model decodes. Cost: one encode and one decode per image.
+    pub fn round_trip(
+        &self,
+        targets: &[&RgbImage],
+        first_contact: &[&RgbImage],
+    ) -> Result<Vec<RgbImage>, ModelError> {
+        match self.config.decode {
+            GoalDecode::Direct => self.reconstruct(targets),
+            GoalDecode::Residual => {
+                if targets.len() != first_contact.len() {
+                    return Err(ModelError::Input(format!(
+                        "{} targets for {} first-contact images",
+                        targets.len(),
+                        first_contact.len()
+                    )));
+                }
+                let b = targets.len();
+                let both: Vec<&RgbImage> = targets.iter().chain(first_contact).copied().collect();
+                let z = (self.encode_scaled(&both)? / self.config.latent_scale)?;
+                self.decode_residual(&z.narrow(0, 0, b)?, &z.narrow(0, b, b)?, first_contact)
+            }
+        }
+    }
+
+    /// `x_c + D(z) − D(z_in)` ([`GoalDecode::Residual`]) for unscaled
+    /// latents `z`, `z_in` of `[B, C_z, h, w]` and the B first-contact
+    /// images. Cost: one decode at batch 2B.
+    pub fn decode_residual(
+        &self,
+        z: &Tensor,
+        z_in: &Tensor,
+        first_contact: &[&RgbImage],
+    ) -> Result<Vec<RgbImage>, ModelError> {
+        let b = first_contact.len();
+        let (w, h) = (self.config.image_width, self.config.image_height);
+        let data: Vec<&[u8]> = first_contact.iter().map(|i| i.data.as_slice()).collect();
+        let x_c = rgb_batch_to_tensor(&data, w, h, &self.device)?;
+        let both = self.vae.decode(&Tensor::cat(&[z, z_in], 0)?)?;
+        let delta = (both.narrow(0, 0, b)? - both.narrow(0, b, b)?)?;
+        Ok(tensor_to_rgb_batch(&(x_c + delta)?)?)
+    }
+
     /// Predicts the goals of a batch with `steps` DDIM steps, on the compute
     /// pool ([`crate::compute::run`]). Cost: one VAE encode of 2B images,
     /// `steps` U-Net passes at batch B, one decode (20 steps at batch 1:
@@ -390,7 +454,14 @@ impl PhyLdm {
             }
         })?;
         let latent = (z0 / self.config.latent_scale)?;
-        let images = tensor_to_rgb_batch(&self.vae.decode(&latent)?)?;
+        let images = match self.config.decode {
+            GoalDecode::Direct => tensor_to_rgb_batch(&self.vae.decode(&latent)?)?,
+            GoalDecode::Residual => {
+                let first_contact: Vec<&RgbImage> = imgs[..b].to_vec();
+                let z_in = (z_in / self.config.latent_scale)?;
+                self.decode_residual(&latent, &z_in, &first_contact)?
+            }
+        };
         let flat = latent.flatten_from(1)?.to_vec2::<f32>()?;
         Ok(images
             .into_iter()

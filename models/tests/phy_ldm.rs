@@ -8,7 +8,8 @@ use candle_nn::{VarBuilder, VarMap};
 use phytac_models::ddim::{cosine_alpha_bar, Schedule};
 use phytac_models::metrics::{image_metrics, PlanarImage};
 use phytac_models::phy_ldm::{
-    save_weights, GoalInput, ModelConfig, ModelError, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
+    save_weights, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm, FORMAT_VERSION,
+    UNET_FILE, VAE_FILE,
 };
 use phytac_models::unet::{Condition, UNet, UNetConfig};
 use phytac_models::vae::{Vae, VaeConfig};
@@ -315,6 +316,7 @@ fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
         latent_scale: 1.0,
         timesteps: 100,
         prediction: Default::default(),
+        decode: Default::default(),
         training: serde_json::json!({"note": "test"}),
     };
     save_weights(dir, &config, &tensors(&vm), &tensors(&um)).expect("save");
@@ -371,6 +373,55 @@ fn weights_round_trip_and_batching_does_not_change_a_goal() {
         batch[0].latent, batch[1].latent,
         "different inputs, same goal"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A 16 × 32 test card: ramps in two channels, a checkerboard in the third.
+fn test_card() -> RgbImage {
+    let (w, h) = (16u32, 32u32);
+    let data = (0..h)
+        .flat_map(|y| {
+            (0..w).flat_map(move |x| {
+                [
+                    (x * 255 / (w - 1)) as u8,
+                    (y * 255 / (h - 1)) as u8,
+                    if (x / 2 + y / 2) % 2 == 0 { 40 } else { 210 },
+                ]
+            })
+        })
+        .collect();
+    RgbImage::new(w, h, data).expect("card")
+}
+
+fn max_abs_diff(a: &RgbImage, b: &RgbImage) -> u8 {
+    a.data
+        .iter()
+        .zip(&b.data)
+        .map(|(p, q)| p.abs_diff(*q))
+        .max()
+        .unwrap_or(0)
+}
+
+#[test]
+fn residual_decoding_returns_x_c_when_nothing_changes() {
+    let dir = std::env::temp_dir().join(format!("phytac-ldm-res-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    tiny_model_dir(&dir);
+    let mut model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
+    let card = test_card();
+    // The untrained VAE's own round trip is far from the card...
+    model.config.decode = GoalDecode::Direct;
+    let direct = model.round_trip(&[&card], &[&card]).expect("direct");
+    assert!(max_abs_diff(&direct[0], &card) > 50);
+    // ...but x_c + D(E(x_s)) − D(E(x_c)) with x_s = x_c is x_c itself: the
+    // decoder's error cancels (to the last 8-bit step).
+    model.config.decode = GoalDecode::Residual;
+    let residual = model.round_trip(&[&card], &[&card]).expect("residual");
+    assert!(max_abs_diff(&residual[0], &card) <= 1);
+    // And a change the decoder does see moves the goal away from x_c.
+    let other = grey(16, 32, 128);
+    let moved = model.round_trip(&[&other], &[&card]).expect("moved");
+    assert!(max_abs_diff(&moved[0], &card) > 10);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

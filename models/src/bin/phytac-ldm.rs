@@ -27,7 +27,8 @@ use phytac_models::eval::{
     EvalReport, GridRow,
 };
 use phytac_models::phy_ldm::{
-    read_config, save_weights, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION, UNET_FILE, VAE_FILE,
+    read_config, save_weights, GoalDecode, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION,
+    UNET_FILE, VAE_FILE,
 };
 use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
@@ -64,6 +65,24 @@ enum PredictionArg {
     V,
     /// The noise ε.
     Epsilon,
+}
+
+/// How goal latents become images (see `GoalDecode`).
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum DecodeArg {
+    /// x_c + D(z_s) − D(z_in): only the change from first contact is decoded.
+    Residual,
+    /// D(z_s).
+    Direct,
+}
+
+impl From<DecodeArg> for GoalDecode {
+    fn from(d: DecodeArg) -> Self {
+        match d {
+            DecodeArg::Residual => GoalDecode::Residual,
+            DecodeArg::Direct => GoalDecode::Direct,
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -146,6 +165,10 @@ enum Command {
         /// What the U-Net predicts: v (velocity) or epsilon.
         #[arg(long, value_enum, default_value = "v")]
         prediction: PredictionArg,
+        /// How the sampled latent becomes the goal image (inference only;
+        /// `eval --decode` changes it on trained weights).
+        #[arg(long, value_enum, default_value = "residual")]
+        decode: DecodeArg,
         /// Share of each U-Net batch drawn from first-contact pairs.
         #[arg(long, default_value_t = TrainOptions::ldm().first_pair_fraction)]
         first_pair_fraction: f64,
@@ -234,9 +257,12 @@ enum Command {
         out: PathBuf,
         /// Also record the reports in the weights' `phy_ldm.json` (under
         /// `training.test_metrics`), replacing earlier ones of the same
-        /// test set.
+        /// test set, and the `--decode` used.
         #[arg(long)]
         record: bool,
+        /// Evaluate with this goal decoding instead of the config's.
+        #[arg(long, value_enum)]
+        decode: Option<DecodeArg>,
         /// Folder of the servo's E_p (`control.json`), to report how the
         /// goals read through it; default: the weights folder, when it has
         /// one.
@@ -392,6 +418,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             init,
             vae_from,
             prediction,
+            decode,
             first_pair_fraction,
             add_global_condition,
             control,
@@ -548,6 +575,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 latent_scale: scale,
                 timesteps,
                 prediction: ldm_opts.prediction,
+                decode: decode.into(),
                 training: serde_json::json!({
                     "data": data.display().to_string(),
                     "trials": ds.trials.len(),
@@ -648,9 +676,13 @@ fn dispatch(cli: Cli) -> Result<()> {
             stride,
             out,
             record,
+            decode,
             control,
         } => {
-            let model = PhyLdm::load(&weights, &Device::Cpu)?;
+            let mut model = PhyLdm::load(&weights, &Device::Cpu)?;
+            if let Some(d) = decode {
+                model.config.decode = d.into();
+            }
             let control = load_control_for_readout(control.as_deref().unwrap_or(&weights))?;
             let mut config = model.config.clone();
             let (w, h) = (model.config.image_width, model.config.image_height);

@@ -13,7 +13,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
+use crate::fastmath::{max_lanes, sum_lanes, vectorized, FastFloat};
 use crate::storage::contiguous;
 
 /// Elements per parallel job: below two of these the op runs on one
@@ -29,11 +29,17 @@ const GELU_CUBIC: f64 = 0.044_715;
 /// parallel when there is enough work.
 fn for_chunks<T: Send>(out: &mut [T], f: impl Fn(usize, &mut [T]) + Sync) {
     if out.len() < 2 * CHUNK {
-        f(0, out);
+        vectorized(
+            #[inline(always)]
+            || f(0, out),
+        );
     } else {
-        out.par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(i, o)| f(i * CHUNK, o));
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(i, o)| {
+            vectorized(
+                #[inline(always)]
+                || f(i * CHUNK, o),
+            )
+        });
     }
 }
 
@@ -80,12 +86,16 @@ fn gelu_fwd<T: FastFloat>(x: &[T]) -> Vec<T> {
         T::from_const(1.0),
     );
     let mut y = vec![T::zero(); x.len()];
-    for_chunks(&mut y, |off, out| {
-        for (o, &v) in out.iter_mut().zip(&x[off..]) {
-            let t = (c * v * (one + k * v * v)).tanh_k();
-            *o = half * v * (one + t);
-        }
-    });
+    for_chunks(
+        &mut y,
+        #[inline(always)]
+        |off, out| {
+            for (o, &v) in out.iter_mut().zip(&x[off..]) {
+                let t = (c * v * (one + k * v * v)).tanh_k();
+                *o = half * v * (one + t);
+            }
+        },
+    );
     y
 }
 
@@ -99,14 +109,18 @@ fn gelu_bwd<T: FastFloat>(x: &[T], dy: &[T]) -> Vec<T> {
         T::from_const(3.0),
     );
     let mut dx = vec![T::zero(); x.len()];
-    for_chunks(&mut dx, |off, out| {
-        for ((o, &v), &g) in out.iter_mut().zip(&x[off..]).zip(&dy[off..]) {
-            let v2 = v * v;
-            let t = (c * v * (one + k * v2)).tanh_k();
-            let du = c * (one + three * k * v2);
-            *o = g * (half * (one + t) + half * v * (one - t * t) * du);
-        }
-    });
+    for_chunks(
+        &mut dx,
+        #[inline(always)]
+        |off, out| {
+            for ((o, &v), &g) in out.iter_mut().zip(&x[off..]).zip(&dy[off..]) {
+                let v2 = v * v;
+                let t = (c * v * (one + k * v2)).tanh_k();
+                let du = c * (one + three * k * v2);
+                *o = g * (half * (one + t) + half * v * (one - t * t) * du);
+            }
+        },
+    );
     dx
 }
 
@@ -182,42 +196,64 @@ fn for_rows<T: Send>(out: &mut [T], len: usize, f: impl Fn(usize, &mut [T]) + Sy
         return;
     }
     if out.len() < 2 * CHUNK {
-        out.chunks_mut(len).enumerate().for_each(|(i, r)| f(i, r));
+        vectorized(
+            #[inline(always)]
+            || out.chunks_mut(len).enumerate().for_each(|(i, r)| f(i, r)),
+        );
     } else {
-        out.par_chunks_mut(len)
-            .with_min_len(rows_per_job(len))
+        let per_job = rows_per_job(len);
+        out.par_chunks_mut(per_job * len)
             .enumerate()
-            .for_each(|(i, r)| f(i, r));
+            .for_each(|(j, rows)| {
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        rows.chunks_mut(len)
+                            .enumerate()
+                            .for_each(|(i, r)| f(j * per_job + i, r))
+                    },
+                )
+            });
     }
 }
 
 fn softmax_fwd<T: FastFloat>(x: &[T], len: usize) -> Vec<T> {
     let mut y = vec![T::zero(); x.len()];
-    for_rows(&mut y, len, |i, row| {
-        let xs = &x[i * len..][..len];
-        let max = max_lanes(xs);
-        // Separate passes, so the exponentials vectorise.
-        for (o, &v) in row.iter_mut().zip(xs) {
-            *o = (v - max).exp_k();
-        }
-        let inv = T::one() / sum_lanes(row, None);
-        for o in row.iter_mut() {
-            *o *= inv;
-        }
-    });
+    for_rows(
+        &mut y,
+        len,
+        #[inline(always)]
+        |i, row| {
+            let xs = &x[i * len..][..len];
+            let max = max_lanes(xs);
+            // Separate passes, so the exponentials vectorise.
+            for (o, &v) in row.iter_mut().zip(xs) {
+                *o = (v - max).exp_k();
+            }
+            let inv = T::one() / sum_lanes(row, None);
+            for o in row.iter_mut() {
+                *o *= inv;
+            }
+        },
+    );
     y
 }
 
 /// dx_i = y_i·(dy_i − Σ_j dy_j·y_j), row by row.
 fn softmax_bwd<T: FastFloat>(y: &[T], dy: &[T], len: usize) -> Vec<T> {
     let mut dx = vec![T::zero(); y.len()];
-    for_rows(&mut dx, len, |i, row| {
-        let (ys, gs) = (&y[i * len..][..len], &dy[i * len..][..len]);
-        let dot = sum_lanes(ys, Some(gs));
-        for ((o, &a), &g) in row.iter_mut().zip(ys).zip(gs) {
-            *o = a * (g - dot);
-        }
-    });
+    for_rows(
+        &mut dx,
+        len,
+        #[inline(always)]
+        |i, row| {
+            let (ys, gs) = (&y[i * len..][..len], &dy[i * len..][..len]);
+            let dot = sum_lanes(ys, Some(gs));
+            for ((o, &a), &g) in row.iter_mut().zip(ys).zip(gs) {
+                *o = a * (g - dot);
+            }
+        },
+    );
     dx
 }
 

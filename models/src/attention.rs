@@ -17,7 +17,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::fastmath::{max_lanes, sum_lanes, FastFloat};
+use crate::fastmath::{max_lanes, sum_lanes, vectorized, FastFloat};
 use crate::storage::contiguous;
 
 /// `softmax(q·kᵀ/√d)·v` per head, with the heads as `heads` equal slices
@@ -74,6 +74,7 @@ impl Dims {
 
 /// One head's slice of a `[B, L, C]` tensor, transposed to `[d, L]` (so the
 /// loops over positions run on contiguous memory).
+#[inline(always)]
 fn gather_t<T: FastFloat>(x: &[T], b: usize, h: usize, len: usize, dims: &Dims) -> Vec<T> {
     let d = dims.d();
     let mut out = vec![T::zero(); d * len];
@@ -112,7 +113,12 @@ fn probabilities<T: FastFloat>(qi: &[T], kt: &[T], scale: T, p: &mut [T]) {
 /// more than one, and returns the results in (b, h) order.
 fn per_head<R: Send>(dims: &Dims, job: impl Fn(usize, usize) -> R + Sync) -> Vec<R> {
     let jobs = dims.batch * dims.heads;
-    let run = |i: usize| job(i / dims.heads, i % dims.heads);
+    let run = |i: usize| {
+        vectorized(
+            #[inline(always)]
+            || job(i / dims.heads, i % dims.heads),
+        )
+    };
     if jobs > 1 {
         (0..jobs).into_par_iter().map(run).collect()
     } else {
@@ -123,18 +129,22 @@ fn per_head<R: Send>(dims: &Dims, job: impl Fn(usize, usize) -> R + Sync) -> Vec
 fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T> {
     let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
     let scale = T::from_const(1.0 / (d as f64).sqrt());
-    let heads = per_head(dims, |b, h| {
-        let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
-        let mut p = vec![T::zero(); m];
-        let mut o = vec![T::zero(); n * d];
-        for i in 0..n {
-            probabilities(&q[(b * n + i) * c + h * d..][..d], &kt, scale, &mut p);
-            for (dd, out) in o[i * d..][..d].iter_mut().enumerate() {
-                *out = sum_lanes(&p, Some(&vt[dd * m..][..m]));
+    let heads = per_head(
+        dims,
+        #[inline(always)]
+        |b, h| {
+            let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+            let mut p = vec![T::zero(); m];
+            let mut o = vec![T::zero(); n * d];
+            for i in 0..n {
+                probabilities(&q[(b * n + i) * c + h * d..][..d], &kt, scale, &mut p);
+                for (dd, out) in o[i * d..][..d].iter_mut().enumerate() {
+                    *out = sum_lanes(&p, Some(&vt[dd * m..][..m]));
+                }
             }
-        }
-        o
-    });
+            o
+        },
+    );
     let mut out = vec![T::zero(); dims.batch * n * c];
     for (i, o) in heads.iter().enumerate() {
         let (b, h) = (i / dims.heads, i % dims.heads);
@@ -157,43 +167,47 @@ fn backward_typed<T: FastFloat>(
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
     let scale = T::from_const(1.0 / (d as f64).sqrt());
-    let heads = per_head(dims, |b, h| {
-        let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
-        let mut p = vec![T::zero(); m];
-        let mut ds = vec![T::zero(); m];
-        let mut dq = vec![T::zero(); n * d];
-        let mut dkt = vec![T::zero(); d * m];
-        let mut dvt = vec![T::zero(); d * m];
-        for i in 0..n {
-            let qi = &q[(b * n + i) * c + h * d..][..d];
-            let gi = &dy[(b * n + i) * c + h * d..][..d];
-            probabilities(qi, &kt, scale, &mut p);
-            // dP_j = Σ_dd dY_dd·V_j,dd, then dS.
-            ds.fill(T::zero());
-            for (dd, &g) in gi.iter().enumerate() {
-                for (s, &vv) in ds.iter_mut().zip(&vt[dd * m..][..m]) {
-                    *s += g * vv;
+    let heads = per_head(
+        dims,
+        #[inline(always)]
+        |b, h| {
+            let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+            let mut p = vec![T::zero(); m];
+            let mut ds = vec![T::zero(); m];
+            let mut dq = vec![T::zero(); n * d];
+            let mut dkt = vec![T::zero(); d * m];
+            let mut dvt = vec![T::zero(); d * m];
+            for i in 0..n {
+                let qi = &q[(b * n + i) * c + h * d..][..d];
+                let gi = &dy[(b * n + i) * c + h * d..][..d];
+                probabilities(qi, &kt, scale, &mut p);
+                // dP_j = Σ_dd dY_dd·V_j,dd, then dS.
+                ds.fill(T::zero());
+                for (dd, &g) in gi.iter().enumerate() {
+                    for (s, &vv) in ds.iter_mut().zip(&vt[dd * m..][..m]) {
+                        *s += g * vv;
+                    }
+                }
+                let dot = sum_lanes(&p, Some(&ds));
+                for (s, &pj) in ds.iter_mut().zip(&p) {
+                    *s = pj * (*s - dot);
+                }
+                for dd in 0..d {
+                    dq[i * d + dd] = scale * sum_lanes(&ds, Some(&kt[dd * m..][..m]));
+                    let (a, g) = (scale * qi[dd], gi[dd]);
+                    for ((dk, dv), (&s, &pj)) in dkt[dd * m..][..m]
+                        .iter_mut()
+                        .zip(&mut dvt[dd * m..][..m])
+                        .zip(ds.iter().zip(&p))
+                    {
+                        *dk += a * s;
+                        *dv += g * pj;
+                    }
                 }
             }
-            let dot = sum_lanes(&p, Some(&ds));
-            for (s, &pj) in ds.iter_mut().zip(&p) {
-                *s = pj * (*s - dot);
-            }
-            for dd in 0..d {
-                dq[i * d + dd] = scale * sum_lanes(&ds, Some(&kt[dd * m..][..m]));
-                let (a, g) = (scale * qi[dd], gi[dd]);
-                for ((dk, dv), (&s, &pj)) in dkt[dd * m..][..m]
-                    .iter_mut()
-                    .zip(&mut dvt[dd * m..][..m])
-                    .zip(ds.iter().zip(&p))
-                {
-                    *dk += a * s;
-                    *dv += g * pj;
-                }
-            }
-        }
-        (dq, dkt, dvt)
-    });
+            (dq, dkt, dvt)
+        },
+    );
     let mut dq = vec![T::zero(); q.len()];
     let mut dk = vec![T::zero(); k.len()];
     let mut dv = vec![T::zero(); v.len()];

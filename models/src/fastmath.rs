@@ -44,6 +44,17 @@ pub fn sigmoid_approx(x: f32) -> f32 {
     1.0 / (1.0 + exp_approx(-x))
 }
 
+/// Runs `f` compiled for the widest vector unit this CPU has — AVX-512,
+/// else AVX2 + FMA, else the SSE2 baseline — picked at run time (pulp's
+/// dispatch), so the binary stays portable. The loops of `f` must inline
+/// into it (mark the closure `#[inline(always)]`) to be compiled for that
+/// level. The group-norm SiLU loop ran 4 floats a step on the baseline.
+/// Cost: one cached feature check.
+#[inline(always)]
+pub(crate) fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
 /// The element types the kernels run on: f32 through the fast math, f64
 /// through libm.
 pub(crate) trait FastFloat: candle_core::WithDType + Send + Sync {

@@ -13,6 +13,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
+use crate::fastmath::{vectorized, FastFloat};
 use crate::storage::contiguous;
 
 /// Group norm over `[B, C, …]` with per-channel scale and shift, then SiLU
@@ -125,12 +126,24 @@ fn geometry(dims: &[usize], groups: usize) -> Result<(usize, usize, usize)> {
     Ok((b, c, dims[2..].iter().product()))
 }
 
-/// Mean and 1/σ of one group's values.
+/// Mean and 1/σ of one group's values, accumulated in f64 over
+/// [`STAT_LANES`] independent lanes (one chained accumulator kept the
+/// loop scalar).
+#[inline(always)]
 fn stats<T: candle_core::WithDType>(v: &[T], eps: f64) -> (f64, f64) {
     let n = v.len().max(1) as f64;
-    let mut s = 0.0;
-    let mut ss = 0.0;
-    for &x in v {
+    let mut s = [0f64; STAT_LANES];
+    let mut ss = [0f64; STAT_LANES];
+    let mut chunks = v.chunks_exact(STAT_LANES);
+    for c in &mut chunks {
+        for ((a, q), &x) in s.iter_mut().zip(ss.iter_mut()).zip(c) {
+            let x = x.to_f64();
+            *a += x;
+            *q += x * x;
+        }
+    }
+    let (mut s, mut ss) = (s.iter().sum::<f64>(), ss.iter().sum::<f64>());
+    for &x in chunks.remainder() {
         let x = x.to_f64();
         s += x;
         ss += x * x;
@@ -140,7 +153,10 @@ fn stats<T: candle_core::WithDType>(v: &[T], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-fn forward_typed<T: candle_core::WithDType>(
+/// Lanes of [`stats`].
+const STAT_LANES: usize = 8;
+
+fn forward_typed<T: FastFloat>(
     x: &[T],
     gamma: &[T],
     beta: &[T],
@@ -150,28 +166,50 @@ fn forward_typed<T: candle_core::WithDType>(
     let (_, c, hw) = dims;
     let cpg = c / op.groups;
     let group_len = cpg * hw;
-    let mut out = vec![T::from_f64(0.0); x.len()];
+    let mut out = vec![T::zero(); x.len()];
     out.par_chunks_mut(group_len)
         .zip(x.par_chunks(group_len))
         .with_min_len(groups_per_job(group_len))
         .enumerate()
         .for_each(|(bg, (o, xs))| {
-            let g = bg % op.groups;
-            let (mean, inv) = stats(xs, op.eps);
-            for ci in 0..cpg {
-                let ch = g * cpg + ci;
-                let ga = gamma[ch].to_f64();
-                let be = beta[ch].to_f64();
-                let scale = ga * inv;
-                let shift = be - mean * scale;
-                for k in ci * hw..(ci + 1) * hw {
-                    let a = xs[k].to_f64() * scale + shift;
-                    let y = if op.silu { a * sigmoid::<T>(a) } else { a };
-                    o[k] = T::from_f64(y);
-                }
-            }
+            vectorized(
+                #[inline(always)]
+                || group_norm_group(o, xs, bg % op.groups, (gamma, beta), hw, op),
+            )
         });
     out
+}
+
+/// One (sample, group) of the forward: `o` and `xs` hold its channels.
+#[inline(always)]
+fn group_norm_group<T: FastFloat>(
+    o: &mut [T],
+    xs: &[T],
+    g: usize,
+    (gamma, beta): (&[T], &[T]),
+    hw: usize,
+    op: GroupNormOp,
+) {
+    let cpg = xs.len() / hw.max(1);
+    let (mean, inv) = stats(xs, op.eps);
+    for (ci, (o, xs)) in o.chunks_exact_mut(hw).zip(xs.chunks_exact(hw)).enumerate() {
+        let ch = g * cpg + ci;
+        let scale = gamma[ch].to_f64() * inv;
+        let shift = beta[ch].to_f64() - mean * scale;
+        // Per element in T (f32: the fast exp), so the loop vectorises; the
+        // statistics above stay f64.
+        let (scale, shift) = (T::from_const(scale), T::from_const(shift));
+        if op.silu {
+            for (y, &v) in o.iter_mut().zip(xs) {
+                let a = v * scale + shift;
+                *y = a / (T::one() + (T::zero() - a).exp_k());
+            }
+        } else {
+            for (y, &v) in o.iter_mut().zip(xs) {
+                *y = v * scale + shift;
+            }
+        }
+    }
 }
 
 /// Gradients (dx, dγ, dβ).
@@ -349,18 +387,25 @@ fn layer_norm_rows_per_job(len: usize) -> usize {
     LAYER_NORM_JOB.div_ceil(len.max(1))
 }
 
-fn layer_norm_fwd<T: candle_core::WithDType>(x: &[T], gamma: &[T], beta: &[T], eps: f64) -> Vec<T> {
+fn layer_norm_fwd<T: FastFloat>(x: &[T], gamma: &[T], beta: &[T], eps: f64) -> Vec<T> {
     let len = gamma.len();
-    let mut y = vec![T::from_f64(0.0); x.len()];
+    let mut y = vec![T::zero(); x.len()];
     let rows_per_job = layer_norm_rows_per_job(len);
     let job = |(i, out): (usize, &mut [T])| {
         let xs = &x[i * rows_per_job * len..][..out.len()];
-        for (o, r) in out.chunks_exact_mut(len).zip(xs.chunks_exact(len)) {
-            let (mean, inv) = stats(r, eps);
-            for ((o, &v), (&g, &b)) in o.iter_mut().zip(r).zip(gamma.iter().zip(beta)) {
-                *o = T::from_f64((v.to_f64() - mean) * inv * g.to_f64() + b.to_f64());
-            }
-        }
+        vectorized(
+            #[inline(always)]
+            || {
+                for (o, r) in out.chunks_exact_mut(len).zip(xs.chunks_exact(len)) {
+                    // Statistics in f64, the per-element affine in T.
+                    let (mean, inv) = stats(r, eps);
+                    let (mean, inv) = (T::from_const(mean), T::from_const(inv));
+                    for ((o, &v), (&g, &b)) in o.iter_mut().zip(r).zip(gamma.iter().zip(beta)) {
+                        *o = (v - mean) * inv * g + b;
+                    }
+                }
+            },
+        )
     };
     if x.len() < 2 * LAYER_NORM_JOB {
         y.chunks_mut(rows_per_job * len).enumerate().for_each(job);

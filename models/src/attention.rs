@@ -109,14 +109,24 @@ fn probabilities<T: FastFloat>(qi: &[T], kt: &[T], scale: T, p: &mut [T]) {
     }
 }
 
-/// Runs `job(b, h)` for every (sample, head), in parallel when there is
+/// Runs `job(b, h, kt, vt)` for every (sample, head), with that head's
+/// keys and values as [`gather_t`] lays them out, in parallel when there is
 /// more than one, and returns the results in (b, h) order.
-fn per_head<R: Send>(dims: &Dims, job: impl Fn(usize, usize) -> R + Sync) -> Vec<R> {
+fn per_head<T: FastFloat, R: Send>(
+    dims: &Dims,
+    (k, v): (&[T], &[T]),
+    job: impl Fn(usize, usize, &[T], &[T]) -> R + Sync,
+) -> Vec<R> {
     let jobs = dims.batch * dims.heads;
     let run = |i: usize| {
         vectorized(
             #[inline(always)]
-            || job(i / dims.heads, i % dims.heads),
+            || {
+                let (b, h) = (i / dims.heads, i % dims.heads);
+                let kt = gather_t(k, b, h, dims.m, dims);
+                let vt = gather_t(v, b, h, dims.m, dims);
+                job(b, h, &kt, &vt)
+            },
         )
     };
     if jobs > 1 {
@@ -131,13 +141,13 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
     let scale = T::from_const(1.0 / (d as f64).sqrt());
     let heads = per_head(
         dims,
+        (k, v),
         #[inline(always)]
-        |b, h| {
-            let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+        |b, h, kt, vt| {
             let mut p = vec![T::zero(); m];
             let mut o = vec![T::zero(); n * d];
             for i in 0..n {
-                probabilities(&q[(b * n + i) * c + h * d..][..d], &kt, scale, &mut p);
+                probabilities(&q[(b * n + i) * c + h * d..][..d], kt, scale, &mut p);
                 for (dd, out) in o[i * d..][..d].iter_mut().enumerate() {
                     *out = sum_lanes(&p, Some(&vt[dd * m..][..m]));
                 }
@@ -169,9 +179,9 @@ fn backward_typed<T: FastFloat>(
     let scale = T::from_const(1.0 / (d as f64).sqrt());
     let heads = per_head(
         dims,
+        (k, v),
         #[inline(always)]
-        |b, h| {
-            let (kt, vt) = (gather_t(k, b, h, m, dims), gather_t(v, b, h, m, dims));
+        |b, h, kt, vt| {
             let mut p = vec![T::zero(); m];
             let mut ds = vec![T::zero(); m];
             let mut dq = vec![T::zero(); n * d];
@@ -180,7 +190,7 @@ fn backward_typed<T: FastFloat>(
             for i in 0..n {
                 let qi = &q[(b * n + i) * c + h * d..][..d];
                 let gi = &dy[(b * n + i) * c + h * d..][..d];
-                probabilities(qi, &kt, scale, &mut p);
+                probabilities(qi, kt, scale, &mut p);
                 // dP_j = Σ_dd dY_dd·V_j,dd, then dS.
                 ds.fill(T::zero());
                 for (dd, &g) in gi.iter().enumerate() {

@@ -360,7 +360,8 @@ impl PhyLdm {
     /// The true goals x_s put through the goal decoding of this config,
     /// from their encodings: `D(E(x_s))`, or `x_c + D(E(x_s)) − D(E(x_c))`
     /// for [`GoalDecode::Residual`]. The ceiling of any prediction this
-    /// model decodes. Cost: one encode and one decode per image.
+    /// model decodes. Cost: one encode and one decode per target, two of
+    /// each with the residual decoding.
     pub fn round_trip(
         &self,
         targets: &[&RgbImage],
@@ -404,8 +405,9 @@ impl PhyLdm {
 
     /// Predicts the goals of a batch with `steps` DDIM steps, on the compute
     /// pool ([`crate::compute::run`]). Cost: one VAE encode of 2B images,
-    /// `steps` U-Net passes at batch B, one decode (20 steps at batch 1:
-    /// about 100 ms on two cores for the default config).
+    /// `steps` U-Net passes at batch B, one decode at batch B (2B for the
+    /// residual decoding); 20 steps at batch 1 take about 80–110 ms on two
+    /// cores for the shipped config.
     pub fn predict(
         &self,
         inputs: &[GoalInput],
@@ -457,9 +459,8 @@ impl PhyLdm {
         let images = match self.config.decode {
             GoalDecode::Direct => tensor_to_rgb_batch(&self.vae.decode(&latent)?)?,
             GoalDecode::Residual => {
-                let first_contact: Vec<&RgbImage> = imgs[..b].to_vec();
                 let z_in = (z_in / self.config.latent_scale)?;
-                self.decode_residual(&latent, &z_in, &first_contact)?
+                self.decode_residual(&latent, &z_in, &imgs[..b])?
             }
         };
         let flat = latent.flatten_from(1)?.to_vec2::<f32>()?;

@@ -306,17 +306,7 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
                 (n as isize, 1),
             );
         };
-        if g.batch >= crate::compute::threads() {
-            // Samples in parallel: gemm's own threads lose to one thread on
-            // these small products (448 × 576 × 64: 146 against 89 GFLOP/s).
-            y.par_chunks_mut(sample_out)
-                .enumerate()
-                .for_each(|(b, y_b)| one_sample(b, y_b, gemm::Parallelism::None));
-        } else {
-            for (b, y_b) in y.chunks_mut(sample_out).enumerate() {
-                one_sample(b, y_b, gemm_parallelism());
-            }
-        }
+        for_each_sample(&mut y, sample_out, g.batch, one_sample);
         return y;
     }
     // Each sample's output [C_out, N] is written in place, the GEMM's
@@ -343,8 +333,22 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
             );
         });
     };
-    if g.batch >= crate::compute::threads() {
-        // Samples in parallel, each im2col + single-threaded GEMMs on one core.
+    for_each_sample(&mut y, sample_out, g.batch, one_sample);
+    y
+}
+
+/// Calls `one_sample(b, y_b, parallelism)` for each sample's output
+/// `y_b` (`sample_out` values): samples in parallel with single-threaded
+/// GEMMs when there are at least as many as compute threads — gemm's own
+/// threads lose to one thread on these small products (448 × 576 × 64:
+/// 146 against 89 GFLOP/s) — else one by one with threaded GEMMs.
+fn for_each_sample<T: Float>(
+    y: &mut [T],
+    sample_out: usize,
+    batch: usize,
+    one_sample: impl Fn(usize, &mut [T], gemm::Parallelism) + Sync,
+) {
+    if batch >= crate::compute::threads() {
         y.par_chunks_mut(sample_out)
             .enumerate()
             .for_each(|(b, y_b)| one_sample(b, y_b, gemm::Parallelism::None));
@@ -354,7 +358,6 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
             one_sample(b, y_b, parallelism);
         }
     }
-    y
 }
 
 /// Samples per parallel job of the backward passes: the batch split into

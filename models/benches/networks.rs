@@ -197,6 +197,7 @@ fn run() -> candle_core::Result<()> {
         prediction: Default::default(),
         // As shipped: two decodes per goal.
         decode: phytac_models::phy_ldm::GoalDecode::Residual,
+        target: phytac_models::phy_ldm::DiffusionTarget::Change { scale: 1.0 },
         training: serde_json::Value::Null,
     };
     let model = PhyLdm::from_parts(

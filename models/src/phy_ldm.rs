@@ -27,8 +27,16 @@ pub const CONFIG_FILE: &str = "phy_ldm.json";
 pub const VAE_FILE: &str = "vae.safetensors";
 /// The U-Net's weight file.
 pub const UNET_FILE: &str = "unet.safetensors";
-/// The version of the folder layout and config this code reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The version of the folder layout and config this code writes. Version
+/// 2 added [`ModelConfig::target`]: a version-1 reader would ignore the
+/// field and sample the change from first contact as if it were the goal
+/// latent, so such a reader must refuse the file rather than serve wrong
+/// goals.
+pub const FORMAT_VERSION: u32 = 2;
+
+/// The oldest config version this code reads (absent fields take their
+/// defaults).
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 
 /// Everything needed to rebuild the networks and use them, saved beside the
 /// weights.
@@ -56,6 +64,10 @@ pub struct ModelConfig {
     /// configs: direct).
     #[serde(default)]
     pub decode: GoalDecode,
+    /// What the diffusion samples (absent in older configs: the goal
+    /// latent itself).
+    #[serde(default)]
+    pub target: DiffusionTarget,
     /// Training data, settings, losses, measured metrics, times.
     #[serde(default)]
     pub training: serde_json::Value,
@@ -74,6 +86,46 @@ pub enum GoalDecode {
     /// and the decoder's error largely cancels between the two terms.
     /// Costs a second decode per goal.
     Residual,
+}
+
+/// What the diffusion samples, in the scaled latent space
+/// (`latent_scale · E(x)`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum DiffusionTarget {
+    /// z_s: the goal latent, conditioned on z_in.
+    #[default]
+    Goal,
+    /// r = scale · (z_s − z_in), the change from first contact, with
+    /// `scale` giving r unit variance on the training pairs. The goal
+    /// latent is z_in + r / scale. Most of z_s is z_in itself; diffusing
+    /// the change spends the U-Net's capacity (and the noise schedule's
+    /// signal-to-noise range) on what the physics condition decides —
+    /// how much deeper and wider the imprint grows — and a prediction of
+    /// no change returns x_c exactly under [`GoalDecode::Residual`].
+    Change {
+        /// `1 / std(z_s − z_in)` over the training pairs.
+        scale: f64,
+    },
+}
+
+impl DiffusionTarget {
+    /// The diffused sample of scaled latents: `z_s`, or `scale·(z_s − z_in)`.
+    pub fn to_diffused(&self, z_s: &Tensor, z_in: &Tensor) -> Result<Tensor, ModelError> {
+        Ok(match *self {
+            Self::Goal => z_s.clone(),
+            Self::Change { scale } => ((z_s - z_in)? * scale)?,
+        })
+    }
+
+    /// The scaled goal latent of a diffused sample: the inverse of
+    /// [`Self::to_diffused`].
+    pub fn to_goal(&self, sample: &Tensor, z_in: &Tensor) -> Result<Tensor, ModelError> {
+        Ok(match *self {
+            Self::Goal => sample.clone(),
+            Self::Change { scale } => ((sample / scale)? + z_in)?,
+        })
+    }
 }
 
 impl ModelConfig {
@@ -220,11 +272,11 @@ fn parse_config(path: &Path, bytes: &[u8]) -> Result<ModelConfig, ModelError> {
         path: path.clone(),
         message: e.to_string(),
     })?;
-    if config.format_version != FORMAT_VERSION {
+    if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&config.format_version) {
         return Err(ModelError::Mismatch {
             path,
             message: format!(
-                "format version {} (this build reads {FORMAT_VERSION})",
+                "format version {} (this build reads {OLDEST_FORMAT_VERSION} to {FORMAT_VERSION})",
                 config.format_version
             ),
         });
@@ -455,7 +507,8 @@ impl PhyLdm {
                 }
             }
         })?;
-        let latent = (z0 / self.config.latent_scale)?;
+        let z_s = self.config.target.to_goal(&z0, &z_in)?;
+        let latent = (z_s / self.config.latent_scale)?;
         let images = match self.config.decode {
             GoalDecode::Direct => tensor_to_rgb_batch(&self.vae.decode(&latent)?)?,
             GoalDecode::Residual => {

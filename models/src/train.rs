@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ddim::Schedule;
 use crate::optim::{learning_rate, AdamW, Ema};
-use crate::phy_ldm::{normal_vec, ModelError};
+use crate::phy_ldm::{normal_vec, DiffusionTarget, ModelError};
 use crate::tensors::TensorSet;
 use crate::unet::{Condition, UNet, UNetConfig};
 use crate::vae::{Vae, VaeConfig};
@@ -59,6 +59,9 @@ pub struct TrainOptions {
     /// the rest uniformly from all pairs. U-Net only.
     #[serde(default)]
     pub first_pair_fraction: f64,
+    /// What the diffusion samples (U-Net only); see [`change_scale`].
+    #[serde(default)]
+    pub target: DiffusionTarget,
 }
 
 impl TrainOptions {
@@ -78,6 +81,7 @@ impl TrainOptions {
             command_dropout: 0.0,
             prediction: crate::ddim::Prediction::Epsilon,
             first_pair_fraction: 0.0,
+            target: DiffusionTarget::Goal,
         }
     }
 
@@ -97,6 +101,7 @@ impl TrainOptions {
             command_dropout: 0.3,
             prediction: crate::ddim::Prediction::V,
             first_pair_fraction: 0.5,
+            target: DiffusionTarget::Goal,
         }
     }
 }
@@ -417,6 +422,52 @@ pub fn latent_scale(vae: &Vae, set: &TensorSet) -> Result<f64, ModelError> {
     Ok(1.0 / var.sqrt())
 }
 
+/// `1 / std(z_s − z_in)` of scaled latents (`latents[i]` of
+/// `set.images[i]`) over the pairs as [`train_ldm`] draws them: a share
+/// `first_pair_fraction` from first-contact pairs, the rest from all
+/// pairs. The scale of [`DiffusionTarget::Change`]. Cost: one pass over
+/// the latents of every pair.
+pub fn change_scale(
+    set: &TensorSet,
+    latents: &Tensor,
+    first_pair_fraction: f64,
+) -> Result<f64, ModelError> {
+    let per_image = latents.flatten_from(1)?.to_vec2::<f32>()?;
+    let second_moment = |pairs: &mut dyn Iterator<Item = usize>| -> Result<f64, ModelError> {
+        let (mut sq, mut count) = (0.0f64, 0usize);
+        for p in pairs {
+            let pair = &set.pairs[p];
+            let (Some(s), Some(c)) = (per_image.get(pair.x_s), per_image.get(pair.x_c)) else {
+                return Err(ModelError::Input(format!(
+                    "pair {p}: image index past the {} latents",
+                    per_image.len()
+                )));
+            };
+            sq += s
+                .iter()
+                .zip(c)
+                .map(|(&s, &c)| (f64::from(s) - f64::from(c)).powi(2))
+                .sum::<f64>();
+            count += s.len();
+        }
+        Ok(sq / count.max(1) as f64)
+    };
+    let firsts = set.first_contact_pairs();
+    let all = second_moment(&mut (0..set.pairs.len()))?;
+    let var = if firsts.is_empty() {
+        all
+    } else {
+        let f = first_pair_fraction.clamp(0.0, 1.0);
+        f * second_moment(&mut firsts.into_iter())? + (1.0 - f) * all
+    };
+    if !(var.is_finite() && var > 0.0) {
+        return Err(ModelError::Input(format!(
+            "the goal and first-contact latents do not differ (mean square {var})"
+        )));
+    }
+    Ok(1.0 / var.sqrt())
+}
+
 /// Condition tensors of a batch of pairs, with the training dropouts.
 pub fn pair_condition(
     set: &TensorSet,
@@ -516,8 +567,10 @@ pub fn train_ldm(
             let idx = Tensor::from_vec(idx, pairs.len(), &device)?;
             Ok(latents.index_select(&idx, 0)?)
         };
-        let z0 = gather(&|p| set.pairs[p].x_s)?;
         let z_in = gather(&|p| set.pairs[p].x_c)?;
+        let z0 = opts
+            .target
+            .to_diffused(&gather(&|p| set.pairs[p].x_s)?, &z_in)?;
         let z_cdp = gather(&|p| set.pairs[p].depth)?;
         let ts: Vec<usize> = (0..opts.batch)
             .map(|_| rng.random_range(0..schedule.len()))
@@ -607,6 +660,64 @@ mod tests {
             other => panic!("expected a mismatch, got {other:?}"),
         }
         let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    fn pair(trial: usize, frame: u32, x_c: usize, x_s: usize) -> crate::tensors::PairRef {
+        crate::tensors::PairRef {
+            trial,
+            finger: 0,
+            frame,
+            x_c,
+            x_s,
+            depth: 0,
+            mass_g: 1.0,
+            texture: String::new(),
+            command_mm: None,
+            category: String::new(),
+            object: String::new(),
+        }
+    }
+
+    /// The change's scale is 1 / RMS of z_s − z_in, mixing first-contact
+    /// and all pairs by the batch's first-pair share, and the goal is
+    /// recovered from the scaled change.
+    #[test]
+    fn change_scale_is_the_inverse_rms_of_the_drawn_changes() -> Result<(), ModelError> {
+        let dev = Device::Cpu;
+        // Images 0..4 with two-value latents; image 3 is both goals.
+        let latents = Tensor::new(&[[1f32, 1.0], [2.0, 0.0], [3.0, 3.0], [3.0, 1.0]], &dev)?
+            .reshape((4, 2, 1, 1))?;
+        let set = TensorSet {
+            width: 1,
+            height: 1,
+            images: Vec::new(),
+            is_depth: Vec::new(),
+            // Trial 0: first contact image 0 (frame 1), then image 2; trial 1:
+            // first contact image 1.
+            pairs: vec![pair(0, 1, 0, 3), pair(0, 2, 2, 3), pair(1, 4, 1, 3)],
+        };
+        // Squared changes per value: pair 0 (2, 0) → 4, 0; pair 1 (0, −2)
+        // → 0, 4; pair 2 (1, 1) → 1, 1. First-contact pairs 0 and 2: mean
+        // 6/4; all: 10/6.
+        let (first, all): (f64, f64) = (6.0 / 4.0, 10.0 / 6.0);
+        for f in [0.0, 0.5, 1.0] {
+            let want = 1.0 / (f * first + (1.0 - f) * all).sqrt();
+            let got = change_scale(&set, &latents, f)?;
+            assert!((got - want).abs() < 1e-12, "fraction {f}: {got} vs {want}");
+        }
+        let target = DiffusionTarget::Change { scale: 2.0 };
+        let (z_s, z_in) = (latents.narrow(0, 3, 1)?, latents.narrow(0, 0, 1)?);
+        let r = target.to_diffused(&z_s, &z_in)?;
+        assert_eq!(r.flatten_all()?.to_vec1::<f32>()?, vec![4.0, 0.0]);
+        let back = target.to_goal(&r, &z_in)?;
+        assert_eq!(back.flatten_all()?.to_vec1::<f32>()?, vec![3.0, 1.0]);
+        // No change anywhere is refused, not a division by zero.
+        let flat = Tensor::ones((4, 2, 1, 1), DType::F32, &dev)?;
+        assert!(matches!(
+            change_scale(&set, &flat, 0.5),
+            Err(ModelError::Input(_))
+        ));
         Ok(())
     }
 }

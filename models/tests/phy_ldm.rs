@@ -8,8 +8,8 @@ use candle_nn::{VarBuilder, VarMap};
 use phytac_models::ddim::{cosine_alpha_bar, Schedule};
 use phytac_models::metrics::{image_metrics, PlanarImage};
 use phytac_models::phy_ldm::{
-    save_weights, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm, FORMAT_VERSION,
-    UNET_FILE, VAE_FILE,
+    save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm,
+    CONFIG_FILE, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
 use phytac_models::unet::{Condition, UNet, UNetConfig};
 use phytac_models::vae::{Vae, VaeConfig};
@@ -317,6 +317,7 @@ fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
         timesteps: 100,
         prediction: Default::default(),
         decode: Default::default(),
+        target: Default::default(),
         training: serde_json::json!({"note": "test"}),
     };
     save_weights(dir, &config, &tensors(&vm), &tensors(&um)).expect("save");
@@ -422,6 +423,40 @@ fn residual_decoding_returns_x_c_when_nothing_changes() {
     let other = grey(16, 32, 128);
     let moved = model.round_trip(&[&other], &[&card]).expect("moved");
     assert!(max_abs_diff(&moved[0], &card) > 10);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A config newer than this build is refused by name (an older reader
+/// would misread a field it does not know); a version-1 config, written
+/// before `target`, still loads and samples the goal latent.
+#[test]
+fn config_versions_outside_the_readable_range_are_refused() {
+    let dir = std::env::temp_dir().join(format!("phytac-ldm-ver-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    tiny_model_dir(&dir);
+    let path = dir.join(CONFIG_FILE);
+    let rewrite = |f: &dyn Fn(&mut serde_json::Map<String, serde_json::Value>)| {
+        let bytes = std::fs::read(&path).expect("read");
+        let mut v: serde_json::Value = serde_json::from_slice(&bytes).expect("json");
+        f(v.as_object_mut().expect("object"));
+        std::fs::write(&path, serde_json::to_vec(&v).expect("json")).expect("write");
+    };
+    rewrite(&|o| {
+        o.insert("format_version".into(), (FORMAT_VERSION + 1).into());
+    });
+    match PhyLdm::load(&dir, &Device::Cpu) {
+        Err(ModelError::Mismatch { path, message }) => {
+            assert!(path.ends_with(CONFIG_FILE));
+            assert!(message.contains("format version"), "{message}");
+        }
+        other => panic!("expected Mismatch, got {other:?}"),
+    }
+    rewrite(&|o| {
+        o.insert("format_version".into(), 1.into());
+        o.remove("target");
+    });
+    let model = PhyLdm::load(&dir, &Device::Cpu).expect("a version-1 config loads");
+    assert_eq!(model.config.target, DiffusionTarget::Goal);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

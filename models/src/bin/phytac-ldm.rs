@@ -27,14 +27,14 @@ use phytac_models::eval::{
     EvalReport, GridRow,
 };
 use phytac_models::phy_ldm::{
-    read_config, save_weights, GoalDecode, GoalInput, ModelConfig, PhyLdm, FORMAT_VERSION,
-    UNET_FILE, VAE_FILE,
+    read_config, save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, PhyLdm,
+    FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
 use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
-    encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors, vae_from_tensors,
-    TrainOptions,
+    change_scale, encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors,
+    vae_from_tensors, TrainOptions,
 };
 use phytac_models::unet::UNetConfig;
 use phytac_models::vae::VaeConfig;
@@ -65,6 +65,15 @@ enum PredictionArg {
     V,
     /// The noise ε.
     Epsilon,
+}
+
+/// What the diffusion samples (see `DiffusionTarget`).
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+enum TargetArg {
+    /// The change from first contact, scale·(z_s − z_in).
+    Change,
+    /// The goal latent z_s.
+    Goal,
 }
 
 /// How goal latents become images (see `GoalDecode`).
@@ -169,6 +178,12 @@ enum Command {
         /// `eval --decode` changes it on trained weights).
         #[arg(long, value_enum, default_value = "residual")]
         decode: DecodeArg,
+        /// What the diffusion samples; default: that of `--init`, or the
+        /// change from first contact for a new U-Net. The scale of the
+        /// change is measured on the training pairs (kept from `--init`
+        /// when it samples the change too).
+        #[arg(long, value_enum)]
+        target: Option<TargetArg>,
         /// Share of each U-Net batch drawn from first-contact pairs.
         #[arg(long, default_value_t = TrainOptions::ldm().first_pair_fraction)]
         first_pair_fraction: f64,
@@ -419,6 +434,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             vae_from,
             prediction,
             decode,
+            target,
             first_pair_fraction,
             add_global_condition,
             control,
@@ -545,6 +561,15 @@ fn dispatch(cli: Cli) -> Result<()> {
                 (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,
                 (None, PredictionArg::Epsilon) => phytac_models::ddim::Prediction::Epsilon,
             };
+            ldm_opts.target = match (init_config.as_ref().map(|c| c.target), target) {
+                (Some(t), None) => t,
+                (Some(t @ DiffusionTarget::Change { .. }), Some(TargetArg::Change)) => t,
+                (_, Some(TargetArg::Goal)) => DiffusionTarget::Goal,
+                (_, None | Some(TargetArg::Change)) => DiffusionTarget::Change {
+                    scale: change_scale(&train, &latents, first_pair_fraction)?,
+                },
+            };
+            println!("diffusion target {:?}", ldm_opts.target);
             let pb = bar("LDM");
             let (_unet, _um, unet_ema, ldm_report) = train_ldm(
                 &train,
@@ -576,6 +601,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 timesteps,
                 prediction: ldm_opts.prediction,
                 decode: decode.into(),
+                target: ldm_opts.target,
                 training: serde_json::json!({
                     "data": data.display().to_string(),
                     "trials": ds.trials.len(),

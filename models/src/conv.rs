@@ -6,21 +6,28 @@
 //! the same `gemm` crate candle's matmul uses, sample by sample and block
 //! by block of output positions, so each block's columns stay in cache:
 //!
-//! - each sample is first copied zero-padded and channels-last, so a
-//!   patch's values from one input row are one contiguous run and the
-//!   patch-major columns `[positions, k_h·k_w·C_in]` are k_h copies per
-//!   row;
-//! - forward: `Y_b = W_hwc · cols_bᵀ`, written straight into
-//!   `[B, C_out, H_o, W_o]` through the GEMM's strides;
+//! - forward: `Y_b = W · cols_b`, written straight into `[B, C_out, H_o,
+//!   W_o]` through the GEMM's strides, with position-major columns
+//!   `[k_h·k_w·C_in, positions]` built from a zero-padded planar copy of
+//!   the sample (each row of taps a few contiguous runs). Positions are
+//!   the GEMM's long, contiguous dimension, which its packing copies with
+//!   vector moves; patch-major columns cost it a scalar transpose (the
+//!   forward measured 1.2–1.4× slower that way at 32 channels);
+//! - the backward passes use patch-major columns `[positions,
+//!   k_h·k_w·C_in]` from a zero-padded channels-last copy (a patch's
+//!   values from one input row are one contiguous run): there the
+//!   contraction is over positions, and the patch dimension is the one
+//!   their GEMMs want contiguous;
 //! - weight gradient: `dW_hwc = Σ_b dY_b · cols_b`, one partial sum per
 //!   thread;
 //! - input gradient: `dcols_b = dY_bᵀ · W_hwc`, scatter-added back by the
 //!   same contiguous runs.
 //!
 //! A 1×1, stride-1, unpadded convolution skips the columns: they are the
-//! input itself. Samples run in parallel (rayon) when there are at least
-//! two per thread, otherwise the GEMMs parallelise themselves. The bias is
-//! its own fused op ([`add_channel_bias`]).
+//! input itself. Samples run in parallel (rayon) when the batch has enough
+//! of them to go round the threads, otherwise the GEMMs parallelise
+//! themselves. The
+//! bias is its own fused op ([`add_channel_bias`]).
 //!
 //! Cost: the GEMMs' `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops per pass, plus
 //! per block one pass over its columns (`BLOCK·C_in·k_h·k_w` floats of
@@ -219,12 +226,15 @@ fn gemm_acc<T: Float>(
 fn padded_nhwc<T: Float>(x: &[T], g: &Geometry, b: usize) -> Vec<T> {
     let (wp, c) = (g.w + 2 * g.pad, g.c_in);
     let mut out = vec![T::zero(); (g.h + 2 * g.pad) * wp * c];
-    let sample = &x[b * c * g.h * g.w..][..c * g.h * g.w];
-    for (ci, plane) in sample.chunks_exact(g.h * g.w).enumerate() {
-        for (y, row) in plane.chunks_exact(g.w).enumerate() {
-            let base = ((y + g.pad) * wp + g.pad) * c + ci;
-            for (xx, &v) in row.iter().enumerate() {
-                out[base + xx * c] = v;
+    let hw = g.h * g.w;
+    let sample = &x[b * c * hw..][..c * hw];
+    // Written in order, read from C_in planes at once: writing at stride
+    // C_in instead (one cache line per value) took 16 % of a forward.
+    for y in 0..g.h {
+        let row = &mut out[((y + g.pad) * wp + g.pad) * c..][..g.w * c];
+        for (xx, px) in row.chunks_exact_mut(c).enumerate() {
+            for (ci, v) in px.iter_mut().enumerate() {
+                *v = sample[ci * hw + y * g.w + xx];
             }
         }
     }
@@ -233,11 +243,9 @@ fn padded_nhwc<T: Float>(x: &[T], g: &Geometry, b: usize) -> Vec<T> {
 
 /// Patch-major columns for output positions `first..first + count` of one
 /// sample, from its [`padded_nhwc`] copy: `count` rows of K values in
-/// (k_y, k_x, c) order, each row k_h contiguous runs of k_w·C_in. The
-/// forward GEMM wants this layout (its long m dimension contiguous): 155
-/// against 60 GFLOP/s for `[K, B·N]` at the U-Net's 32→32 shape. Gathering
-/// from the planar input instead moved k_w values at a time and took 12 %
-/// of a U-Net forward.
+/// (k_y, k_x, c) order, each row k_h contiguous runs of k_w·C_in: the
+/// layout of the backward passes, whose GEMMs want the patch dimension
+/// contiguous.
 fn im2col_rows<T: Float>(xp: &[T], g: &Geometry, first: usize, cols: &mut [T]) {
     let (wp, run) = (g.w + 2 * g.pad, g.kw * g.c_in);
     for (r, patch) in cols.chunks_exact_mut(g.k()).enumerate() {
@@ -264,10 +272,10 @@ fn kernel_hwc<T: Float>(w: &[T], g: &Geometry) -> Vec<T> {
     out
 }
 
-/// Output positions per block of the forward pass: the block's columns
-/// (`BLOCK · K` floats, 590 kB at K = 288) stay in the core's L2 cache
-/// between im2col writing them and the GEMM reading them, so the 9×
-/// expanded matrix never travels to memory.
+/// Output positions per block of columns (about; the forward takes whole
+/// output rows): the block's columns (`BLOCK · K` floats, 590 kB at K =
+/// 288) stay in the core's L2 cache between im2col writing them and the
+/// GEMM reading them, so the 9× expanded matrix never travels to memory.
 const BLOCK: usize = 512;
 
 /// Calls `f(first, rows, cols)` for each block of up to [`BLOCK`] output
@@ -283,6 +291,77 @@ fn for_each_block<T: Float>(xp: &[T], g: &Geometry, mut f: impl FnMut(usize, usi
             f(first, rows, cols);
         });
     }
+}
+
+/// One sample's input, zero-padded, channels first: `[C_in, H + 2p, W +
+/// 2p]`, one contiguous copy per input row.
+fn padded_planar<T: Float>(x: &[T], g: &Geometry, b: usize) -> Vec<T> {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    let mut out = vec![T::zero(); g.c_in * hp * wp];
+    let sample = &x[b * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w];
+    for (plane, dst) in sample
+        .chunks_exact(g.h * g.w)
+        .zip(out.chunks_exact_mut(hp * wp))
+    {
+        for (y, row) in plane.chunks_exact(g.w).enumerate() {
+            dst[(y + g.pad) * wp + g.pad..][..g.w].copy_from_slice(row);
+        }
+    }
+    out
+}
+
+/// Position-major columns for output rows `oy..oy + rows` of one sample,
+/// from its [`padded_planar`] copy: `[K, rows·W_o]`, row (c, k_y, k_x)
+/// holding that tap's input value for every output position of the
+/// block: `rows` runs of W_o values, contiguous at stride 1 and every
+/// s-th input value at stride s. This is the layout the forward GEMM
+/// reads without repacking: its long dimension (positions) is contiguous,
+/// and gemm packs a strided left operand one scalar at a time — 30 % of a
+/// 32 → 32 forward, against the GEMM's own 47 %, when the columns were
+/// patch-major. (Splitting each padded row into its stride phases, so
+/// that stride 2 copies contiguous runs too, measured no faster.)
+fn im2col_planar<T: Float>(xpp: &[T], g: &Geometry, oy: usize, rows: usize, cols: &mut [T]) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    let m = rows * g.wo;
+    let mut tap_rows = cols.chunks_exact_mut(m);
+    for plane in xpp.chunks_exact(hp * wp) {
+        for ky in 0..g.kh {
+            for kx in 0..g.kw {
+                let Some(dst) = tap_rows.next() else { return };
+                for (r, d) in dst.chunks_exact_mut(g.wo).enumerate() {
+                    let src = &plane[((oy + r) * g.stride + ky) * wp + kx..];
+                    if g.stride == 1 {
+                        copy_run(d, &src[..g.wo]);
+                    } else {
+                        for (o, &v) in d.iter_mut().zip(src.iter().step_by(g.stride)) {
+                            *o = v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `dst.copy_from_slice(src)` for the short runs of the columns (W_o
+/// values), inlined: the columns are thousands of such runs per sample,
+/// and a libc `memmove` call per run cost 20 % of a 32 → 32 forward.
+#[inline(always)]
+fn copy_run<T: Copy>(dst: &mut [T], src: &[T]) {
+    let mut d = dst.chunks_exact_mut(8);
+    let mut s = src.chunks_exact(8);
+    for (a, b) in (&mut d).zip(&mut s) {
+        a.copy_from_slice(b);
+    }
+    for (a, &b) in d.into_remainder().iter_mut().zip(s.remainder()) {
+        *a = b;
+    }
+}
+
+/// Output rows per forward block: about [`BLOCK`] positions, so the
+/// block's columns stay in L2 between being written and read.
+fn forward_rows_per_block(g: &Geometry) -> usize {
+    (BLOCK / g.wo.max(1)).max(1)
 }
 
 fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
@@ -309,29 +388,40 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
         for_each_sample(&mut y, sample_out, g.batch, one_sample);
         return y;
     }
-    // Each sample's output [C_out, N] is written in place, the GEMM's
-    // destination read column-major (position fastest), and the kernel is
-    // read as Wᵀ [K, C_out] through its strides: no transposed copy of
-    // either.
+    // Each sample's output [C_out, N] is written in place, block by block
+    // of output rows, the GEMM's destination read column-major (position
+    // fastest); the kernel is read as Wᵀ [K, C_out] from a transposed copy,
+    // so that its packing is contiguous too.
     let sample_out = g.c_out * n;
     let mut y = vec![T::zero(); g.batch * sample_out];
-    let w = kernel_hwc(w, g);
-    let w = &w[..];
+    let mut w_t = vec![T::zero(); k * g.c_out];
+    for (co, row) in w.chunks_exact(k).enumerate() {
+        for (ki, &v) in row.iter().enumerate() {
+            w_t[ki * g.c_out + co] = v;
+        }
+    }
+    let w_t = &w_t[..];
+    let rows_per_block = forward_rows_per_block(g);
     let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
-        let xp = padded_nhwc(x, g, b);
-        for_each_block(&xp, g, |first, rows, cols| {
-            gemm_acc(
-                parallelism,
-                false,
-                (rows, g.c_out, k),
-                &mut y_b[first..],
-                (1, n as isize),
-                cols,
-                (k as isize, 1),
-                w,
-                (1, k as isize),
-            );
-        });
+        let xpp = padded_planar(x, g, b);
+        for oy in (0..g.ho).step_by(rows_per_block) {
+            let rows = rows_per_block.min(g.ho - oy);
+            let m = rows * g.wo;
+            T::with_scratch(m * k, |cols: &mut [T]| {
+                im2col_planar(&xpp, g, oy, rows, cols);
+                gemm_acc(
+                    parallelism,
+                    false,
+                    (m, g.c_out, k),
+                    &mut y_b[oy * g.wo..],
+                    (1, n as isize),
+                    cols,
+                    (1, m as isize),
+                    w_t,
+                    (g.c_out as isize, 1),
+                );
+            });
+        }
     };
     for_each_sample(&mut y, sample_out, g.batch, one_sample);
     y

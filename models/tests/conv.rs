@@ -8,9 +8,11 @@ use phytac_models::conv::{conv2d, Conv2d, ConvConfig};
 /// (batch, c_in, h, w, c_out, kernel, stride, padding)
 type ConvShape = (usize, usize, usize, usize, usize, usize, usize, usize);
 
-/// The last two have more output positions per sample than one forward
-/// block (512), at batch 1 and 2.
-const SHAPES: [ConvShape; 10] = [
+/// Odd sizes, 1×1, stride 2, batch 1, and 3×3 and 5×5 at stride 1. Two
+/// have more output positions per sample than one block of columns (512),
+/// at batch 1 and 2, and one has several blocks of whole output rows (40
+/// rows of 30), which the forward builds its columns by.
+const SHAPES: [ConvShape; 14] = [
     (1, 3, 7, 9, 4, 3, 1, 1),
     (2, 5, 8, 8, 6, 1, 1, 0),
     (3, 4, 9, 7, 5, 3, 2, 1),
@@ -21,6 +23,10 @@ const SHAPES: [ConvShape; 10] = [
     (1, 7, 13, 5, 3, 5, 1, 2),
     (1, 3, 30, 40, 4, 3, 1, 1),
     (2, 3, 24, 45, 5, 3, 1, 1),
+    (2, 32, 16, 28, 32, 3, 1, 1),
+    (2, 22, 9, 12, 5, 3, 1, 0),
+    (1, 16, 13, 11, 4, 5, 1, 2),
+    (1, 24, 40, 30, 8, 3, 1, 1),
 ];
 
 fn rel_err(a: &Tensor, b: &Tensor) -> f32 {
@@ -85,14 +91,22 @@ fn forward_and_both_gradients_match_candle_conv2d() -> candle_core::Result<()> {
 
 #[test]
 fn gradients_pass_a_finite_difference_check() -> candle_core::Result<()> {
+    // Strided, and stride 1 with many channels.
+    finite_difference_check((2, 3, 5, 6), (4, 3, 3, 3), 2, 1)?;
+    finite_difference_check((2, 22, 4, 5), (3, 22, 3, 3), 1, 1)
+}
+
+fn finite_difference_check(
+    x_dims: (usize, usize, usize, usize),
+    w_dims: (usize, usize, usize, usize),
+    stride: usize,
+    padding: usize,
+) -> candle_core::Result<()> {
     // f64, so central differences with h = 1e-5 are accurate to ~1e-9.
     let dev = Device::Cpu;
-    let cfg = ConvConfig {
-        stride: 2,
-        padding: 1,
-    };
-    let x0 = Tensor::randn(0f64, 1.0, (2, 3, 5, 6), &dev)?;
-    let w0 = Tensor::randn(0f64, 1.0, (4, 3, 3, 3), &dev)?;
+    let cfg = ConvConfig { stride, padding };
+    let x0 = Tensor::randn(0f64, 1.0, x_dims, &dev)?;
+    let w0 = Tensor::randn(0f64, 1.0, w_dims, &dev)?;
     let y_dims = conv2d(&x0, &w0, cfg)?.dims().to_vec();
     let r = Tensor::randn(0f64, 1.0, y_dims, &dev)?;
     let loss = |x: &Tensor, w: &Tensor| -> candle_core::Result<f64> {

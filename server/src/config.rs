@@ -28,6 +28,10 @@ pub struct Config {
     /// Longest a goal batch waits for more requests after its first, ms.
     #[arg(long, env = "PHYTAC_MAX_BATCH_WAIT_MS", default_value_t = 4.0)]
     pub max_batch_wait_ms: f64,
+    /// Longest a goal batch waits, from its first request, for requests
+    /// still being received and decoded, ms.
+    #[arg(long, env = "PHYTAC_MAX_BATCH_GATHER_MS", default_value_t = 50.0)]
+    pub max_batch_gather_ms: f64,
     /// Goal requests that may wait for a batch; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "PHYTAC_GOAL_QUEUE", default_value_t = 64)]
     pub goal_queue: usize,
@@ -75,6 +79,12 @@ impl Config {
         crate::goal::BatchConfig {
             max_batch: self.max_batch.max(1),
             max_wait: Duration::from_secs_f64(self.max_batch_wait_ms.max(0.0) / 1e3),
+            max_gather: Duration::from_secs_f64(
+                self.max_batch_gather_ms
+                    .max(self.max_batch_wait_ms)
+                    .max(0.0)
+                    / 1e3,
+            ),
             queue: self.goal_queue.max(1),
         }
     }

@@ -182,6 +182,7 @@ impl Phytac for PhytacService {
                 "this server runs without goal-model weights (--no-model)",
             ));
         };
+        let arrival = goal.arrival();
         let req = request.into_inner();
         let (w, h) = {
             let c = &goal.model().config;
@@ -195,7 +196,7 @@ impl Phytac for PhytacService {
                 .inspect_err(
                     |s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"),
                 )?;
-        let out = goal.predict(checked.input, checked.steps).await?;
+        let out = goal.predict(arrival, checked.input, checked.steps).await?;
         let shape = goal.model().config.latent_shape();
         let session_id = match checked.session {
             Some(options) => self.sessions.open(

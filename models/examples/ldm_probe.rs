@@ -43,8 +43,10 @@ fn main() -> anyhow::Result<()> {
             seed: 0,
         });
     }
-    let z0 = model.encode_scaled(&xs.iter().collect::<Vec<_>>())?;
+    let z_s = model.encode_scaled(&xs.iter().collect::<Vec<_>>())?;
     let z_in = model.encode_scaled(&xc.iter().collect::<Vec<_>>())?;
+    // What the diffusion samples: z_s, or the scaled change from z_in.
+    let z0 = model.config.target.to_diffused(&z_s, &z_in)?;
     let z_cdp = model.encode_scaled(&dp.iter().collect::<Vec<_>>())?;
     let b = picks.len();
     let std =
@@ -71,7 +73,13 @@ fn main() -> anyhow::Result<()> {
     for t in [10usize, 50, 200, 500, 800, 900, 950, 979] {
         let zt = model.schedule.add_noise(&z0, &eps, &vec![t; b])?;
         let tt = Tensor::from_vec(vec![t as f32; b], b, &Device::Cpu)?;
-        let e_hat = model.unet.forward(&zt, &tt, &z_in, &z_cdp, &ctx)?;
+        let out = model.unet.forward(&zt, &tt, &z_in, &z_cdp, &ctx)?;
+        let e_hat = match model.config.prediction {
+            phytac_models::ddim::Prediction::Epsilon => out,
+            phytac_models::ddim::Prediction::V => {
+                model.schedule.eps_from_velocity(&zt, &out, &vec![t; b])?
+            }
+        };
         let ab = model.schedule.alpha_bars[t];
         let z0_hat = ((&zt - (&e_hat * (1.0 - ab).sqrt())?)? / ab.sqrt())?;
         println!(

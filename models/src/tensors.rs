@@ -230,16 +230,27 @@ pub fn tensor_to_rgb_batch(t: &Tensor) -> CandleResult<Vec<RgbImage>> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn pair(trial: usize, finger: usize, frame: u32) -> PairRef {
+        test_pair(trial, finger, frame, 0, 0)
+    }
+
+    /// A pair of the given trajectory and images, every other field empty.
+    pub(crate) fn test_pair(
+        trial: usize,
+        finger: usize,
+        frame: u32,
+        x_c: usize,
+        x_s: usize,
+    ) -> PairRef {
         PairRef {
             trial,
             finger,
             frame,
-            x_c: 0,
-            x_s: 0,
+            x_c,
+            x_s,
             depth: 0,
             mass_g: 1.0,
             texture: String::new(),

@@ -664,19 +664,7 @@ mod tests {
     }
 
     fn pair(trial: usize, frame: u32, x_c: usize, x_s: usize) -> crate::tensors::PairRef {
-        crate::tensors::PairRef {
-            trial,
-            finger: 0,
-            frame,
-            x_c,
-            x_s,
-            depth: 0,
-            mass_g: 1.0,
-            texture: String::new(),
-            command_mm: None,
-            category: String::new(),
-            object: String::new(),
-        }
+        crate::tensors::tests::test_pair(trial, 0, frame, x_c, x_s)
     }
 
     /// The change's scale is 1 / RMS of z_s − z_in, mixing first-contact

@@ -26,8 +26,7 @@
 //! A 1×1, stride-1, unpadded convolution skips the columns: they are the
 //! input itself. Samples run in parallel (rayon) when the batch has enough
 //! of them to go round the threads, otherwise the GEMMs parallelise
-//! themselves. The
-//! bias is its own fused op ([`add_channel_bias`]).
+//! themselves. The bias is its own fused op ([`add_channel_bias`]).
 //!
 //! Cost: the GEMMs' `2·C_out·C_in·k_h·k_w·B·H_o·W_o` flops per pass, plus
 //! per block one pass over its columns (`BLOCK·C_in·k_h·k_w` floats of
@@ -229,7 +228,8 @@ fn padded_nhwc<T: Float>(x: &[T], g: &Geometry, b: usize) -> Vec<T> {
     let hw = g.h * g.w;
     let sample = &x[b * c * hw..][..c * hw];
     // Written in order, read from C_in planes at once: writing at stride
-    // C_in instead (one cache line per value) took 16 % of a forward.
+    // C_in instead (one cache line per value) took 16 % of the forward
+    // when the forward used this copy too.
     for y in 0..g.h {
         let row = &mut out[((y + g.pad) * wp + g.pad) * c..][..g.w * c];
         for (xx, px) in row.chunks_exact_mut(c).enumerate() {

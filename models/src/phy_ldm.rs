@@ -97,14 +97,14 @@ pub enum DiffusionTarget {
     #[default]
     Goal,
     /// r = scale · (z_s − z_in), the change from first contact, with
-    /// `scale` giving r unit variance on the training pairs. The goal
+    /// `scale` giving r unit RMS on the training pairs. The goal
     /// latent is z_in + r / scale. Most of z_s is z_in itself; diffusing
     /// the change spends the U-Net's capacity (and the noise schedule's
     /// signal-to-noise range) on what the physics condition decides —
     /// how much deeper and wider the imprint grows — and a prediction of
     /// no change returns x_c exactly under [`GoalDecode::Residual`].
     Change {
-        /// `1 / std(z_s − z_in)` over the training pairs.
+        /// `1 / RMS(z_s − z_in)` over the training pairs.
         scale: f64,
     },
 }

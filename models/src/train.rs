@@ -422,7 +422,7 @@ pub fn latent_scale(vae: &Vae, set: &TensorSet) -> Result<f64, ModelError> {
     Ok(1.0 / var.sqrt())
 }
 
-/// `1 / std(z_s − z_in)` of scaled latents (`latents[i]` of
+/// `1 / RMS(z_s − z_in)` of scaled latents (`latents[i]` of
 /// `set.images[i]`) over the pairs as [`train_ldm`] draws them: a share
 /// `first_pair_fraction` from first-contact pairs, the rest from all
 /// pairs. The scale of [`DiffusionTarget::Change`]. Cost: one pass over

@@ -285,6 +285,13 @@ fn a_fresh_global_condition_path_leaves_the_unet_unchanged() -> candle_core::Res
     Ok(())
 }
 
+/// An empty per-process temporary folder for one test.
+fn fresh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("phytac-ldm-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
 fn tiny_model_dir(dir: &std::path::Path) -> ModelConfig {
     let dev = Device::Cpu;
     let vm = VarMap::new();
@@ -334,8 +341,7 @@ fn grey(w: u32, h: u32, v: u8) -> RgbImage {
 
 #[test]
 fn weights_round_trip_and_batching_does_not_change_a_goal() {
-    let dir = std::env::temp_dir().join(format!("phytac-ldm-rt-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir("rt");
     let config = tiny_model_dir(&dir);
     let model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
     assert_eq!(model.config, config);
@@ -405,8 +411,7 @@ fn max_abs_diff(a: &RgbImage, b: &RgbImage) -> u8 {
 
 #[test]
 fn residual_decoding_returns_x_c_when_nothing_changes() {
-    let dir = std::env::temp_dir().join(format!("phytac-ldm-res-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir("res");
     tiny_model_dir(&dir);
     let mut model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
     let card = test_card();
@@ -431,8 +436,7 @@ fn residual_decoding_returns_x_c_when_nothing_changes() {
 /// before `target`, still loads and samples the goal latent.
 #[test]
 fn config_versions_outside_the_readable_range_are_refused() {
-    let dir = std::env::temp_dir().join(format!("phytac-ldm-ver-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir("ver");
     tiny_model_dir(&dir);
     let path = dir.join(CONFIG_FILE);
     let rewrite = |f: &dyn Fn(&mut serde_json::Map<String, serde_json::Value>)| {
@@ -462,8 +466,7 @@ fn config_versions_outside_the_readable_range_are_refused() {
 
 #[test]
 fn bad_weight_files_are_named() {
-    let dir = std::env::temp_dir().join(format!("phytac-ldm-bad-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir("bad");
     tiny_model_dir(&dir);
     // Corrupt: not a safetensors file.
     std::fs::write(dir.join(VAE_FILE), b"not a tensor file").expect("write");

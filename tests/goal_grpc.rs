@@ -213,6 +213,8 @@ async fn bad_goal_inputs_are_invalid_argument_and_the_server_keeps_serving() -> 
         ("mass_g", Box::new(|r| r.mass_g = 0.0)),
         ("ddim_steps", Box::new(|r| r.ddim_steps = Some(0))),
         ("ddim_steps", Box::new(|r| r.ddim_steps = Some(1001))),
+        ("samples", Box::new(|r| r.samples = Some(0))),
+        ("samples", Box::new(|r| r.samples = Some(17))),
         (
             "command_mm",
             Box::new(|r| r.command_mm = Some(f64::INFINITY)),

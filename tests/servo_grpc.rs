@@ -145,6 +145,17 @@ async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()>
         // stepped past its bound.
         assert!(r.frames.iter().all(|f| f.delta_u_mm.abs() <= 0.2 + 1e-9));
         assert!(r.frames.iter().map(|f| f.delta_u_mm).sum::<f64>() < 0.0);
+        // Every answer carries e itself, one value per control latent, and
+        // D is its norm.
+        for f in &r.frames {
+            assert_eq!(f.error_vector.len(), 3, "{name}: e has the 3 latents");
+            let norm = f.error_vector.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!(
+                (norm - f.error).abs() <= 1e-9 * (1.0 + f.error),
+                "{name}: D {} ≠ ‖e‖ {norm}",
+                f.error
+            );
+        }
     }
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await

@@ -121,13 +121,19 @@ pub async fn demo(
         hlines: vec![(0.15, "δ_in = 0.15".into())],
     };
     write(&out.join("d_curve.svg"), plot.to_svg().as_bytes())?;
-    let mut csv = String::from("step,d,delta_u_mm,force_n,estimated_force_n,feedback_mm,mode\n");
+    let mut csv = String::from(
+        "step,d,e_force,e_area,e_indentation,delta_u_mm,force_n,estimated_force_n,feedback_mm,mode\n",
+    );
     for f in &r.frames {
+        let e = |k: usize| f.error_vector.get(k).copied().unwrap_or(f64::NAN);
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{}",
             f.step,
             f.error,
+            e(0),
+            e(1),
+            e(2),
             f.delta_u_mm,
             f.force_n,
             f.estimated_force_n,
@@ -288,9 +294,14 @@ pub async fn servo_eval(
     }
     pb.finish_and_clear();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let goal = match cfg.goal {
-        GoalSource::Predicted => "predicted by PredictTactileGoal",
-        GoalSource::Oracle => "the simulator's true frame at 1.1·F_slip (oracle)",
+    let goal = match (cfg.goal, cfg.goal_samples) {
+        (GoalSource::Predicted, None) => {
+            "predicted by PredictTactileGoal, the server's default draws".to_string()
+        }
+        (GoalSource::Predicted, Some(k)) => {
+            format!("predicted by PredictTactileGoal, the mean of {k} draws")
+        }
+        (GoalSource::Oracle, _) => "the simulator's true frame at 1.1·F_slip (oracle)".into(),
     };
     let mut md = format!(
         "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}, {} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
@@ -338,6 +349,7 @@ pub async fn servo_eval(
                 "d": r.frames.iter().map(|f| f.error).collect::<Vec<_>>(),
                 "force_n": r.frames.iter().map(|f| f.force_n).collect::<Vec<_>>(),
                 "estimated_force_n": r.frames.iter().map(|f| f.estimated_force_n).collect::<Vec<_>>(),
+                "error_vector": r.frames.iter().map(|f| &f.error_vector).collect::<Vec<_>>(),
             })
         })
         .collect();

@@ -58,6 +58,9 @@ pub struct EpisodeConfig {
     pub lift_frames: u32,
     /// DDIM steps of the goal.
     pub ddim_steps: u32,
+    /// Draws averaged into the predicted goal; `None` leaves it to the
+    /// server's default.
+    pub goal_samples: Option<u32>,
     /// The goal's origin.
     pub goal: GoalSource,
     /// Perception noise of the point cloud the planner sees, mm (σ).
@@ -77,7 +80,8 @@ impl Default for EpisodeConfig {
             max_servo_frames: 80,
             settle_frames: 8,
             lift_frames: 8,
-            ddim_steps: 20,
+            ddim_steps: 10,
+            goal_samples: None,
             goal: GoalSource::Predicted,
             cloud_noise_mm: 0.2,
             record_frames: false,
@@ -100,6 +104,8 @@ pub struct ServoFrame {
     pub force_n: f64,
     /// The server's estimate of it, N.
     pub estimated_force_n: f64,
+    /// The error vector e answered (D is its norm).
+    pub error_vector: Vec<f64>,
     /// Gripper feedback, mm.
     pub feedback_mm: f64,
 }
@@ -313,6 +319,7 @@ pub async fn run_episode(
                     texture: scene.spec.material.clone(),
                     command_mm: Some(rig.gripper.command),
                     ddim_steps: Some(cfg.ddim_steps),
+                    samples: cfg.goal_samples,
                     seed,
                     open_session: true,
                     ..Default::default()
@@ -409,6 +416,7 @@ pub async fn run_episode(
             mode,
             force_n: force,
             estimated_force_n: cmd.estimated_force_n,
+            error_vector: cmd.error_vector,
             feedback_mm,
         });
         end_mode = mode;

@@ -147,8 +147,11 @@ struct GoalArgs {
     #[arg(long, default_value = "")]
     texture: String,
     /// DDIM steps.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 10)]
     steps: u32,
+    /// Draws averaged into the goal (default: the server's).
+    #[arg(long)]
+    samples: Option<u32>,
     /// Seed of the initial noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -164,8 +167,11 @@ struct EpisodeArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// DDIM steps of the goal.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 10)]
     steps: u32,
+    /// Draws averaged into the predicted goal (default: the server's).
+    #[arg(long)]
+    samples: Option<u32>,
     /// Servo toward the simulator's true frame at 1.1·F_slip instead of the
     /// predicted goal (separates the servo from the goal model).
     #[arg(long)]
@@ -186,6 +192,7 @@ impl EpisodeArgs {
                 ..d.sensor
             },
             ddim_steps: self.steps,
+            goal_samples: self.samples,
             goal: if self.oracle_goal {
                 GoalSource::Oracle
             } else {
@@ -323,6 +330,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 mass_g: args.mass_g,
                 texture: args.texture,
                 ddim_steps: Some(args.steps),
+                samples: args.samples,
                 seed: args.seed,
                 ..Default::default()
             };

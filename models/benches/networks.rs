@@ -232,6 +232,7 @@ fn run() -> candle_core::Result<()> {
                     texture: "PLA".into(),
                     command_mm: None,
                     seed: i as u64,
+                    samples: 1,
                 })
                 .collect();
             ms.push(median_ms(

@@ -41,6 +41,7 @@ fn main() -> anyhow::Result<()> {
             texture: pr.texture.clone(),
             command_mm: pr.command_mm,
             seed: 0,
+            samples: 1,
         });
     }
     let z_s = model.encode_scaled(&xs.iter().collect::<Vec<_>>())?;

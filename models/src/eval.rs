@@ -55,8 +55,15 @@ pub struct EvalReport {
     pub per_category: BTreeMap<String, MetricSet>,
     /// DDIM steps used.
     pub ddim_steps: usize,
+    /// Draws averaged into each goal ([`GoalInput::samples`]).
+    #[serde(default = "one")]
+    pub samples: usize,
     /// Seconds spent predicting.
     pub seconds: f64,
+}
+
+fn one() -> usize {
+    1
 }
 
 #[derive(Default)]
@@ -158,6 +165,8 @@ pub type GridRow = (String, [RgbImage; 3]);
 pub struct EvalOptions {
     /// DDIM steps.
     pub steps: usize,
+    /// Draws averaged into each goal ([`GoalInput::samples`]).
+    pub samples: usize,
     /// Goals predicted per batch.
     pub batch: usize,
     /// Every `stride`-th pair is evaluated.
@@ -175,8 +184,9 @@ fn set_image(set: &TensorSet, i: usize) -> RgbImage {
     }
 }
 
-/// The goal queries of some pairs, seeded by pair index.
-fn goal_inputs(set: &TensorSet, pairs: &[usize]) -> Vec<GoalInput> {
+/// The goal queries of some pairs, seeded by pair index, each averaging
+/// `samples` draws.
+fn goal_inputs(set: &TensorSet, pairs: &[usize], samples: usize) -> Vec<GoalInput> {
     pairs
         .iter()
         .map(|&p| {
@@ -188,6 +198,7 @@ fn goal_inputs(set: &TensorSet, pairs: &[usize]) -> Vec<GoalInput> {
                 texture: pr.texture.clone(),
                 command_mm: pr.command_mm,
                 seed: p as u64,
+                samples,
             }
         })
         .collect()
@@ -205,6 +216,7 @@ pub fn evaluate(
 ) -> Result<(EvalReport, Vec<GridRow>), ModelError> {
     let EvalOptions {
         steps,
+        samples,
         batch,
         stride,
         grid_rows,
@@ -218,8 +230,8 @@ pub fn evaluate(
     let mut per_cat: BTreeMap<String, Accumulator> = BTreeMap::new();
     let mut grid: Vec<GridRow> = Vec::new();
     let mut grid_count: BTreeMap<String, usize> = BTreeMap::new();
-    for chunk in picked.chunks(batch.max(1)) {
-        let inputs = goal_inputs(test, chunk);
+    for chunk in picked.chunks((batch / samples.max(1)).max(1)) {
+        let inputs = goal_inputs(test, chunk, samples);
         let outs = model.predict(&inputs, steps)?;
         let targets: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
         let firsts: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();
@@ -275,6 +287,7 @@ pub fn evaluate(
             .map(|(k, a)| (k.clone(), a.finish()))
             .collect(),
         ddim_steps: steps,
+        samples: samples.max(1),
         seconds: t0.elapsed().as_secs_f64(),
     };
     Ok((report, grid))
@@ -380,21 +393,22 @@ pub struct GoalReadout {
 }
 
 /// [`GoalReadout`] overall and per category, predicting with `steps` DDIM
-/// steps and seed = pair index. Cost: one goal per test trajectory (about
+/// steps, `samples` draws per goal and seed = pair index. Cost: one goal per test trajectory (about
 /// 0.2 s each on two cores at 20 steps) and four E_p passes.
 pub fn goal_readout(
     model: &PhyLdm,
     control: &ControlModel,
     test: &TensorSet,
     steps: usize,
+    samples: usize,
     progress: &ProgressBar,
 ) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
     let firsts = test.first_contact_pairs();
     progress.set_length(firsts.len() as u64);
     let img = |i: usize| set_image(test, i);
     let mut rows: Vec<ReadoutRow> = Vec::new();
-    for chunk in firsts.chunks(16) {
-        let inputs = goal_inputs(test, chunk);
+    for chunk in firsts.chunks((16 / samples.max(1)).max(1)) {
+        let inputs = goal_inputs(test, chunk, samples);
         let goals = model.predict(&inputs, steps)?;
         let truths: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
         let firsts: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();

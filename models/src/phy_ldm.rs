@@ -176,6 +176,17 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
 }
 
+/// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`). With [`DEFAULT_GOAL_SAMPLES`]
+/// draws, 10 steps give the held-out PSNR and SSIM of 20 (37.5 against
+/// 37.4 dB on the grasp split) in about the time of one draw at 20 steps
+/// (114 against 98–117 ms on the 2-core machine).
+pub const DEFAULT_DDIM_STEPS: u32 = 10;
+
+/// Default draws averaged into a goal (the server's `--goal-samples`):
+/// four draws gain about 1 dB PSNR over one on held-out grasps, and their
+/// mean is a steadier target for the servo (see the README).
+pub const DEFAULT_GOAL_SAMPLES: u32 = 4;
+
 /// One goal query at model resolution.
 #[derive(Debug, Clone)]
 pub struct GoalInput {
@@ -192,6 +203,13 @@ pub struct GoalInput {
     /// Seed of the initial noise: equal seeds give equal goals, alone or in
     /// a batch.
     pub seed: u64,
+    /// Draws averaged into the goal (≥ 1; 0 counts as 1). One draw is a
+    /// sample of the goal's distribution given the conditions; the mean of
+    /// several estimates its expectation, which is what a controller
+    /// should aim at when the hidden friction spreads that distribution.
+    /// Draw 0 is the single draw of the same seed. Each draw costs one row
+    /// of every U-Net pass.
+    pub samples: usize,
 }
 
 /// One predicted goal.
@@ -490,15 +508,36 @@ impl PhyLdm {
         let z_cdp = z.narrow(0, b, b)?;
         let cond = self.condition(inputs)?;
         let ctx = self.unet.embedder.forward(&cond)?;
+        let draws: Vec<usize> = inputs.iter().map(|g| g.samples.max(1)).collect();
+        let rows: Vec<u32> = draws
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &k)| std::iter::repeat_n(i as u32, k))
+            .collect();
+        let n = rows.len();
+        let rows = Tensor::from_vec(rows, n, &self.device)?;
+        let (z_in_rows, z_cdp_rows, ctx_rows) = if n == b {
+            (z_in.clone(), z_cdp.clone(), ctx)
+        } else {
+            (
+                z_in.index_select(&rows, 0)?,
+                z_cdp.index_select(&rows, 0)?,
+                ctx.index_select(&rows, 0)?,
+            )
+        };
         let [c, h, w] = self.config.latent_shape();
-        let mut noise = Vec::with_capacity(b * c * h * w);
-        for g in inputs {
+        let mut noise = Vec::with_capacity(n * c * h * w);
+        for (g, &k) in inputs.iter().zip(&draws) {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(g.seed);
-            noise.extend(normal_vec(&mut rng, c * h * w));
+            for _ in 0..k {
+                noise.extend(normal_vec(&mut rng, c * h * w));
+            }
         }
-        let z_t = Tensor::from_vec(noise, (b, c, h, w), &self.device)?;
+        let z_t = Tensor::from_vec(noise, (n, c, h, w), &self.device)?;
         let z0 = self.schedule.sample(&z_t, steps, |z, t| {
-            let out = self.unet.forward(z, t, &z_in, &z_cdp, &ctx)?;
+            let out = self
+                .unet
+                .forward(z, t, &z_in_rows, &z_cdp_rows, &ctx_rows)?;
             match self.config.prediction {
                 crate::ddim::Prediction::Epsilon => Ok(out),
                 crate::ddim::Prediction::V => {
@@ -507,6 +546,7 @@ impl PhyLdm {
                 }
             }
         })?;
+        let z0 = mean_of_draws(&z0, &draws)?;
         let z_s = self.config.target.to_goal(&z0, &z_in)?;
         let latent = (z_s / self.config.latent_scale)?;
         let images = match self.config.decode {
@@ -546,6 +586,21 @@ impl PhyLdm {
             )),
         })
     }
+}
+
+/// The mean over each input's consecutive rows of `rows` (`draws[i]` rows
+/// for input i). Cost: one pass over the rows when any input has several.
+fn mean_of_draws(rows: &Tensor, draws: &[usize]) -> Result<Tensor, ModelError> {
+    if draws.iter().all(|&k| k == 1) {
+        return Ok(rows.clone());
+    }
+    let mut means = Vec::with_capacity(draws.len());
+    let mut start = 0;
+    for &k in draws {
+        means.push(rows.narrow(0, start, k)?.mean_keepdim(0)?);
+        start += k;
+    }
+    Ok(Tensor::cat(&means, 0)?)
 }
 
 /// Writes a weights folder: the config and two safetensors files.

@@ -357,6 +357,7 @@ fn weights_round_trip_and_batching_does_not_change_a_goal() {
         texture: "PLA".into(),
         command_mm: None,
         seed,
+        samples: 1,
     };
     let alone = model.predict(&[input(3, 100)], 5).expect("predict");
     let batch = model
@@ -379,6 +380,67 @@ fn weights_round_trip_and_batching_does_not_change_a_goal() {
     assert_ne!(
         batch[0].latent, batch[1].latent,
         "different inputs, same goal"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A goal averaged over k draws spreads over seeds as a mean of k
+/// independent samples does: its variance is about 1/k of one draw's (the
+/// draws differ and are all averaged, not one draw repeated or one left
+/// out). A multi-draw input in a batch leaves its neighbours' goals alone.
+#[test]
+fn averaging_draws_divides_the_spread_of_goals_by_their_number() {
+    let dir = fresh_dir("draws");
+    tiny_model_dir(&dir);
+    let model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
+    let input = |seed, samples| GoalInput {
+        first_contact: grey(16, 32, 120),
+        contact_depth: grey(16, 32, 0),
+        mass_g: 20.0,
+        texture: "PLA".into(),
+        command_mm: None,
+        seed,
+        samples,
+    };
+    let seeds = 48u64;
+    // Mean over elements of the variance over seeds.
+    let spread = |samples: usize| -> f64 {
+        let inputs: Vec<GoalInput> = (0..seeds).map(|s| input(1000 + s, samples)).collect();
+        let goals = model.predict(&inputs, 5).expect("predict");
+        let n = goals[0].latent.len();
+        let mut total = 0.0;
+        for k in 0..n {
+            let v: Vec<f64> = goals.iter().map(|g| f64::from(g.latent[k])).collect();
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            total += v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (v.len() - 1) as f64;
+        }
+        total / n as f64
+    };
+    let one = spread(1);
+    let four = spread(4);
+    assert!(one > 0.0, "the draws do not depend on the seed");
+    // 48 seeds: the ratio of two variance estimates over many elements
+    // lands within a few tenths of 0.25.
+    let ratio = four / one;
+    assert!(
+        (0.15..0.4).contains(&ratio),
+        "variance of 4-draw goals / 1-draw goals = {ratio:.3} (0.25 expected)"
+    );
+
+    let alone = model.predict(&[input(7, 1)], 5).expect("predict");
+    let beside = model
+        .predict(&[input(3, 3), input(7, 1), input(5, 2)], 5)
+        .expect("predict batch");
+    let diff = alone[0]
+        .latent
+        .iter()
+        .zip(&beside[1].latent)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    let scale = alone[0].latent.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    assert!(
+        diff < 1e-3 * scale,
+        "a neighbour's draws changed a goal by {diff}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

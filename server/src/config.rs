@@ -38,6 +38,12 @@ pub struct Config {
     /// Largest DDIM step count a request may ask for (at most 1000).
     #[arg(long, env = "PHYTAC_MAX_DDIM_STEPS", default_value_t = 1000)]
     pub max_ddim_steps: u32,
+    /// Draws averaged into a goal when a request leaves `samples` unset.
+    #[arg(long, env = "PHYTAC_GOAL_SAMPLES", default_value_t = crate::wire::DEFAULT_GOAL_SAMPLES)]
+    pub goal_samples: u32,
+    /// Most draws a request may ask for averaged into its goal.
+    #[arg(long, env = "PHYTAC_MAX_GOAL_SAMPLES", default_value_t = 16)]
+    pub max_goal_samples: u32,
     /// Most live servo sessions; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "PHYTAC_MAX_SESSIONS", default_value_t = 1024)]
     pub max_sessions: usize,
@@ -72,6 +78,15 @@ impl Config {
     /// Drain time at shutdown.
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_s.max(0.0))
+    }
+
+    /// What a goal request may ask for.
+    pub fn goal_limits(&self) -> crate::wire::GoalLimits {
+        crate::wire::GoalLimits {
+            max_steps: self.max_ddim_steps,
+            default_samples: self.goal_samples,
+            max_samples: self.max_goal_samples,
+        }
     }
 
     /// Goal batching limits.

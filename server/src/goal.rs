@@ -2,7 +2,8 @@
 //! calls with equal DDIM step counts are run as one batch on the blocking
 //! pool, never on the async runtime.
 //!
-//! A batch closes when it holds `max_batch` requests, or when `max_wait`
+//! A batch closes when it holds `max_batch` rows (draws, one per request
+//! unless a request asks for more), or when `max_wait`
 //! has passed since its last request arrived (Triton's
 //! `max_queue_delay_microseconds`) and no request is still being received
 //! and decoded, or `max_gather` after its first request, whichever is
@@ -27,7 +28,9 @@ use tokio::sync::{mpsc, oneshot};
 /// Batching limits.
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
-    /// Most requests in one batch.
+    /// Most U-Net rows in one batch: the draws of its requests, summed
+    /// ([`GoalInput::samples`]; one per request unless it asks for
+    /// more). A request with more draws than this runs alone.
     pub max_batch: usize,
     /// Longest a batch waits for more requests after its latest, when
     /// none is being decoded.
@@ -60,6 +63,13 @@ struct Job {
     reply: oneshot::Sender<Result<GoalOutput, GoalError>>,
     /// Dropped when the batcher takes the job.
     arrival: Option<Arrival>,
+}
+
+impl Job {
+    /// U-Net rows the job takes in a batch.
+    fn rows(&self) -> usize {
+        self.input.samples.max(1)
+    }
 }
 
 /// A goal request counted from the moment its handler starts until the
@@ -149,10 +159,12 @@ async fn gather(
 ) -> Vec<Job> {
     first.arrival = None;
     let steps = first.steps;
+    let mut rows = first.rows();
     let mut batch = vec![first];
     let mut rest = VecDeque::new();
     while let Some(j) = pending.pop_front() {
-        if j.steps == steps && batch.len() < cfg.max_batch {
+        if j.steps == steps && rows + j.rows() <= cfg.max_batch {
+            rows += j.rows();
             batch.push(j);
         } else {
             rest.push_back(j);
@@ -162,7 +174,7 @@ async fn gather(
     let start = tokio::time::Instant::now();
     let gather_deadline = start + cfg.max_gather;
     let mut quiet_deadline = start + cfg.max_wait;
-    while batch.len() < cfg.max_batch {
+    while rows < cfg.max_batch {
         let now = tokio::time::Instant::now();
         let decoding = arrivals.load(Ordering::Acquire) > 0;
         if now >= gather_deadline || (!decoding && now >= quiet_deadline) {
@@ -177,9 +189,12 @@ async fn gather(
             Ok(Some(mut j)) => {
                 j.arrival = None;
                 quiet_deadline = tokio::time::Instant::now() + cfg.max_wait;
-                if j.steps == steps {
+                if j.steps == steps && rows + j.rows() <= cfg.max_batch {
+                    rows += j.rows();
                     batch.push(j);
                 } else {
+                    // Another step count, or too many draws to fit: it
+                    // leads a later batch, in arrival order.
                     pending.push_back(j);
                 }
             }
@@ -264,6 +279,14 @@ mod tests {
         steps: usize,
         arrival: Option<Arrival>,
     ) -> (Job, oneshot::Receiver<Result<GoalOutput, GoalError>>) {
+        job_of_draws(steps, 1, arrival)
+    }
+
+    fn job_of_draws(
+        steps: usize,
+        samples: usize,
+        arrival: Option<Arrival>,
+    ) -> (Job, oneshot::Receiver<Result<GoalOutput, GoalError>>) {
         let grey = RgbImage {
             width: 1,
             height: 1,
@@ -277,6 +300,7 @@ mod tests {
             texture: String::new(),
             command_mm: None,
             seed: 0,
+            samples,
         };
         (
             Job {
@@ -392,5 +416,42 @@ mod tests {
             vec![10, 10]
         );
         assert_eq!(took, Duration::ZERO);
+    }
+
+    /// A batch counts draws, not requests: requests that would overfill it
+    /// wait for the next one, in order, and a request with more draws than
+    /// `max_batch` still runs (alone).
+    #[tokio::test(start_paused = true)]
+    async fn a_batch_is_bounded_by_its_draws() {
+        let count = Arc::new(AtomicUsize::new(0));
+        let (tx, rx) = mpsc::channel(16);
+        let (first, _r0) = job_of_draws(20, 4, None);
+        let mut replies = Vec::new();
+        for draws in [3, 2, 1, 4] {
+            let (j, r) = job_of_draws(20, draws, None);
+            replies.push(r);
+            tx.send(j).await.expect("send");
+        }
+        let (batch, pending, took) = gather_with(count, async {}, tx, rx, first).await;
+        // 4 + 3 + 1 fills the 8 rows; the 2 would not fit and waits, and
+        // the full batch closes before it reads the 4 off the queue.
+        assert_eq!(
+            batch.iter().map(|j| j.input.samples).collect::<Vec<_>>(),
+            vec![4, 3, 1]
+        );
+        assert_eq!(
+            pending.iter().map(|j| j.input.samples).collect::<Vec<_>>(),
+            vec![2]
+        );
+        assert_eq!(took, Duration::ZERO);
+
+        let count = Arc::new(AtomicUsize::new(0));
+        let (tx, rx) = mpsc::channel(16);
+        let (first, _r0) = job_of_draws(20, 12, None);
+        let (j, _r1) = job_of_draws(20, 1, None);
+        tx.send(j).await.expect("send");
+        let (batch, pending, _) = gather_with(count, async {}, tx, rx, first).await;
+        assert_eq!(batch.len(), 1, "12 draws > max_batch run alone");
+        assert!(pending.is_empty(), "the next request stays queued");
     }
 }

@@ -106,7 +106,7 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
         goal,
         control,
         sessions,
-        config.max_ddim_steps,
+        config.goal_limits(),
     ))
 }
 

@@ -17,7 +17,7 @@ use crate::{
     ranking::{self, sampler, RankError},
     sessions::{Goal, SessionError, SessionStore},
     streaming::{self, ServoContext},
-    wire,
+    wire::{self, GoalLimits},
 };
 
 /// Shared state of the service (cheap to clone: everything is behind `Arc`s
@@ -27,7 +27,7 @@ pub struct PhytacService {
     goal: Option<GoalModel>,
     control: Option<Arc<ControlModel>>,
     sessions: Arc<SessionStore>,
-    max_ddim_steps: u32,
+    limits: GoalLimits,
 }
 
 impl Default for PhytacService {
@@ -36,25 +36,31 @@ impl Default for PhytacService {
             None,
             None,
             Arc::new(SessionStore::new(1024, Duration::from_secs(300))),
-            1000,
+            GoalLimits::default(),
         )
     }
 }
 
 impl PhytacService {
     /// A service around a goal model and a control encoder (or none:
-    /// RankGrasps only) and a session table.
+    /// RankGrasps only), a session table and what goal requests may ask
+    /// for (steps clamped to 1..=1000, at least one draw).
     pub fn new(
         goal: Option<GoalModel>,
         control: Option<Arc<ControlModel>>,
         sessions: Arc<SessionStore>,
-        max_ddim_steps: u32,
+        limits: GoalLimits,
     ) -> Self {
+        let max_samples = limits.max_samples.max(1);
         Self {
             goal,
             control,
             sessions,
-            max_ddim_steps: max_ddim_steps.clamp(1, 1000),
+            limits: GoalLimits {
+                max_steps: limits.max_steps.clamp(1, 1000),
+                default_samples: limits.default_samples.clamp(1, max_samples),
+                max_samples,
+            },
         }
     }
 
@@ -188,14 +194,11 @@ impl Phytac for PhytacService {
             let c = &goal.model().config;
             (c.image_width as u32, c.image_height as u32)
         };
-        let max_steps = self.max_ddim_steps;
-        let checked =
-            tokio::task::spawn_blocking(move || wire::goal_request(&req, w, h, max_steps))
-                .await
-                .map_err(|e| Status::internal(format!("decoding task failed: {e}")))?
-                .inspect_err(
-                    |s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"),
-                )?;
+        let limits = self.limits;
+        let checked = tokio::task::spawn_blocking(move || wire::goal_request(&req, w, h, limits))
+            .await
+            .map_err(|e| Status::internal(format!("decoding task failed: {e}")))?
+            .inspect_err(|s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"))?;
         let out = goal.predict(arrival, checked.input, checked.steps).await?;
         let shape = goal.model().config.latent_shape();
         let session_id = match checked.session {

@@ -236,5 +236,6 @@ async fn serve_frame(
         reason,
         session_id: attached.id.clone(),
         estimated_force_n: answer.force_n,
+        error_vector: answer.error_vector,
     })
 }

@@ -435,17 +435,39 @@ pub struct GoalRequest {
     pub session: Option<SessionOptions>,
 }
 
-/// Default DDIM steps of PredictTactileGoal.
-pub const DEFAULT_DDIM_STEPS: u32 = 20;
+pub use phytac_models::phy_ldm::{DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES};
 
-/// Checks a PredictTactileGoal request and decodes its images to the
-/// model's `width × height`. CPU: one image decode and resize each.
+/// What a PredictTactileGoal request may ask for, and its defaults.
+#[derive(Debug, Clone, Copy)]
+pub struct GoalLimits {
+    /// Largest DDIM step count (1..=1000).
+    pub max_steps: u32,
+    /// Draws averaged into a goal when the request leaves it unset.
+    pub default_samples: u32,
+    /// Largest number of draws a request may ask for.
+    pub max_samples: u32,
+}
+
+impl Default for GoalLimits {
+    fn default() -> Self {
+        Self {
+            max_steps: 1000,
+            default_samples: DEFAULT_GOAL_SAMPLES,
+            max_samples: 16,
+        }
+    }
+}
+
+/// Checks a PredictTactileGoal request against `limits` and decodes its
+/// images to the model's `width × height`. CPU: one image decode and
+/// resize each.
 pub fn goal_request(
     req: &pb::PredictTactileGoalRequest,
     width: u32,
     height: u32,
-    max_steps: u32,
+    limits: GoalLimits,
 ) -> Result<GoalRequest, Status> {
+    let max_steps = limits.max_steps;
     if !(req.mass_g.is_finite() && req.mass_g > 0.0 && req.mass_g <= 1.0e6) {
         return Err(Status::invalid_argument(format!(
             "mass_g: {} (must be finite, > 0 and at most 1e6 g)",
@@ -456,6 +478,13 @@ pub fn goal_request(
     if steps == 0 || steps > max_steps {
         return Err(Status::invalid_argument(format!(
             "ddim_steps: {steps} (must be 1..={max_steps}; unset means {DEFAULT_DDIM_STEPS})"
+        )));
+    }
+    let samples = req.samples.unwrap_or(limits.default_samples);
+    if samples == 0 || samples > limits.max_samples {
+        return Err(Status::invalid_argument(format!(
+            "samples: {samples} (must be 1..={}; unset means {})",
+            limits.max_samples, limits.default_samples
         )));
     }
     if let Some(c) = req.command_mm {
@@ -494,6 +523,7 @@ pub fn goal_request(
             texture: req.texture.trim().to_string(),
             command_mm: req.command_mm.map(|c| c as f32),
             seed: req.seed,
+            samples: samples as usize,
         },
         steps: steps as usize,
         session,

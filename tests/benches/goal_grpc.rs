@@ -1,7 +1,8 @@
 //! PredictTactileGoal over real gRPC on loopback with the shipped weights:
 //! latency of one request at 10, 20 and 50 DDIM steps, and 8 concurrent
-//! requests against the same 8 sent one by one (the batcher's gain).
-//! Prints medians in ms.
+//! requests against the same 8 sent one by one (the batcher's gain); then
+//! one request averaging 1, 2, 4 and 8 draws at 10 and 20 steps (the cost
+//! of a steadier goal). Prints medians in ms.
 //!
 //! Run: `cargo bench -p phytac-e2e --bench goal_grpc`.
 
@@ -11,6 +12,10 @@ use phytac_e2e::server_and_client;
 use phytac_proto::v1::{self as pb, image::Data};
 
 fn request(steps: u32, seed: u64) -> pb::PredictTactileGoalRequest {
+    request_of_draws(steps, 1, seed)
+}
+
+fn request_of_draws(steps: u32, samples: u32, seed: u64) -> pb::PredictTactileGoalRequest {
     let raw = |w: u32, h: u32, v: u8| {
         Some(pb::Image {
             data: Some(Data::Raw(pb::RawImage {
@@ -28,6 +33,7 @@ fn request(steps: u32, seed: u64) -> pb::PredictTactileGoalRequest {
         mass_g: 50.0,
         texture: "PLA".into(),
         ddim_steps: Some(steps),
+        samples: Some(samples),
         seed,
         ..Default::default()
     }
@@ -88,6 +94,24 @@ async fn run() -> anyhow::Result<()> {
             p,
             s / p
         );
+    }
+    println!("one request averaging k draws, medians of {reps}");
+    for steps in [10u32, 20] {
+        let mut c = client.clone();
+        let mut line = format!("{steps:>3} steps:");
+        for draws in [1u32, 2, 4, 8] {
+            c.predict_tactile_goal(request_of_draws(steps, draws, 0))
+                .await?;
+            let mut t_ms = Vec::new();
+            for i in 0..reps {
+                let t = Instant::now();
+                c.predict_tactile_goal(request_of_draws(steps, draws, i as u64))
+                    .await?;
+                t_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            line += &format!(" | {draws} draws {:>7.1} ms", median(t_ms));
+        }
+        println!("{line}");
     }
     server.shutdown().await
 }

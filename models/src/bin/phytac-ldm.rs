@@ -28,7 +28,7 @@ use phytac_models::eval::{
 };
 use phytac_models::phy_ldm::{
     read_config, save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, PhyLdm,
-    FORMAT_VERSION, UNET_FILE, VAE_FILE,
+    DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
 use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
@@ -246,8 +246,11 @@ enum Command {
         texture: String,
         #[arg(long)]
         command_mm: Option<f32>,
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = DEFAULT_DDIM_STEPS as usize)]
         steps: usize,
+        /// Draws averaged into the goal.
+        #[arg(long, default_value_t = DEFAULT_GOAL_SAMPLES, value_parser = clap::value_parser!(u32).range(1..=64))]
+        samples: u32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output PNG.
@@ -262,11 +265,15 @@ enum Command {
         data: PathBuf,
         #[command(flatten)]
         split: SplitArgs,
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = DEFAULT_DDIM_STEPS as usize)]
         steps: usize,
         /// Evaluate every n-th test pair.
         #[arg(long, default_value_t = 1)]
         stride: usize,
+        /// Draws averaged into each goal (the mean estimates the goal's
+        /// expectation; 1 is a single sample).
+        #[arg(long, default_value_t = DEFAULT_GOAL_SAMPLES, value_parser = clap::value_parser!(u32).range(1..=64))]
+        samples: u32,
         /// Output folder (metrics.json, metrics.md, grid.png).
         #[arg(long, default_value = "out/eval")]
         out: PathBuf,
@@ -621,7 +628,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             let unet = unet_from_tensors(unet_tensors.clone(), unet_cfg)?;
             let model = PhyLdm::from_parts(config.clone(), frozen, unet, &Device::Cpu);
             let opts = EvalOptions {
-                steps: 20,
+                steps: DEFAULT_DDIM_STEPS as usize,
+                samples: DEFAULT_GOAL_SAMPLES as usize,
                 batch: 32,
                 stride: eval_stride,
                 grid_rows: 4,
@@ -663,6 +671,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             texture,
             command_mm,
             steps,
+            samples,
             seed,
             out,
         } => {
@@ -678,6 +687,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 texture,
                 command_mm,
                 seed,
+                samples: samples as usize,
             };
             let t = Instant::now();
             let goal = model.predict(&[input], steps)?;
@@ -700,6 +710,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             split: split_args,
             steps,
             stride,
+            samples,
             out,
             record,
             decode,
@@ -718,6 +729,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             println!("{}: {} train trials", sp.description, sp.train.len());
             let opts = EvalOptions {
                 steps,
+                samples: samples as usize,
                 batch: 32,
                 stride,
                 grid_rows: 4,
@@ -732,7 +744,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             if record {
                 config.training["test_eval_stride"] = serde_json::json!(stride);
                 config.training["test_eval_sampler"] = serde_json::json!(format!(
-                    "DDIM {steps} steps from t = {}",
+                    "DDIM {steps} steps from t = {}, mean of {samples} draws",
                     model.schedule.start_timestep()
                 ));
                 let path = weights.join(phytac_models::phy_ldm::CONFIG_FILE);
@@ -795,7 +807,8 @@ fn evaluate_tests(
         let readout = match control {
             Some(ctl) => {
                 let pb = bar(&format!("E_p {name}"));
-                let (all, per_cat) = goal_readout(model, ctl, &test, opts.steps, &pb)?;
+                let (all, per_cat) =
+                    goal_readout(model, ctl, &test, opts.steps, opts.samples, &pb)?;
                 pb.finish();
                 let md = readout_markdown(&all, &per_cat);
                 println!("first-contact goals through E_p, test set {name}:\n{md}");

@@ -49,6 +49,8 @@ pub struct FrameAnswer {
     pub command: Command,
     /// The frame's normal force as E_p estimates it, N.
     pub force_n: f64,
+    /// e = diag(1/S_scale)(z − z_g), whose norm is `command.error`.
+    pub error_vector: Vec<f64>,
 }
 
 impl ServoState {
@@ -122,6 +124,10 @@ impl ServoState {
         let e: DVector<f64> = model.error(z, &self.goal);
         let force_n = model.force_n(z);
         let command = self.controller.step(&e, feedback_mm, force_n);
-        Ok(FrameAnswer { command, force_n })
+        Ok(FrameAnswer {
+            command,
+            force_n,
+            error_vector: e.as_slice().to_vec(),
+        })
     }
 }

@@ -85,17 +85,19 @@ impl Accumulator {
         }
     }
 
+    fn mean(&self, slot: usize) -> ImageMetrics {
+        let n = self.n[slot].max(1) as f64;
+        let s = self.sums[slot];
+        ImageMetrics {
+            mae: s[0] / n,
+            rmse: s[1] / n,
+            psnr: s[2] / n,
+            ssim: s[3] / n,
+        }
+    }
+
     fn finish(&self) -> MetricSet {
-        let mean = |slot: usize| {
-            let n = self.n[slot].max(1) as f64;
-            let s = self.sums[slot];
-            ImageMetrics {
-                mae: s[0] / n,
-                rmse: s[1] / n,
-                psnr: s[2] / n,
-                ssim: s[3] / n,
-            }
-        };
+        let mean = |slot: usize| self.mean(slot);
         MetricSet {
             count: self.n[0],
             model: mean(0),
@@ -495,4 +497,232 @@ pub fn readout_markdown(overall: &GoalReadout, per_cat: &BTreeMap<String, GoalRe
         );
     }
     s
+}
+
+/// The simulator's per-trial truth the friction-blind bound needs.
+#[derive(Debug, Deserialize)]
+struct FrictionTruth {
+    friction: f64,
+    slip_force_n: f64,
+    frames: FrictionTruthFrames,
+}
+
+#[derive(Debug, Deserialize)]
+struct FrictionTruthFrames {
+    force_n: Vec<f64>,
+    phase: Vec<String>,
+}
+
+/// How close to the true goal a predictor can come that knows everything
+/// about a grasp (the object, the pose, the whole closing trajectory) except
+/// the trial's friction μ, which DESIGN §5 hides: its goal is the trial's
+/// own frame, in the goal frame's phase, whose force is nearest to
+/// 1.1·F_slip for the object's nominal μ (F_slip ∝ 1/μ), against the true
+/// goal at 1.1·F_slip for the trial's μ.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct FrictionBlindReport {
+    /// Fingers' trajectories evaluated.
+    pub tracks: usize,
+    /// Mean metrics of that frame against the true goal (one value per
+    /// trajectory; a trajectory's pairs all share its goal).
+    pub oracle: ImageMetrics,
+    /// The share of trajectories whose picked frame is the goal itself
+    /// (PSNR capped at 100 dB there, so read RMSE rather than PSNR).
+    pub exact_share: f64,
+    /// Quartiles of the picked frame's force over the goal's.
+    pub force_ratio_quartiles: [f64; 3],
+    /// The share of trajectories whose nominal-μ goal force, 1.1·F_slip·μ /
+    /// μ_nominal, lies in the stable band [1.0, 1.3]·F_slip: what a
+    /// perfect but friction-blind goal leaves a perfect servo.
+    pub force_band_share: f64,
+    /// The goal's neighbouring frame against the goal: the frame spacing
+    /// that limits how finely this bound can pick a force.
+    pub neighbour: ImageMetrics,
+}
+
+/// The nominal μ of each object: the geometric mean of its trials' μ
+/// (drawn as μ_nominal·exp(0.1·N(0, 1)) per trial).
+fn nominal_friction(
+    ds: &crate::dataset::Dataset,
+    truths: &[Option<FrictionTruth>],
+) -> BTreeMap<String, f64> {
+    let mut logs: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for (t, tr) in ds.trials.iter().zip(truths) {
+        if let Some(tr) = tr.as_ref().filter(|tr| tr.friction > 0.0) {
+            logs.entry(t.object.clone())
+                .or_default()
+                .push(tr.friction.ln());
+        }
+    }
+    logs.into_iter()
+        .map(|(k, v)| {
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            (k, mean.exp())
+        })
+        .collect()
+}
+
+/// The frame of `forces` (one per frame, with its phase) nearest in force
+/// to `target` among those in `phase`.
+fn nearest_in_phase(forces: &[(f64, &str)], phase: &str, target: f64) -> Option<usize> {
+    forces
+        .iter()
+        .enumerate()
+        .filter(|(_, (_, p))| *p == phase)
+        .min_by(|a, b| (a.1 .0 - target).abs().total_cmp(&(b.1 .0 - target).abs()))
+        .map(|(i, _)| i)
+}
+
+/// [`FrictionBlindReport`] over the simulated trials `trials` of `ds` at
+/// `width × height`. Trials without simulator truth (real data) are
+/// skipped; none at all is an error. Cost: reading every frame of the
+/// trials once.
+pub fn friction_blind_bound(
+    ds: &crate::dataset::Dataset,
+    trials: &[usize],
+    width: usize,
+    height: usize,
+) -> Result<FrictionBlindReport, ModelError> {
+    let truths: Vec<Option<FrictionTruth>> = ds
+        .trials
+        .iter()
+        .map(|t| {
+            t.truth
+                .as_deref()
+                .map(|p| {
+                    let bytes = crate::phy_ldm::read_file(p)?;
+                    serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
+                        path: p.to_path_buf(),
+                        message: e.to_string(),
+                    })
+                })
+                .transpose()
+        })
+        .collect::<Result<_, _>>()?;
+    let nominal = nominal_friction(ds, &truths);
+    let simulated: Vec<usize> = trials
+        .iter()
+        .copied()
+        .filter(|&i| truths.get(i).is_some_and(Option::is_some))
+        .collect();
+    let set = crate::control::TrackSet::load(ds, &simulated, width, height)?;
+    let planar = |i: usize| {
+        let im = &set.images[i];
+        PlanarImage::from_rgb8(im.width as usize, im.height as usize, &im.data)
+    };
+    let mut oracle = Accumulator::default();
+    let mut ratios = Vec::new();
+    let mut exact = 0usize;
+    let mut in_band = 0usize;
+    for track in &set.tracks {
+        let (Some(tr), Some(&mu_nominal)) = (
+            truths[track.trial].as_ref(),
+            nominal.get(&ds.trials[track.trial].object),
+        ) else {
+            continue;
+        };
+        let Some(goal) = track.position(track.best) else {
+            continue;
+        };
+        let at = |n: u32| {
+            let i = n as usize - 1;
+            Some((*tr.frames.force_n.get(i)?, tr.frames.phase.get(i)?.as_str()))
+        };
+        let Some(frames) = track
+            .frames
+            .iter()
+            .map(|&n| at(n))
+            .collect::<Option<Vec<_>>>()
+        else {
+            continue;
+        };
+        let target = 1.1 * tr.slip_force_n * tr.friction / mu_nominal;
+        in_band += usize::from((1.0..=1.3).contains(&(target / tr.slip_force_n)));
+        let Some(pick) = nearest_in_phase(&frames, frames[goal].1, target) else {
+            continue;
+        };
+        exact += usize::from(pick == goal);
+        ratios.push(frames[pick].0 / frames[goal].0.max(1e-9));
+        let truth = planar(track.images[goal]);
+        oracle.add(0, Some(image_metrics(&planar(track.images[pick]), &truth)));
+        let neighbour = if goal + 1 < track.frames.len() {
+            goal + 1
+        } else {
+            goal.saturating_sub(1)
+        };
+        oracle.add(
+            1,
+            Some(image_metrics(&planar(track.images[neighbour]), &truth)),
+        );
+    }
+    if ratios.is_empty() {
+        return Err(ModelError::Input(
+            "no simulated trajectory with a goal frame to bound".into(),
+        ));
+    }
+    ratios.sort_by(f64::total_cmp);
+    let n = ratios.len();
+    let q = |f: f64| ratios[((n - 1) as f64 * f).round() as usize];
+    Ok(FrictionBlindReport {
+        tracks: n,
+        oracle: oracle.mean(0),
+        exact_share: exact as f64 / n as f64,
+        force_ratio_quartiles: [q(0.25), q(0.5), q(0.75)],
+        force_band_share: in_band as f64 / n as f64,
+        neighbour: oracle.mean(1),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_nearest_frame_in_force_is_picked_within_the_goal_phase_only() {
+        let frames = [
+            (0.0, "close"),
+            (1.0, "close"),
+            (2.05, "close"),
+            (3.0, "release"),
+            (2.4, "release"),
+            (1.6, "release"),
+        ];
+        // 2.05 N is nearest overall, but it closes; in the release 2.4 is.
+        assert_eq!(nearest_in_phase(&frames, "release", 2.0), Some(4));
+        assert_eq!(nearest_in_phase(&frames, "close", 2.0), Some(2));
+        assert_eq!(nearest_in_phase(&frames, "lift", 2.0), None);
+    }
+
+    #[test]
+    fn the_nominal_friction_is_the_geometric_mean_of_an_objects_trials() {
+        let ds = crate::dataset::Dataset {
+            root: std::path::PathBuf::new(),
+            trials: ["Apple", "Apple", "Pear"]
+                .iter()
+                .map(|o| crate::dataset::Trial {
+                    category: "Fruit".into(),
+                    object: (*o).into(),
+                    trial: "1".into(),
+                    mass_g: 100.0,
+                    texture: String::new(),
+                    log: Vec::new(),
+                    fingers: Vec::new(),
+                    truth: None,
+                })
+                .collect(),
+        };
+        let truth = |mu: f64| {
+            Some(FrictionTruth {
+                friction: mu,
+                slip_force_n: 1.0,
+                frames: FrictionTruthFrames {
+                    force_n: Vec::new(),
+                    phase: Vec::new(),
+                },
+            })
+        };
+        let nominal = nominal_friction(&ds, &[truth(0.2), truth(0.8), truth(0.5)]);
+        assert!((nominal["Apple"] - 0.4).abs() < 1e-12, "√(0.2·0.8) = 0.4");
+        assert!((nominal["Pear"] - 0.5).abs() < 1e-12);
+    }
 }

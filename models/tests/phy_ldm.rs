@@ -339,6 +339,16 @@ fn grey(w: u32, h: u32, v: u8) -> RgbImage {
     }
 }
 
+/// The largest |a − b| over two latents, and the largest |a|.
+fn gap(a: &[f32], b: &[f32]) -> (f32, f32) {
+    let diff = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    (diff, a.iter().map(|v| v.abs()).fold(0f32, f32::max))
+}
+
 #[test]
 fn weights_round_trip_and_batching_does_not_change_a_goal() {
     let dir = fresh_dir("rt");
@@ -366,13 +376,7 @@ fn weights_round_trip_and_batching_does_not_change_a_goal() {
     assert_eq!(alone[0].latent.len(), 4 * 8 * 4);
     // Equal up to f32 summation order (GEMM blocking depends on the batch),
     // which the first DDIM step amplifies by 1/√ᾱ_T.
-    let diff = alone[0]
-        .latent
-        .iter()
-        .zip(&batch[1].latent)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    let scale = alone[0].latent.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let (diff, scale) = gap(&alone[0].latent, &batch[1].latent);
     assert!(
         diff < 1e-3 * scale,
         "batched goal differs by {diff} (scale {scale})"
@@ -431,16 +435,10 @@ fn averaging_draws_divides_the_spread_of_goals_by_their_number() {
     let beside = model
         .predict(&[input(3, 3), input(7, 1), input(5, 2)], 5)
         .expect("predict batch");
-    let diff = alone[0]
-        .latent
-        .iter()
-        .zip(&beside[1].latent)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    let scale = alone[0].latent.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    let (diff, scale) = gap(&alone[0].latent, &beside[1].latent);
     assert!(
         diff < 1e-3 * scale,
-        "a neighbour's draws changed a goal by {diff}"
+        "a neighbour's draws changed a goal by {diff} (scale {scale})"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

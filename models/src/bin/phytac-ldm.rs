@@ -22,9 +22,11 @@ use phytac_models::control::{
 };
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
+use std::fmt::Write as _;
+
 use phytac_models::eval::{
-    evaluate, goal_readout, grid_image, markdown, mean_target, readout_markdown, EvalOptions,
-    EvalReport, GridRow,
+    evaluate, friction_blind_bound, goal_readout, grid_image, markdown, mean_target,
+    readout_markdown, EvalOptions, EvalReport, GridRow,
 };
 use phytac_models::phy_ldm::{
     read_config, save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, PhyLdm,
@@ -255,6 +257,24 @@ enum Command {
         seed: u64,
         /// Output PNG.
         #[arg(long, default_value = "goal.png")]
+        out: PathBuf,
+    },
+    /// The image metrics a goal predictor could reach if it knew everything
+    /// about each held-out grasp but the trial's friction (simulated data):
+    /// the trajectory's own frame at 1.1·F_slip for the object's nominal μ,
+    /// against the true goal.
+    FrictionBlind {
+        #[arg(long)]
+        data: PathBuf,
+        #[command(flatten)]
+        split: SplitArgs,
+        /// Model resolution, WxH (the shipped weights' 32x56).
+        #[arg(long, default_value_t = 32)]
+        width: usize,
+        #[arg(long, default_value_t = 56)]
+        height: usize,
+        /// Output folder (friction_blind.json, friction_blind.md).
+        #[arg(long, default_value = "out/friction_blind")]
         out: PathBuf,
     },
     /// Metrics of DESIGN §9 on a split, with baselines and an image grid.
@@ -703,6 +723,50 @@ fn dispatch(cli: Cli) -> Result<()> {
                 h,
                 t.elapsed().as_secs_f64() * 1e3
             );
+        }
+        Command::FrictionBlind {
+            data,
+            split: split_args,
+            width,
+            height,
+            out,
+        } => {
+            let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
+            let sp = split(&ds, &split_args)?;
+            println!("{}", sp.description);
+            let mut md = format!(
+                "# The friction-blind bound\n\nThe trajectory's own frame, in the goal frame's phase, nearest in force to 1.1·F_slip for the object's nominal μ (the geometric mean of its trials' μ), against the true goal at 1.1·F_slip for the trial's μ; {width} × {height}, one value per finger trajectory. `phytac-ldm friction-blind --data {}`.\n\n| test set | trajectories | MAE | RMSE | PSNR dB | SSIM | picked the goal itself | force / goal force, quartiles | goal force in [1.0, 1.3]·F_slip | neighbour frame: RMSE, PSNR |\n|---|---|---|---|---|---|---|---|---|---|\n",
+                data.display()
+            );
+            let mut json = serde_json::Map::new();
+            for (name, test) in sp.tests.iter().filter(|(_, t)| !t.is_empty()) {
+                let r = friction_blind_bound(&ds, test, width, height)?;
+                let _ = writeln!(
+                    md,
+                    "| {name} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.0} % | {:.2} / {:.2} / {:.2} | {:.0} % | {:.4}, {:.2} |",
+                    r.tracks,
+                    r.oracle.mae,
+                    r.oracle.rmse,
+                    r.oracle.psnr,
+                    r.oracle.ssim,
+                    100.0 * r.exact_share,
+                    r.force_ratio_quartiles[0],
+                    r.force_ratio_quartiles[1],
+                    r.force_ratio_quartiles[2],
+                    100.0 * r.force_band_share,
+                    r.neighbour.rmse,
+                    r.neighbour.psnr
+                );
+                json.insert(name.clone(), serde_json::to_value(&r)?);
+            }
+            print!("{md}");
+            std::fs::create_dir_all(&out)?;
+            std::fs::write(out.join("friction_blind.md"), &md)?;
+            std::fs::write(
+                out.join("friction_blind.json"),
+                serde_json::to_vec_pretty(&json)?,
+            )?;
+            println!("wrote {}", out.display());
         }
         Command::Eval {
             weights,

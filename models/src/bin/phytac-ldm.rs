@@ -675,6 +675,8 @@ fn dispatch(cli: Cli) -> Result<()> {
                 }
             }
             config.training["test_eval_stride"] = serde_json::json!(eval_stride);
+            config.training["test_eval_sampler"] =
+                serde_json::json!(sampler_description(&model.schedule, &opts));
             config.training["total_seconds"] = serde_json::json!(t_all.elapsed().as_secs_f64());
             save_weights(&out, &config, &vae_tensors, &unet_tensors)?;
             println!(
@@ -807,10 +809,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             if record {
                 config.training["test_eval_stride"] = serde_json::json!(stride);
-                config.training["test_eval_sampler"] = serde_json::json!(format!(
-                    "DDIM {steps} steps from t = {}, mean of {samples} draws",
-                    model.schedule.start_timestep()
-                ));
+                config.training["test_eval_sampler"] =
+                    serde_json::json!(sampler_description(&model.schedule, &opts));
                 let path = weights.join(phytac_models::phy_ldm::CONFIG_FILE);
                 std::fs::write(&path, serde_json::to_vec_pretty(&config)?)
                     .with_context(|| format!("writing {}", path.display()))?;
@@ -820,6 +820,16 @@ fn dispatch(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// How an evaluation sampled its goals, for the weights' metadata.
+fn sampler_description(schedule: &phytac_models::ddim::Schedule, opts: &EvalOptions) -> String {
+    format!(
+        "DDIM {} steps from t = {}, mean of {} draws",
+        opts.steps,
+        schedule.start_timestep(),
+        opts.samples
+    )
 }
 
 /// The servo's E_p in `dir` for the goal readout, or `None` (with a

@@ -176,10 +176,11 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
 }
 
-/// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`). With [`DEFAULT_GOAL_SAMPLES`]
-/// draws, 10 steps give the held-out PSNR and SSIM of 20 (37.5 against
-/// 37.4 dB on the grasp split) in about the time of one draw at 20 steps
-/// (114 against 98–117 ms on the 2-core machine).
+/// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`).
+/// With [`DEFAULT_GOAL_SAMPLES`] draws, 10 steps give the held-out PSNR
+/// and SSIM of 20 (37.5 against 37.4 dB on the grasp split, stage-6
+/// weights) in about the time of one draw at 20 steps (114 against
+/// 98–117 ms on the 2-core machine).
 pub const DEFAULT_DDIM_STEPS: u32 = 10;
 
 /// Default draws averaged into a goal (the server's `--goal-samples`):
@@ -205,8 +206,9 @@ pub struct GoalInput {
     pub seed: u64,
     /// Draws averaged into the goal (≥ 1; 0 counts as 1). One draw is a
     /// sample of the goal's distribution given the conditions; the mean of
-    /// several estimates its expectation, which is what a controller
-    /// should aim at when the hidden friction spreads that distribution.
+    /// several estimates its expectation, the least-squares goal, which is
+    /// what a controller should aim at when the conditions leave the goal
+    /// uncertain.
     /// Draw 0 is the single draw of the same seed. Each draw costs one row
     /// of every U-Net pass.
     pub samples: usize,
@@ -475,9 +477,10 @@ impl PhyLdm {
 
     /// Predicts the goals of a batch with `steps` DDIM steps, on the compute
     /// pool ([`crate::compute::run`]). Cost: one VAE encode of 2B images,
-    /// `steps` U-Net passes at batch B, one decode at batch B (2B for the
-    /// residual decoding); 20 steps at batch 1 take about 80–110 ms on two
-    /// cores for the shipped config.
+    /// `steps` U-Net passes at batch Σ draws ([`GoalInput::samples`]), one
+    /// decode at batch B (2B for the residual decoding); one request of
+    /// the default 4 draws at 10 steps takes about 110 ms on two cores for
+    /// the shipped config, one draw at 20 steps about 80–110 ms.
     pub fn predict(
         &self,
         inputs: &[GoalInput],

@@ -42,7 +42,7 @@ pub struct Config {
     #[arg(long, env = "PHYTAC_GOAL_SAMPLES", default_value_t = crate::wire::DEFAULT_GOAL_SAMPLES)]
     pub goal_samples: u32,
     /// Most draws a request may ask for averaged into its goal.
-    #[arg(long, env = "PHYTAC_MAX_GOAL_SAMPLES", default_value_t = 16)]
+    #[arg(long, env = "PHYTAC_MAX_GOAL_SAMPLES", default_value_t = crate::wire::MAX_GOAL_SAMPLES)]
     pub max_goal_samples: u32,
     /// Most live servo sessions; more get RESOURCE_EXHAUSTED.
     #[arg(long, env = "PHYTAC_MAX_SESSIONS", default_value_t = 1024)]

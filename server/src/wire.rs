@@ -437,6 +437,11 @@ pub struct GoalRequest {
 
 pub use phytac_models::phy_ldm::{DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES};
 
+/// Default of the most draws a request may ask for (`--max-goal-samples`):
+/// 16 draws at 20 steps take about 0.55 s on two cores (the median of
+/// 100 `servo-eval` goals).
+pub const MAX_GOAL_SAMPLES: u32 = 16;
+
 /// What a PredictTactileGoal request may ask for, and its defaults.
 #[derive(Debug, Clone, Copy)]
 pub struct GoalLimits {
@@ -453,7 +458,7 @@ impl Default for GoalLimits {
         Self {
             max_steps: 1000,
             default_samples: DEFAULT_GOAL_SAMPLES,
-            max_samples: 16,
+            max_samples: MAX_GOAL_SAMPLES,
         }
     }
 }

@@ -573,104 +573,123 @@ fn nearest_in_phase(forces: &[(f64, &str)], phase: &str, target: f64) -> Option<
         .map(|(i, _)| i)
 }
 
-/// [`FrictionBlindReport`] over the simulated trials `trials` of `ds` at
-/// `width × height`. Trials without simulator truth (real data) are
-/// skipped; none at all is an error. Cost: reading every frame of the
-/// trials once.
-pub fn friction_blind_bound(
-    ds: &crate::dataset::Dataset,
-    trials: &[usize],
-    width: usize,
-    height: usize,
-) -> Result<FrictionBlindReport, ModelError> {
-    let truths: Vec<Option<FrictionTruth>> = ds
-        .trials
-        .iter()
-        .map(|t| {
-            t.truth
-                .as_deref()
-                .map(|p| {
-                    let bytes = crate::phy_ldm::read_file(p)?;
-                    serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
-                        path: p.to_path_buf(),
-                        message: e.to_string(),
-                    })
-                })
-                .transpose()
-        })
-        .collect::<Result<_, _>>()?;
-    let nominal = nominal_friction(ds, &truths);
-    let simulated: Vec<usize> = trials
-        .iter()
-        .copied()
-        .filter(|&i| truths.get(i).is_some_and(Option::is_some))
-        .collect();
-    let set = crate::control::TrackSet::load(ds, &simulated, width, height)?;
-    let planar = |i: usize| {
-        let im = &set.images[i];
-        PlanarImage::from_rgb8(im.width as usize, im.height as usize, &im.data)
-    };
-    let mut oracle = Accumulator::default();
-    let mut ratios = Vec::new();
-    let mut exact = 0usize;
-    let mut in_band = 0usize;
-    for track in &set.tracks {
-        let (Some(tr), Some(&mu_nominal)) = (
-            truths[track.trial].as_ref(),
-            nominal.get(&ds.trials[track.trial].object),
-        ) else {
-            continue;
-        };
-        let Some(goal) = track.position(track.best) else {
-            continue;
-        };
-        let at = |n: u32| {
-            let i = n as usize - 1;
-            Some((*tr.frames.force_n.get(i)?, tr.frames.phase.get(i)?.as_str()))
-        };
-        let Some(frames) = track
-            .frames
+/// The simulator's truth of a data set, read once, for
+/// [`FrictionBlind::bound`].
+pub struct FrictionBlind {
+    truths: Vec<Option<FrictionTruth>>,
+    nominal: BTreeMap<String, f64>,
+}
+
+impl FrictionBlind {
+    /// Reads every trial's truth (none for real trials) and each object's
+    /// nominal μ. Cost: one small JSON file per trial.
+    pub fn load(ds: &crate::dataset::Dataset) -> Result<Self, ModelError> {
+        let truths: Vec<Option<FrictionTruth>> = ds
+            .trials
             .iter()
-            .map(|&n| at(n))
-            .collect::<Option<Vec<_>>>()
-        else {
-            continue;
-        };
-        let target = 1.1 * tr.slip_force_n * tr.friction / mu_nominal;
-        in_band += usize::from((1.0..=1.3).contains(&(target / tr.slip_force_n)));
-        let Some(pick) = nearest_in_phase(&frames, frames[goal].1, target) else {
-            continue;
-        };
-        exact += usize::from(pick == goal);
-        ratios.push(frames[pick].0 / frames[goal].0.max(1e-9));
-        let truth = planar(track.images[goal]);
-        oracle.add(0, Some(image_metrics(&planar(track.images[pick]), &truth)));
-        let neighbour = if goal + 1 < track.frames.len() {
-            goal + 1
-        } else {
-            goal.saturating_sub(1)
-        };
-        oracle.add(
-            1,
-            Some(image_metrics(&planar(track.images[neighbour]), &truth)),
-        );
+            .map(|t| {
+                t.truth
+                    .as_deref()
+                    .map(|p| {
+                        let bytes = crate::phy_ldm::read_file(p)?;
+                        serde_json::from_slice(&bytes).map_err(|e| ModelError::Corrupt {
+                            path: p.to_path_buf(),
+                            message: e.to_string(),
+                        })
+                    })
+                    .transpose()
+            })
+            .collect::<Result<_, _>>()?;
+        let nominal = nominal_friction(ds, &truths);
+        Ok(Self { truths, nominal })
     }
-    if ratios.is_empty() {
-        return Err(ModelError::Input(
-            "no simulated trajectory with a goal frame to bound".into(),
-        ));
+
+    /// [`FrictionBlindReport`] over the simulated trials `trials` of `ds`
+    /// (the data set this was loaded from) at `width × height`. Trials
+    /// without simulator truth (real data) are skipped; none at all is an
+    /// error. Cost: reading every frame of the trials once.
+    pub fn bound(
+        &self,
+        ds: &crate::dataset::Dataset,
+        trials: &[usize],
+        width: usize,
+        height: usize,
+    ) -> Result<FrictionBlindReport, ModelError> {
+        let (truths, nominal) = (&self.truths, &self.nominal);
+        let simulated: Vec<usize> = trials
+            .iter()
+            .copied()
+            .filter(|&i| truths.get(i).is_some_and(Option::is_some))
+            .collect();
+        let set = crate::control::TrackSet::load(ds, &simulated, width, height)?;
+        let planar = |i: usize| {
+            let im = &set.images[i];
+            PlanarImage::from_rgb8(im.width as usize, im.height as usize, &im.data)
+        };
+        let mut oracle = Accumulator::default();
+        let mut ratios = Vec::new();
+        let mut exact = 0usize;
+        let mut in_band = 0usize;
+        for track in &set.tracks {
+            let (Some(tr), Some(&mu_nominal)) = (
+                truths.get(track.trial).and_then(Option::as_ref),
+                ds.trials
+                    .get(track.trial)
+                    .and_then(|t| nominal.get(&t.object)),
+            ) else {
+                continue;
+            };
+            let Some(goal) = track.position(track.best) else {
+                continue;
+            };
+            let at = |n: u32| {
+                let i = n as usize - 1;
+                Some((*tr.frames.force_n.get(i)?, tr.frames.phase.get(i)?.as_str()))
+            };
+            let Some(frames) = track
+                .frames
+                .iter()
+                .map(|&n| at(n))
+                .collect::<Option<Vec<_>>>()
+            else {
+                continue;
+            };
+            let target = 1.1 * tr.slip_force_n * tr.friction / mu_nominal;
+            in_band += usize::from((1.0..=1.3).contains(&(target / tr.slip_force_n)));
+            let Some(pick) = nearest_in_phase(&frames, frames[goal].1, target) else {
+                continue;
+            };
+            exact += usize::from(pick == goal);
+            ratios.push(frames[pick].0 / frames[goal].0.max(1e-9));
+            let truth = planar(track.images[goal]);
+            oracle.add(0, Some(image_metrics(&planar(track.images[pick]), &truth)));
+            let neighbour = if goal + 1 < track.frames.len() {
+                goal + 1
+            } else {
+                goal.saturating_sub(1)
+            };
+            oracle.add(
+                1,
+                Some(image_metrics(&planar(track.images[neighbour]), &truth)),
+            );
+        }
+        if ratios.is_empty() {
+            return Err(ModelError::Input(
+                "no simulated trajectory with a goal frame to bound".into(),
+            ));
+        }
+        ratios.sort_by(f64::total_cmp);
+        let n = ratios.len();
+        let q = |f: f64| ratios[((n - 1) as f64 * f).round() as usize];
+        Ok(FrictionBlindReport {
+            tracks: n,
+            oracle: oracle.mean(0),
+            exact_share: exact as f64 / n as f64,
+            force_ratio_quartiles: [q(0.25), q(0.5), q(0.75)],
+            force_band_share: in_band as f64 / n as f64,
+            neighbour: oracle.mean(1),
+        })
     }
-    ratios.sort_by(f64::total_cmp);
-    let n = ratios.len();
-    let q = |f: f64| ratios[((n - 1) as f64 * f).round() as usize];
-    Ok(FrictionBlindReport {
-        tracks: n,
-        oracle: oracle.mean(0),
-        exact_share: exact as f64 / n as f64,
-        force_ratio_quartiles: [q(0.25), q(0.5), q(0.75)],
-        force_band_share: in_band as f64 / n as f64,
-        neighbour: oracle.mean(1),
-    })
 }
 
 #[cfg(test)]

@@ -25,8 +25,8 @@ use phytac_models::ddim::Schedule;
 use std::fmt::Write as _;
 
 use phytac_models::eval::{
-    evaluate, friction_blind_bound, goal_readout, grid_image, markdown, mean_target,
-    readout_markdown, EvalOptions, EvalReport, GridRow,
+    evaluate, goal_readout, grid_image, markdown, mean_target, readout_markdown, EvalOptions,
+    EvalReport, FrictionBlind, GridRow,
 };
 use phytac_models::phy_ldm::{
     read_config, save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, PhyLdm,
@@ -741,8 +741,9 @@ fn dispatch(cli: Cli) -> Result<()> {
                 data.display()
             );
             let mut json = serde_json::Map::new();
+            let bound = FrictionBlind::load(&ds)?;
             for (name, test) in sp.tests.iter().filter(|(_, t)| !t.is_empty()) {
-                let r = friction_blind_bound(&ds, test, width, height)?;
+                let r = bound.bound(&ds, test, width, height)?;
                 let _ = writeln!(
                     md,
                     "| {name} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.0} % | {:.2} / {:.2} / {:.2} | {:.0} % | {:.4}, {:.2} |",

@@ -214,6 +214,14 @@ pub struct GoalInput {
     pub samples: usize,
 }
 
+impl GoalInput {
+    /// The draws this query averages: `samples`, at least one. Each is one
+    /// U-Net row of every DDIM step.
+    pub fn draws(&self) -> usize {
+        self.samples.max(1)
+    }
+}
+
 /// One predicted goal.
 #[derive(Debug, Clone)]
 pub struct GoalOutput {
@@ -511,17 +519,18 @@ impl PhyLdm {
         let z_cdp = z.narrow(0, b, b)?;
         let cond = self.condition(inputs)?;
         let ctx = self.unet.embedder.forward(&cond)?;
-        let draws: Vec<usize> = inputs.iter().map(|g| g.samples.max(1)).collect();
-        let rows: Vec<u32> = draws
-            .iter()
-            .enumerate()
-            .flat_map(|(i, &k)| std::iter::repeat_n(i as u32, k))
-            .collect();
-        let n = rows.len();
-        let rows = Tensor::from_vec(rows, n, &self.device)?;
+        let draws: Vec<usize> = inputs.iter().map(GoalInput::draws).collect();
+        let n: usize = draws.iter().sum();
         let (z_in_rows, z_cdp_rows, ctx_rows) = if n == b {
             (z_in.clone(), z_cdp.clone(), ctx)
         } else {
+            // Each input's conditions, repeated once per draw.
+            let rows: Vec<u32> = draws
+                .iter()
+                .enumerate()
+                .flat_map(|(i, &k)| std::iter::repeat_n(i as u32, k))
+                .collect();
+            let rows = Tensor::from_vec(rows, n, &self.device)?;
             (
                 z_in.index_select(&rows, 0)?,
                 z_cdp.index_select(&rows, 0)?,

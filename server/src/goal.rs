@@ -68,7 +68,7 @@ struct Job {
 impl Job {
     /// U-Net rows the job takes in a batch.
     fn rows(&self) -> usize {
-        self.input.samples.max(1)
+        self.input.draws()
     }
 }
 

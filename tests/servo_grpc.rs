@@ -162,6 +162,39 @@ async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()>
 }
 
 #[tokio::test]
+async fn a_goal_refreshed_mid_servo_waits_its_latency_and_leaves_no_session() -> anyhow::Result<()>
+{
+    // D ≤ ∞ at the first servo frame: the goal is predicted again from that
+    // frame at once, on a new session, while the gripper holds still.
+    let (server, mut client) = server_and_client().await?;
+    let cfg = EpisodeConfig {
+        refresh_goal_below: Some(f64::INFINITY),
+        ..EpisodeConfig::default()
+    };
+    let spec = library()
+        .into_iter()
+        .find(|o| o.name == "Apple")
+        .ok_or_else(|| anyhow::anyhow!("Apple not in the library"))?;
+    let scene = Scene::new(spec)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
+    let (at, ms) = r
+        .refreshed
+        .ok_or_else(|| anyhow::anyhow!("the goal was never refreshed"))?;
+    assert_eq!(at, 1, "refreshed at the first frame in SERVO");
+    assert!(ms > 0.0);
+    // The prediction's latency, in 40 Hz frames, is skipped in the step
+    // indices: the frame budget counts the wait.
+    let waited = (ms / 25.0).ceil() as u64;
+    assert!(r.frames.len() >= 2, "{} frames", r.frames.len());
+    assert_eq!(r.frames[1].step, 1 + waited + 1);
+    assert!(r.frames.windows(2).all(|w| w[1].step > w[0].step));
+    // Only one refresh, and both sessions are closed.
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+#[tokio::test]
 async fn sessions_survive_a_dropped_stream_and_refuse_a_second_one() -> anyhow::Result<()> {
     let (server, mut client) = server_and_client().await?;
     let mut s = open(&mut client, start_with_goal()).await?;

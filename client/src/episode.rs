@@ -63,6 +63,10 @@ pub struct EpisodeConfig {
     pub goal_samples: Option<u32>,
     /// The goal's origin.
     pub goal: GoalSource,
+    /// Predict the goal a second time, from the servo's own frame, once D
+    /// first falls to this (predicted goals only; `None`: never). See
+    /// [`run_episode`].
+    pub refresh_goal_below: Option<f64>,
     /// Perception noise of the point cloud the planner sees, mm (σ).
     pub cloud_noise_mm: f64,
     /// Keep every servo frame's image in the result.
@@ -83,6 +87,7 @@ impl Default for EpisodeConfig {
             ddim_steps: 10,
             goal_samples: None,
             goal: GoalSource::Predicted,
+            refresh_goal_below: None,
             cloud_noise_mm: 0.2,
             record_frames: false,
         }
@@ -142,6 +147,9 @@ pub struct EpisodeResult {
     pub frame_images: Vec<RgbImage>,
     /// Goal-prediction latency, ms.
     pub goal_ms: f64,
+    /// The servo frame whose image the refreshed goal was predicted from,
+    /// and that prediction's latency in ms.
+    pub refreshed: Option<(u64, f64)>,
 }
 
 impl EpisodeResult {
@@ -310,31 +318,15 @@ pub async fn run_episode(
     let t_goal = std::time::Instant::now();
     let (start, goal_image) = match cfg.goal {
         GoalSource::Predicted => {
-            let resp = client
-                .predict_tactile_goal(pb::PredictTactileGoalRequest {
-                    first_contact: raw(&first_contact),
-                    contact_depth_map: Some(depth),
-                    depth_band_mm: 3.0,
-                    mass_g: scene.spec.mass_g,
-                    texture: scene.spec.material.clone(),
-                    command_mm: Some(rig.gripper.command),
-                    ddim_steps: Some(cfg.ddim_steps),
-                    samples: cfg.goal_samples,
-                    seed,
-                    open_session: true,
-                    ..Default::default()
-                })
-                .await
-                .map_err(status("PredictTactileGoal"))?
-                .into_inner();
-            let g = resp.goal.context("no goal image")?;
-            (
-                pb::ServoStart {
-                    session_id: resp.session_id,
-                    ..Default::default()
-                },
-                RgbImage::new(g.width, g.height, g.data)?,
-            )
+            let query = GoalQuery {
+                depth: &depth,
+                scene,
+                cfg,
+                seed,
+            };
+            query
+                .predict(client, &first_contact, rig.gripper.command)
+                .await?
         }
         GoalSource::Oracle => {
             let Some((_, f)) = slip else {
@@ -363,26 +355,17 @@ pub async fn run_episode(
         }
     };
     let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
+    let mut goal_image = goal_image;
 
     // Servo, lock-step: each frame's answer moves the gripper before the
     // next frame is taken (the real loop at 40 Hz does the same within a
     // tick).
-    let (tx, rx) = mpsc::channel(4);
-    tx.send(pb::ServoRequest {
-        msg: Some(pb::servo_request::Msg::Start(start)),
-    })
-    .await
-    .context("starting the servo stream")?;
-    let mut answers = client
-        .servo_step(ReceiverStream::new(rx))
-        .await
-        .map_err(status("ServoStep"))?
-        .into_inner();
+    let mut stream = ServoStream::open(client, start).await?;
     let mut frames = Vec::new();
     let mut frames_to_hold = None;
     let mut end_mode = pb::ServoMode::Servo;
     let mut reason = String::new();
-    let mut session_id = String::new();
+    let mut refreshed = None;
     let (mut img, mut force) = rig.tick();
     let mut settled = 0;
     let mut step = 0u64;
@@ -390,24 +373,16 @@ pub async fn run_episode(
     while step < u64::from(cfg.max_servo_frames + cfg.settle_frames) {
         step += 1;
         let feedback_mm = rig.gripper.feedback;
-        tx.send(pb::ServoRequest {
-            msg: Some(pb::servo_request::Msg::Frame(pb::TactileFrame {
-                step,
-                image: raw(&img),
-                feedback_mm,
-            })),
-        })
-        .await
-        .context("sending a frame")?;
         if cfg.record_frames {
             frame_images.push(img.clone());
         }
-        let cmd = answers
-            .message()
-            .await
-            .map_err(status("ServoStep"))?
-            .context("the server ended the servo stream")?;
-        session_id = cmd.session_id.clone();
+        let cmd = stream
+            .frame(pb::TactileFrame {
+                step,
+                image: raw(&img),
+                feedback_mm,
+            })
+            .await?;
         let mode = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
         frames.push(ServoFrame {
             step,
@@ -428,26 +403,45 @@ pub async fn run_episode(
         if mode == pb::ServoMode::Hold {
             frames_to_hold.get_or_insert(step as u32);
         }
-        if frames_to_hold.is_some() {
-            settled += 1;
-            if settled > cfg.settle_frames {
+        let refresh = cfg
+            .refresh_goal_below
+            .filter(|&d| cfg.goal == GoalSource::Predicted && cmd.error <= d);
+        if refresh.is_some() && refreshed.is_none() && mode == pb::ServoMode::Servo {
+            // The contact the servo has made shows what first contact could
+            // not: the object's curvature and give under this pad. The
+            // gripper holds still while the goal is predicted again from
+            // this frame, and that wait counts against the frame budget.
+            stream.close(client).await?;
+            let query = GoalQuery {
+                depth: &depth,
+                scene,
+                cfg,
+                seed,
+            };
+            let t = std::time::Instant::now();
+            let (start, image) = query.predict(client, &img, rig.gripper.command).await?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            refreshed = Some((step, ms));
+            goal_image = image;
+            for _ in 0..(ms / 25.0).ceil() as u64 {
+                step += 1;
+                rig.tick();
+            }
+            stream = ServoStream::open(client, start).await?;
+        } else {
+            if frames_to_hold.is_some() {
+                settled += 1;
+                if settled > cfg.settle_frames {
+                    break;
+                }
+            } else if step >= u64::from(cfg.max_servo_frames) {
                 break;
             }
-        } else if step >= u64::from(cfg.max_servo_frames) {
-            break;
+            rig.gripper.command += cmd.delta_u_mm;
         }
-        rig.gripper.command += cmd.delta_u_mm;
         (img, force) = rig.tick();
     }
-    drop(tx);
-    if !session_id.is_empty() {
-        client
-            .close_session(pb::CloseSessionRequest {
-                session_id: session_id.clone(),
-            })
-            .await
-            .map_err(status("CloseSession"))?;
-    }
+    stream.close(client).await?;
 
     // Lift at the final command.
     let final_force_n = rig.contact.balance(rig.closure()).force;
@@ -490,5 +484,115 @@ pub async fn run_episode(
         images: [first_contact, goal_image, img],
         frame_images,
         goal_ms,
+        refreshed,
     })
+}
+
+/// What PredictTactileGoal is asked about one grasp, whatever the frame.
+struct GoalQuery<'a> {
+    depth: &'a pb::ContactDepthImage,
+    scene: &'a Scene,
+    cfg: &'a EpisodeConfig,
+    seed: u64,
+}
+
+impl GoalQuery<'_> {
+    /// Predicts the goal from `frame` at gripper command `command_mm` and
+    /// opens its session; returns the stream's start and the goal image.
+    async fn predict(
+        &self,
+        client: &mut PhytacClient<Channel>,
+        frame: &RgbImage,
+        command_mm: f64,
+    ) -> anyhow::Result<(pb::ServoStart, RgbImage)> {
+        let resp = client
+            .predict_tactile_goal(pb::PredictTactileGoalRequest {
+                first_contact: raw(frame),
+                contact_depth_map: Some(self.depth.clone()),
+                depth_band_mm: 3.0,
+                mass_g: self.scene.spec.mass_g,
+                texture: self.scene.spec.material.clone(),
+                command_mm: Some(command_mm),
+                ddim_steps: Some(self.cfg.ddim_steps),
+                samples: self.cfg.goal_samples,
+                seed: self.seed,
+                open_session: true,
+                ..Default::default()
+            })
+            .await
+            .map_err(status("PredictTactileGoal"))?
+            .into_inner();
+        let g = resp.goal.context("no goal image")?;
+        Ok((
+            pb::ServoStart {
+                session_id: resp.session_id,
+                ..Default::default()
+            },
+            RgbImage::new(g.width, g.height, g.data)?,
+        ))
+    }
+}
+
+/// One ServoStep stream and the session it drives.
+struct ServoStream {
+    tx: mpsc::Sender<pb::ServoRequest>,
+    answers: tonic::Streaming<pb::ServoCommand>,
+    session_id: String,
+}
+
+impl ServoStream {
+    /// Opens the stream with `start`.
+    async fn open(
+        client: &mut PhytacClient<Channel>,
+        start: pb::ServoStart,
+    ) -> anyhow::Result<Self> {
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ServoRequest {
+            msg: Some(pb::servo_request::Msg::Start(start.clone())),
+        })
+        .await
+        .context("starting the servo stream")?;
+        let answers = client
+            .servo_step(ReceiverStream::new(rx))
+            .await
+            .map_err(status("ServoStep"))?
+            .into_inner();
+        Ok(Self {
+            tx,
+            answers,
+            session_id: start.session_id,
+        })
+    }
+
+    /// Sends one frame and waits for its answer.
+    async fn frame(&mut self, frame: pb::TactileFrame) -> anyhow::Result<pb::ServoCommand> {
+        self.tx
+            .send(pb::ServoRequest {
+                msg: Some(pb::servo_request::Msg::Frame(frame)),
+            })
+            .await
+            .context("sending a frame")?;
+        let cmd = self
+            .answers
+            .message()
+            .await
+            .map_err(status("ServoStep"))?
+            .context("the server ended the servo stream")?;
+        self.session_id.clone_from(&cmd.session_id);
+        Ok(cmd)
+    }
+
+    /// Ends the stream, then closes its session.
+    async fn close(self, client: &mut PhytacClient<Channel>) -> anyhow::Result<()> {
+        drop(self.tx);
+        if !self.session_id.is_empty() {
+            client
+                .close_session(pb::CloseSessionRequest {
+                    session_id: self.session_id,
+                })
+                .await
+                .map_err(status("CloseSession"))?;
+        }
+        Ok(())
+    }
 }

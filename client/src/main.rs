@@ -176,6 +176,10 @@ struct EpisodeArgs {
     /// predicted goal (separates the servo from the goal model).
     #[arg(long)]
     oracle_goal: bool,
+    /// Predict the goal again from the servo's frame once D first falls to
+    /// this (predicted goals only).
+    #[arg(long)]
+    refresh_goal_below: Option<f64>,
     /// Tactile image size, WxH (native 400x700).
     #[arg(long, default_value = "100x175", value_parser = parse_resolution)]
     resolution: (u32, u32),
@@ -193,6 +197,7 @@ impl EpisodeArgs {
             },
             ddim_steps: self.steps,
             goal_samples: self.samples,
+            refresh_goal_below: self.refresh_goal_below,
             goal: if self.oracle_goal {
                 GoalSource::Oracle
             } else {

@@ -394,18 +394,73 @@ pub struct GoalReadout {
     pub vae_median_d: f64,
 }
 
-/// [`GoalReadout`] overall and per category, predicting with `steps` DDIM
-/// steps, `samples` draws per goal and seed = pair index. Cost: one goal per test trajectory (about
-/// 0.2 s each on two cores at 20 steps) and four E_p passes.
+/// Which frame of each test trajectory a readout query is made from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ReadoutQuery {
+    /// The first frame in contact: the query the servo makes first.
+    FirstContact,
+    /// The closing frame whose E_p force is nearest this fraction of
+    /// F̂(x_s): a goal asked again from contact the servo has made.
+    ForceFraction(f64),
+}
+
+/// The pair of each test trajectory that `query` names.
+fn query_pairs(
+    test: &TensorSet,
+    control: &ControlModel,
+    query: ReadoutQuery,
+) -> Result<Vec<usize>, ModelError> {
+    let ReadoutQuery::ForceFraction(fraction) = query else {
+        return Ok(test.first_contact_pairs());
+    };
+    let mut by_track: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
+    for (i, p) in test.pairs.iter().enumerate() {
+        by_track.entry((p.trial, p.finger)).or_default().push(i);
+    }
+    let mut picked = Vec::with_capacity(by_track.len());
+    for pairs in by_track.values() {
+        let Some(&best) = pairs
+            .iter()
+            .find(|&&i| test.pairs[i].x_c == test.pairs[i].x_s)
+        else {
+            continue;
+        };
+        let closing: Vec<usize> = pairs
+            .iter()
+            .copied()
+            .filter(|&i| test.pairs[i].frame < test.pairs[best].frame)
+            .collect();
+        let mut frames: Vec<RgbImage> = vec![set_image(test, test.pairs[best].x_s)];
+        frames.extend(closing.iter().map(|&i| set_image(test, test.pairs[i].x_c)));
+        let z = control.encode(&frames.iter().collect::<Vec<_>>())?;
+        let target = fraction * control.force_n(&z[0]);
+        let nearest = closing.iter().zip(&z[1..]).min_by(|a, b| {
+            let d = |z: &[f64]| (control.force_n(z) - target).abs();
+            d(a.1).total_cmp(&d(b.1))
+        });
+        if let Some((&i, _)) = nearest {
+            picked.push(i);
+        }
+    }
+    Ok(picked)
+}
+
+/// [`GoalReadout`] overall and per category, for the query of each test
+/// trajectory that `query` names, predicting with `steps` DDIM steps,
+/// `samples` draws per goal and seed = pair index. Cost: one goal per test
+/// trajectory (about 0.1 s each on two cores at the defaults), four E_p
+/// passes, and for [`ReadoutQuery::ForceFraction`] one E_p pass over every
+/// closing frame.
 pub fn goal_readout(
     model: &PhyLdm,
     control: &ControlModel,
     test: &TensorSet,
+    query: ReadoutQuery,
     steps: usize,
     samples: usize,
     progress: &ProgressBar,
 ) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
-    let firsts = test.first_contact_pairs();
+    let firsts = query_pairs(test, control, query)?;
     progress.set_length(firsts.len() as u64);
     let img = |i: usize| set_image(test, i);
     let mut rows: Vec<ReadoutRow> = Vec::new();
@@ -504,7 +559,24 @@ pub fn readout_markdown(overall: &GoalReadout, per_cat: &BTreeMap<String, GoalRe
 struct FrictionTruth {
     friction: f64,
     slip_force_n: f64,
+    /// F_slip with the object at rest (no lift acceleration).
+    slip_force_rest_n: f64,
+    lift_accel_m_s2: f64,
     frames: FrictionTruthFrames,
+}
+
+impl FrictionTruth {
+    /// F_slip under lift acceleration `accel`, interpolated linearly in
+    /// the load M·(g + a) between the trial's rest and lift values: exact
+    /// where the translational condition binds (2·μ·F_n ≥ M·(g + a)), and
+    /// within 6 % of the rest value where the rotational one does.
+    fn slip_force_at(&self, accel: f64) -> f64 {
+        if self.lift_accel_m_s2 <= 0.0 {
+            return self.slip_force_n;
+        }
+        self.slip_force_rest_n
+            + (self.slip_force_n - self.slip_force_rest_n) * accel / self.lift_accel_m_s2
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -535,23 +607,33 @@ pub struct FrictionBlindReport {
     /// μ_nominal, lies in the stable band [1.0, 1.3]·F_slip: what a
     /// perfect but friction-blind goal leaves a perfect servo.
     pub force_band_share: f64,
+    /// The same share for a goal blind to the lift's acceleration too (it
+    /// assumes the data set's mean), as the goal model is: 1.1·F_slip at
+    /// (μ_nominal, mean acceleration) against the trial's F_slip.
+    #[serde(default)]
+    pub lift_blind_band_share: f64,
+    /// The same share for a goal that knows the object alone (nothing of
+    /// the pose, friction or lift): 1.1 times the geometric mean of the
+    /// object's trials' F_slip.
+    #[serde(default)]
+    pub object_only_band_share: f64,
     /// The goal's neighbouring frame against the goal: the frame spacing
     /// that limits how finely this bound can pick a force.
     pub neighbour: ImageMetrics,
 }
 
-/// The nominal μ of each object: the geometric mean of its trials' μ
-/// (drawn as μ_nominal·exp(0.1·N(0, 1)) per trial).
-fn nominal_friction(
+/// The geometric mean of `value` over each object's simulated trials (μ is
+/// drawn as μ_nominal·exp(0.1·N(0, 1)) per trial, so this is its nominal
+/// value; for F_slip, the object's typical one).
+fn geometric_mean_by_object(
     ds: &crate::dataset::Dataset,
     truths: &[Option<FrictionTruth>],
+    value: fn(&FrictionTruth) -> f64,
 ) -> BTreeMap<String, f64> {
     let mut logs: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     for (t, tr) in ds.trials.iter().zip(truths) {
-        if let Some(tr) = tr.as_ref().filter(|tr| tr.friction > 0.0) {
-            logs.entry(t.object.clone())
-                .or_default()
-                .push(tr.friction.ln());
+        if let Some(v) = tr.as_ref().map(value).filter(|&v| v > 0.0) {
+            logs.entry(t.object.clone()).or_default().push(v.ln());
         }
     }
     logs.into_iter()
@@ -577,7 +659,12 @@ fn nearest_in_phase(forces: &[(f64, &str)], phase: &str, target: f64) -> Option<
 /// [`FrictionBlind::bound`].
 pub struct FrictionBlind {
     truths: Vec<Option<FrictionTruth>>,
+    /// Each object's nominal μ.
     nominal: BTreeMap<String, f64>,
+    /// Each object's typical F_slip.
+    typical_slip: BTreeMap<String, f64>,
+    /// The mean lift acceleration over the simulated trials, m/s².
+    mean_accel: f64,
 }
 
 impl FrictionBlind {
@@ -600,8 +687,16 @@ impl FrictionBlind {
                     .transpose()
             })
             .collect::<Result<_, _>>()?;
-        let nominal = nominal_friction(ds, &truths);
-        Ok(Self { truths, nominal })
+        let nominal = geometric_mean_by_object(ds, &truths, |t| t.friction);
+        let typical_slip = geometric_mean_by_object(ds, &truths, |t| t.slip_force_n);
+        let accels: Vec<f64> = truths.iter().flatten().map(|t| t.lift_accel_m_s2).collect();
+        let mean_accel = accels.iter().sum::<f64>() / accels.len().max(1) as f64;
+        Ok(Self {
+            truths,
+            nominal,
+            typical_slip,
+            mean_accel,
+        })
     }
 
     /// [`FrictionBlindReport`] over the simulated trials `trials` of `ds`
@@ -616,6 +711,8 @@ impl FrictionBlind {
         height: usize,
     ) -> Result<FrictionBlindReport, ModelError> {
         let (truths, nominal) = (&self.truths, &self.nominal);
+        let band =
+            |goal_force: f64, slip: f64| usize::from((1.0..=1.3).contains(&(goal_force / slip)));
         let simulated: Vec<usize> = trials
             .iter()
             .copied()
@@ -629,13 +726,13 @@ impl FrictionBlind {
         let mut oracle = Accumulator::default();
         let mut ratios = Vec::new();
         let mut exact = 0usize;
-        let mut in_band = 0usize;
+        let mut in_band = [0usize; 3];
         for track in &set.tracks {
-            let (Some(tr), Some(&mu_nominal)) = (
+            let object = ds.trials.get(track.trial).map(|t| &t.object);
+            let (Some(tr), Some(&mu_nominal), Some(&typical_slip)) = (
                 truths.get(track.trial).and_then(Option::as_ref),
-                ds.trials
-                    .get(track.trial)
-                    .and_then(|t| nominal.get(&t.object)),
+                object.and_then(|o| nominal.get(o)),
+                object.and_then(|o| self.typical_slip.get(o)),
             ) else {
                 continue;
             };
@@ -654,8 +751,12 @@ impl FrictionBlind {
             else {
                 continue;
             };
+            // F_slip ∝ 1/μ: both stability conditions are linear in μ.
             let target = 1.1 * tr.slip_force_n * tr.friction / mu_nominal;
-            in_band += usize::from((1.0..=1.3).contains(&(target / tr.slip_force_n)));
+            let lift_blind = 1.1 * tr.slip_force_at(self.mean_accel) * tr.friction / mu_nominal;
+            in_band[0] += band(target, tr.slip_force_n);
+            in_band[1] += band(lift_blind, tr.slip_force_n);
+            in_band[2] += band(1.1 * typical_slip, tr.slip_force_n);
             let Some(pick) = nearest_in_phase(&frames, frames[goal].1, target) else {
                 continue;
             };
@@ -686,7 +787,9 @@ impl FrictionBlind {
             oracle: oracle.mean(0),
             exact_share: exact as f64 / n as f64,
             force_ratio_quartiles: [q(0.25), q(0.5), q(0.75)],
-            force_band_share: in_band as f64 / n as f64,
+            force_band_share: in_band[0] as f64 / n as f64,
+            lift_blind_band_share: in_band[1] as f64 / n as f64,
+            object_only_band_share: in_band[2] as f64 / n as f64,
             neighbour: oracle.mean(1),
         })
     }
@@ -730,18 +833,35 @@ mod tests {
                 })
                 .collect(),
         };
-        let truth = |mu: f64| {
-            Some(FrictionTruth {
-                friction: mu,
-                slip_force_n: 1.0,
-                frames: FrictionTruthFrames {
-                    force_n: Vec::new(),
-                    phase: Vec::new(),
-                },
-            })
-        };
-        let nominal = nominal_friction(&ds, &[truth(0.2), truth(0.8), truth(0.5)]);
+        let truth = |mu: f64| Some(truth(mu, 1.0, 1.0, 0.0));
+        let nominal =
+            geometric_mean_by_object(&ds, &[truth(0.2), truth(0.8), truth(0.5)], |t| t.friction);
         assert!((nominal["Apple"] - 0.4).abs() < 1e-12, "√(0.2·0.8) = 0.4");
         assert!((nominal["Pear"] - 0.5).abs() < 1e-12);
+    }
+
+    fn truth(friction: f64, rest: f64, slip: f64, accel: f64) -> FrictionTruth {
+        FrictionTruth {
+            friction,
+            slip_force_n: slip,
+            slip_force_rest_n: rest,
+            lift_accel_m_s2: accel,
+            frames: FrictionTruthFrames {
+                force_n: Vec::new(),
+                phase: Vec::new(),
+            },
+        }
+    }
+
+    #[test]
+    fn the_slip_force_scales_with_the_load_under_another_lift() {
+        // Translational: F_slip = M·(g + a)/(2μ). M = 0.1 kg, μ = 0.5.
+        let f = |a: f64| 0.1 * (9.81 + a) / (2.0 * 0.5);
+        let t = truth(0.5, f(0.0), f(2.5), 2.5);
+        for a in [0.0, 1.0, 2.0, 3.0] {
+            assert!((t.slip_force_at(a) - f(a)).abs() < 1e-12, "a = {a}");
+        }
+        // No lift recorded: the trial's own F_slip.
+        assert_eq!(truth(0.5, 0.8, 1.0, 0.0).slip_force_at(2.0), 1.0);
     }
 }

@@ -26,7 +26,7 @@ use std::fmt::Write as _;
 
 use phytac_models::eval::{
     evaluate, goal_readout, grid_image, markdown, mean_target, readout_markdown, EvalOptions,
-    EvalReport, FrictionBlind, GridRow,
+    EvalReport, FrictionBlind, GridRow, ReadoutQuery,
 };
 use phytac_models::phy_ldm::{
     read_config, save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, PhyLdm,
@@ -162,6 +162,10 @@ enum Command {
         /// Peak learning rate of the U-Net.
         #[arg(long, default_value_t = TrainOptions::ldm().lr)]
         ldm_lr: f64,
+        /// Seed of the U-Net's batches, noise and timesteps. A fine-tuning
+        /// stage with the seed of the one before replays its exact batches.
+        #[arg(long, default_value_t = TrainOptions::ldm().seed)]
+        ldm_seed: u64,
         /// Evaluate every n-th test pair after training (all).
         #[arg(long, default_value_t = 4)]
         eval_stride: usize,
@@ -310,6 +314,12 @@ enum Command {
         /// one.
         #[arg(long)]
         control: Option<PathBuf>,
+        /// Only the readout through E_p, asked from each test trajectory's
+        /// closing frame whose E_p force is nearest this fraction of the true
+        /// goal's (a goal predicted again from contact the servo has made);
+        /// no pixel metrics.
+        #[arg(long, conflicts_with = "record")]
+        readout_at: Option<f64>,
     },
 }
 
@@ -456,6 +466,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             ldm_batch,
             vae_lr,
             ldm_lr,
+            ldm_seed,
             eval_stride,
             init,
             vae_from,
@@ -581,6 +592,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             ldm_opts.steps = ldm_steps;
             ldm_opts.batch = ldm_batch;
             ldm_opts.lr = ldm_lr;
+            ldm_opts.seed = ldm_seed;
             ldm_opts.warmup = ldm_opts.warmup.min(ldm_steps / 5);
             ldm_opts.first_pair_fraction = first_pair_fraction;
             ldm_opts.prediction = match (&init_config, prediction) {
@@ -737,7 +749,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let sp = split(&ds, &split_args)?;
             println!("{}", sp.description);
             let mut md = format!(
-                "# The friction-blind bound\n\nThe trajectory's own frame, in the goal frame's phase, nearest in force to 1.1·F_slip for the object's nominal μ (the geometric mean of its trials' μ), against the true goal at 1.1·F_slip for the trial's μ; {width} × {height}, one value per finger trajectory. `phytac-ldm friction-blind --data {}`.\n\n| test set | trajectories | MAE | RMSE | PSNR dB | SSIM | picked the goal itself | force / goal force, quartiles | goal force in [1.0, 1.3]·F_slip | neighbour frame: RMSE, PSNR |\n|---|---|---|---|---|---|---|---|---|---|\n",
+                "# The friction-blind bound\n\nThe trajectory's own frame, in the goal frame's phase, nearest in force to 1.1·F_slip for the object's nominal μ (the geometric mean of its trials' μ), against the true goal at 1.1·F_slip for the trial's μ; {width} × {height}, one value per finger trajectory. `phytac-ldm friction-blind --data {}`.\n\nThe goal force's share in [1.0, 1.3]·F_slip, for three goals: 1.1·F_slip at the nominal μ (blind to μ); the same at the data set's mean lift acceleration too (blind to μ and the lift, as the goal model is); 1.1 times the object's typical F_slip (the geometric mean over its trials: blind to μ, the lift and the pose).\n\n| test set | trajectories | MAE | RMSE | PSNR dB | SSIM | picked the goal itself | force / goal force, quartiles | in band: μ-blind | μ- and lift-blind | object only | neighbour frame: RMSE, PSNR |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
                 data.display()
             );
             let mut json = serde_json::Map::new();
@@ -746,7 +758,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 let r = bound.bound(&ds, test, width, height)?;
                 let _ = writeln!(
                     md,
-                    "| {name} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.0} % | {:.2} / {:.2} / {:.2} | {:.0} % | {:.4}, {:.2} |",
+                    "| {name} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {:.0} % | {:.2} / {:.2} / {:.2} | {:.0} % | {:.0} % | {:.0} % | {:.4}, {:.2} |",
                     r.tracks,
                     r.oracle.mae,
                     r.oracle.rmse,
@@ -757,6 +769,8 @@ fn dispatch(cli: Cli) -> Result<()> {
                     r.force_ratio_quartiles[1],
                     r.force_ratio_quartiles[2],
                     100.0 * r.force_band_share,
+                    100.0 * r.lift_blind_band_share,
+                    100.0 * r.object_only_band_share,
                     r.neighbour.rmse,
                     r.neighbour.psnr
                 );
@@ -782,12 +796,44 @@ fn dispatch(cli: Cli) -> Result<()> {
             record,
             decode,
             control,
+            readout_at,
         } => {
             let mut model = PhyLdm::load(&weights, &Device::Cpu)?;
             if let Some(d) = decode {
                 model.config.decode = d.into();
             }
             let control = load_control_for_readout(control.as_deref().unwrap_or(&weights))?;
+            if let Some(fraction) = readout_at {
+                let ctl = control
+                    .as_ref()
+                    .context("--readout-at needs the servo's E_p (--control)")?;
+                let ds =
+                    Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
+                let sp = split(&ds, &split_args)?;
+                let (w, h) = (model.config.image_width, model.config.image_height);
+                for (name, test_idx) in sp.tests.iter().filter(|(_, t)| !t.is_empty()) {
+                    let test = TensorSet::load(&ds, test_idx, w, h)?;
+                    let pb = bar(&format!("E_p {name}"));
+                    let (all, per_cat) = goal_readout(
+                        &model,
+                        ctl,
+                        &test,
+                        ReadoutQuery::ForceFraction(fraction),
+                        steps,
+                        samples as usize,
+                        &pb,
+                    )?;
+                    pb.finish();
+                    let md = readout_markdown(&all, &per_cat);
+                    println!(
+                        "goals asked at {fraction}·F̂(x_s) through E_p, test set {name}:\n{md}"
+                    );
+                    let dir = out.join(name);
+                    std::fs::create_dir_all(&dir)?;
+                    std::fs::write(dir.join(format!("readout_at_{fraction}.md")), &md)?;
+                }
+                return Ok(());
+            }
             let mut config = model.config.clone();
             let (w, h) = (model.config.image_width, model.config.image_height);
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
@@ -882,8 +928,15 @@ fn evaluate_tests(
         let readout = match control {
             Some(ctl) => {
                 let pb = bar(&format!("E_p {name}"));
-                let (all, per_cat) =
-                    goal_readout(model, ctl, &test, opts.steps, opts.samples, &pb)?;
+                let (all, per_cat) = goal_readout(
+                    model,
+                    ctl,
+                    &test,
+                    ReadoutQuery::FirstContact,
+                    opts.steps,
+                    opts.samples,
+                    &pb,
+                )?;
                 pb.finish();
                 let md = readout_markdown(&all, &per_cat);
                 println!("first-contact goals through E_p, test set {name}:\n{md}");

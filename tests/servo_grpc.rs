@@ -162,6 +162,49 @@ async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()>
 }
 
 #[tokio::test]
+async fn the_true_goal_through_the_vae_is_held_on_a_fruit() -> anyhow::Result<()> {
+    // A perfect diffusion model would return the true goal as the VAE
+    // decodes it; on a fruit's smooth imprint the servo still holds it,
+    // inside the force band.
+    let (server, mut client) = server_and_client().await?;
+    let dir = phytac_server::Config::with_listen(std::net::SocketAddr::from(([127, 0, 0, 1], 0)))
+        .weights_dir;
+    let model = phytac_models::phy_ldm::PhyLdm::load(&dir, &candle_core::Device::Cpu)?;
+    let (w, h) = (
+        model.config.image_width as u32,
+        model.config.image_height as u32,
+    );
+    let cfg = EpisodeConfig {
+        goal: GoalSource::OracleThroughVae(std::sync::Arc::new(model)),
+        ..EpisodeConfig::default()
+    };
+    let spec = library()
+        .into_iter()
+        .find(|o| o.name == "Apple")
+        .ok_or_else(|| anyhow::anyhow!("Apple not in the library"))?;
+    let scene = Scene::new(spec)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
+    let goal = &r.images[1];
+    assert_eq!(
+        (goal.width, goal.height),
+        (w, h),
+        "the goal at the model's resolution"
+    );
+    let held = r
+        .frames_to_hold
+        .ok_or_else(|| anyhow::anyhow!("never reached HOLD: {:?}", r.reason))?;
+    assert!(held <= 80, "HOLD after {held} frames");
+    assert!(
+        (1.0..=1.3).contains(&r.force_ratio()),
+        "final force {:.2}·F_slip",
+        r.force_ratio()
+    );
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+#[tokio::test]
 async fn a_goal_refreshed_mid_servo_waits_its_latency_and_leaves_no_session() -> anyhow::Result<()>
 {
     // D ≤ ∞ at the first servo frame: the goal is predicted again from that

@@ -294,7 +294,7 @@ pub async fn servo_eval(
     }
     pb.finish_and_clear();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let goal = match (cfg.goal, cfg.goal_samples) {
+    let goal = match (&cfg.goal, cfg.goal_samples) {
         (GoalSource::Predicted, None) => {
             "predicted by PredictTactileGoal, the server's default draws".to_string()
         }
@@ -302,9 +302,16 @@ pub async fn servo_eval(
             format!("predicted by PredictTactileGoal, the mean of {k} draws")
         }
         (GoalSource::Oracle, _) => "the simulator's true frame at 1.1·F_slip (oracle)".into(),
+        (GoalSource::OracleThroughVae(_), _) => {
+            "the simulator's true frame at 1.1·F_slip through the goal model's VAE".into()
+        }
+    };
+    let refresh = match cfg.refresh_goal_below {
+        Some(d) => format!(", predicted again from the servo's frame once D ≤ {d}"),
+        None => String::new(),
     };
     let mut md = format!(
-        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}, {} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
+        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
         results.len(),
         failures.len(),
         cfg.ddim_steps,

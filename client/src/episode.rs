@@ -10,7 +10,9 @@
 //! from anything the server says.
 
 use anyhow::{bail, Context};
-use phytac_models::RgbImage;
+use std::sync::Arc;
+
+use phytac_models::{phy_ldm::PhyLdm, RgbImage};
 use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -26,17 +28,22 @@ use crate::sim::{
 };
 
 /// Where the servo's goal image comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum GoalSource {
     /// PredictTactileGoal (the method).
     Predicted,
     /// The simulator's own frame at 1.1·F_slip (an oracle: separates the
     /// servo's quality from the goal model's).
     Oracle,
+    /// That frame put through this goal model's VAE and goal decoding
+    /// (`x_c + D(E(x_s)) − D(E(x_c))`, [`PhyLdm::round_trip`]), run in the
+    /// client: the goal a perfect diffusion model would predict, so what
+    /// the VAE alone leaves the servo.
+    OracleThroughVae(Arc<PhyLdm>),
 }
 
 /// Settings of one grasp.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct EpisodeConfig {
     /// The tactile sensor (resolution included).
     pub sensor: SensorParams,
@@ -316,7 +323,7 @@ pub async fn run_episode(
 
     // The goal.
     let t_goal = std::time::Instant::now();
-    let (start, goal_image) = match cfg.goal {
+    let (start, goal_image) = match &cfg.goal {
         GoalSource::Predicted => {
             let query = GoalQuery {
                 depth: &depth,
@@ -328,7 +335,7 @@ pub async fn run_episode(
                 .predict(client, &first_contact, rig.gripper.command)
                 .await?
         }
-        GoalSource::Oracle => {
+        GoalSource::Oracle | GoalSource::OracleThroughVae(_) => {
             let Some((_, f)) = slip else {
                 bail!(
                     "{}: no stable closure exists for the oracle goal",
@@ -345,6 +352,25 @@ pub async fn run_episode(
                 &rig.contact.left.gel_indentation(b.delta_left),
                 &mut noise,
             );
+            let img = match &cfg.goal {
+                GoalSource::OracleThroughVae(model) => {
+                    // At the model's resolution, area-averaged as the
+                    // server resizes what it is sent.
+                    let (w, h) = (model.config.image_width, model.config.image_height);
+                    let target = img.resize(w as u32, h as u32)?;
+                    let first = first_contact.resize(w as u32, h as u32)?;
+                    let model = Arc::clone(model);
+                    let mut goals = tokio::task::spawn_blocking(move || {
+                        model.round_trip(&[&target], &[&first])
+                    })
+                    .await
+                    .context("the VAE round trip panicked")??;
+                    goals
+                        .pop()
+                        .context("the VAE round trip returned no image")?
+                }
+                _ => img,
+            };
             (
                 pb::ServoStart {
                     goal: raw(&img),
@@ -405,7 +431,7 @@ pub async fn run_episode(
         }
         let refresh = cfg
             .refresh_goal_below
-            .filter(|&d| cfg.goal == GoalSource::Predicted && cmd.error <= d);
+            .filter(|&d| matches!(cfg.goal, GoalSource::Predicted) && cmd.error <= d);
         if refresh.is_some() && refreshed.is_none() && mode == pb::ServoMode::Servo {
             // The contact the servo has made shows what first contact could
             // not: the object's curvature and give under this pad. The

@@ -176,6 +176,11 @@ struct EpisodeArgs {
     /// predicted goal (separates the servo from the goal model).
     #[arg(long)]
     oracle_goal: bool,
+    /// Servo toward that true frame put through the VAE and goal decoding
+    /// of the goal model in this weights folder (what a perfect diffusion
+    /// model would predict), computed in the client.
+    #[arg(long, conflicts_with = "oracle_goal")]
+    oracle_through_vae: Option<PathBuf>,
     /// Predict the goal again from the servo's frame once D first falls to
     /// this (predicted goals only).
     #[arg(long)]
@@ -186,10 +191,18 @@ struct EpisodeArgs {
 }
 
 impl EpisodeArgs {
-    fn config(&self) -> phytac_client::episode::EpisodeConfig {
+    fn config(&self) -> anyhow::Result<phytac_client::episode::EpisodeConfig> {
         use phytac_client::episode::{EpisodeConfig, GoalSource};
         let d = EpisodeConfig::default();
-        EpisodeConfig {
+        let goal = match (&self.oracle_through_vae, self.oracle_goal) {
+            (Some(dir), _) => GoalSource::OracleThroughVae(std::sync::Arc::new(
+                phytac_models::phy_ldm::PhyLdm::load(dir, &candle_core::Device::Cpu)
+                    .with_context(|| format!("loading the goal model from {}", dir.display()))?,
+            )),
+            (None, true) => GoalSource::Oracle,
+            (None, false) => GoalSource::Predicted,
+        };
+        Ok(EpisodeConfig {
             sensor: phytac_client::sim::sensor::SensorParams {
                 width: self.resolution.0,
                 height: self.resolution.1,
@@ -198,13 +211,9 @@ impl EpisodeArgs {
             ddim_steps: self.steps,
             goal_samples: self.samples,
             refresh_goal_below: self.refresh_goal_below,
-            goal: if self.oracle_goal {
-                GoalSource::Oracle
-            } else {
-                GoalSource::Predicted
-            },
+            goal,
             ..d
-        }
+        })
     }
 }
 
@@ -370,7 +379,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
             episode,
             out,
         } => {
-            phytac_client::demo::demo(&mut client, &object, episode.seed, episode.config(), &out)
+            phytac_client::demo::demo(&mut client, &object, episode.seed, episode.config()?, &out)
                 .await?;
         }
         Command::ServoEval {
@@ -382,7 +391,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 &mut client,
                 grasps,
                 episode.seed,
-                episode.config(),
+                episode.config()?,
                 &out,
             )
             .await?;

@@ -62,6 +62,10 @@ pub struct TrainOptions {
     /// What the diffusion samples (U-Net only); see [`change_scale`].
     #[serde(default)]
     pub target: DiffusionTarget,
+    /// Train the VAE's decoder alone, the encoder frozen (VAE only): the
+    /// latents, and with them a U-Net trained on them, stay valid.
+    #[serde(default)]
+    pub decoder_only: bool,
 }
 
 impl TrainOptions {
@@ -82,6 +86,7 @@ impl TrainOptions {
             prediction: crate::ddim::Prediction::Epsilon,
             first_pair_fraction: 0.0,
             target: DiffusionTarget::Goal,
+            decoder_only: false,
         }
     }
 
@@ -102,6 +107,7 @@ impl TrainOptions {
             prediction: crate::ddim::Prediction::V,
             first_pair_fraction: 0.5,
             target: DiffusionTarget::Goal,
+            decoder_only: false,
         }
     }
 }
@@ -330,7 +336,11 @@ pub fn train_vae(
             .collect();
         let x = set.batch(&idx, &device)?;
         let eps = randn(&mut rng, &[opts.batch, c, h, w], &device)?;
-        let out = vae.forward_train(&x, &eps)?;
+        let out = if opts.decoder_only {
+            vae.forward_train_decoder(&x, &eps)?
+        } else {
+            vae.forward_train(&x, &eps)?
+        };
         let l1 = (out.reconstruction - &x)?.abs()?.mean_all()?;
         let epoch = (step * opts.batch) as f64 / n_images as f64;
         let w_kl = if opts.kl_warmup_epochs > 0.0 {
@@ -659,6 +669,65 @@ mod tests {
             }
             other => panic!("expected a mismatch, got {other:?}"),
         }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// `decoder_only` moves every decoder variable and no encoder one.
+    #[test]
+    fn decoder_only_training_leaves_the_encoder_as_it_was() -> Result<(), ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-dec-{}", std::process::id()));
+        let config = VaeConfig {
+            in_channels: 3,
+            latent_channels: 4,
+            channels: vec![8, 8, 8],
+        };
+        let set = TensorSet {
+            width: 8,
+            height: 8,
+            images: (0..4u8)
+                .map(|k| {
+                    (0..8 * 8 * 3)
+                        .map(|i| (i as u8).wrapping_mul(37).wrapping_add(40 * k))
+                        .collect()
+                })
+                .collect(),
+            is_depth: vec![false; 4],
+            pairs: Vec::new(),
+        };
+        let pb = ProgressBar::hidden();
+        let mut opts = TrainOptions::vae();
+        opts.steps = 0;
+        let (_, before, _, _) = train_vae(&set, config.clone(), &opts, &dir.join("a"), None, &pb)?;
+        let init = dir.join("init.safetensors");
+        before.save(&init)?;
+        opts.steps = 3;
+        opts.lr = 1e-2;
+        opts.warmup = 0;
+        opts.decoder_only = true;
+        let (_, after, _, _) = train_vae(&set, config, &opts, &dir.join("b"), Some(&init), &pb)?;
+        let old = candle_core::safetensors::load(&init, &Device::Cpu)?;
+        let new = after
+            .data()
+            .lock()
+            .map_err(|e| ModelError::Input(e.to_string()))?;
+        let (mut encoder, mut decoder) = (0, 0);
+        for (name, var) in new.iter() {
+            let moved = (var.as_tensor() - &old[name])?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            if name.starts_with("encoder.") {
+                encoder += 1;
+                assert_eq!(moved, 0.0, "{name} moved by {moved}");
+            } else {
+                decoder += 1;
+                assert!(name.starts_with("decoder."), "{name}");
+                assert!(moved > 0.0, "{name} did not move");
+            }
+        }
+        assert!(encoder > 0 && decoder > 0);
+        drop(new);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -212,4 +212,17 @@ impl Vae {
         let kl = (kl.mean_all()? * 0.5)?;
         Ok(VaeOutput { reconstruction, kl })
     }
+
+    /// [`Self::forward_train`] with the encoder's output detached, so only
+    /// the decoder receives gradients (its KL term is then a constant).
+    pub fn forward_train_decoder(&self, x: &Tensor, eps: &Tensor) -> Result<VaeOutput> {
+        let (mean, logvar) = self.encoder.forward(x)?;
+        let (mean, logvar) = (mean.detach(), logvar.detach());
+        let std = (&logvar * 0.5)?.exp()?;
+        let z = (&mean + std.mul(eps)?)?;
+        let reconstruction = self.decoder.forward(&z)?;
+        let kl = (((mean.sqr()? + logvar.exp()?)? - 1.0)? - &logvar)?;
+        let kl = (kl.mean_all()? * 0.5)?;
+        Ok(VaeOutput { reconstruction, kl })
+    }
 }

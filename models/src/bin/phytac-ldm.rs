@@ -162,6 +162,11 @@ enum Command {
         /// Peak learning rate of the U-Net.
         #[arg(long, default_value_t = TrainOptions::ldm().lr)]
         ldm_lr: f64,
+        /// Train only the VAE's decoder (encoder frozen): the latents stay
+        /// those the `--init` U-Net was trained on. With `--ldm-steps 0` this
+        /// writes the `--init` U-Net with the new decoder.
+        #[arg(long)]
+        decoder_only: bool,
         /// Seed of the U-Net's batches, noise and timesteps. A fine-tuning
         /// stage with the seed of the one before replays its exact batches.
         #[arg(long, default_value_t = TrainOptions::ldm().seed)]
@@ -467,6 +472,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             vae_lr,
             ldm_lr,
             ldm_seed,
+            decoder_only,
             eval_stride,
             init,
             vae_from,
@@ -526,6 +532,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             vae_opts.steps = vae_steps;
             vae_opts.batch = vae_batch;
             vae_opts.lr = vae_lr;
+            vae_opts.decoder_only = decoder_only;
             vae_opts.warmup = vae_opts.warmup.min(vae_steps / 5);
             // Fine-tuning the U-Net of a weights folder keeps its VAE.
             if vae_from.is_some() || (init.is_some() && matches!(stage, Stage::Ldm)) {

@@ -112,6 +112,15 @@ async fn live_sessions(client: &mut PhytacClient<Channel>) -> anyhow::Result<(u3
     Ok((info.live_sessions, info.streaming_sessions))
 }
 
+/// The library's object `name`, ready to grasp.
+fn scene(name: &str) -> anyhow::Result<Scene> {
+    let spec = library()
+        .into_iter()
+        .find(|o| o.name == name)
+        .ok_or_else(|| anyhow::anyhow!("{name} not in the library"))?;
+    Ok(Scene::new(spec)?)
+}
+
 #[tokio::test]
 async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()> {
     // The simulator judges: the servo must stop inside the band around the
@@ -123,11 +132,7 @@ async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()>
         ..EpisodeConfig::default()
     };
     for name in ["Apple", "Carrot", "Egg", "HammerHandle"] {
-        let spec = library()
-            .into_iter()
-            .find(|o| o.name == name)
-            .ok_or_else(|| anyhow::anyhow!("{name} not in the library"))?;
-        let scene = Scene::new(spec)?;
+        let scene = scene(name)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
         let held = r
@@ -178,11 +183,7 @@ async fn the_true_goal_through_the_vae_is_held_on_a_fruit() -> anyhow::Result<()
         goal: GoalSource::OracleThroughVae(std::sync::Arc::new(model)),
         ..EpisodeConfig::default()
     };
-    let spec = library()
-        .into_iter()
-        .find(|o| o.name == "Apple")
-        .ok_or_else(|| anyhow::anyhow!("Apple not in the library"))?;
-    let scene = Scene::new(spec)?;
+    let scene = scene("Apple")?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
     let goal = &r.images[1];
@@ -214,11 +215,7 @@ async fn a_goal_refreshed_mid_servo_waits_its_latency_and_leaves_no_session() ->
         refresh_goal_below: Some(f64::INFINITY),
         ..EpisodeConfig::default()
     };
-    let spec = library()
-        .into_iter()
-        .find(|o| o.name == "Apple")
-        .ok_or_else(|| anyhow::anyhow!("Apple not in the library"))?;
-    let scene = Scene::new(spec)?;
+    let scene = scene("Apple")?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
     let (at, ms) = r

@@ -203,24 +203,24 @@ impl Vae {
     /// Encode, sample z with the reparameterisation trick (noise `eps` of
     /// the latent's shape, from the caller so runs are reproducible), decode.
     pub fn forward_train(&self, x: &Tensor, eps: &Tensor) -> Result<VaeOutput> {
-        let (mean, logvar) = self.encoder.forward(x)?;
-        let std = (&logvar * 0.5)?.exp()?;
-        let z = (&mean + std.mul(eps)?)?;
-        let reconstruction = self.decoder.forward(&z)?;
-        // KL(N(μ, σ²) ‖ N(0, 1)) = ½(μ² + σ² − 1 − log σ²) per value.
-        let kl = (((mean.sqr()? + logvar.exp()?)? - 1.0)? - &logvar)?;
-        let kl = (kl.mean_all()? * 0.5)?;
-        Ok(VaeOutput { reconstruction, kl })
+        self.train_pass(x, eps, false)
     }
 
     /// [`Self::forward_train`] with the encoder's output detached, so only
     /// the decoder receives gradients (its KL term is then a constant).
     pub fn forward_train_decoder(&self, x: &Tensor, eps: &Tensor) -> Result<VaeOutput> {
-        let (mean, logvar) = self.encoder.forward(x)?;
-        let (mean, logvar) = (mean.detach(), logvar.detach());
+        self.train_pass(x, eps, true)
+    }
+
+    fn train_pass(&self, x: &Tensor, eps: &Tensor, freeze_encoder: bool) -> Result<VaeOutput> {
+        let (mut mean, mut logvar) = self.encoder.forward(x)?;
+        if freeze_encoder {
+            (mean, logvar) = (mean.detach(), logvar.detach());
+        }
         let std = (&logvar * 0.5)?.exp()?;
         let z = (&mean + std.mul(eps)?)?;
         let reconstruction = self.decoder.forward(&z)?;
+        // KL(N(μ, σ²) ‖ N(0, 1)) = ½(μ² + σ² − 1 − log σ²) per value.
         let kl = (((mean.sqr()? + logvar.exp()?)? - 1.0)? - &logvar)?;
         let kl = (kl.mean_all()? * 0.5)?;
         Ok(VaeOutput { reconstruction, kl })

@@ -9,9 +9,9 @@
 //! final normal force and the lift's verdicts come from its physics, never
 //! from anything the server says.
 
-use anyhow::{bail, Context};
 use std::sync::Arc;
 
+use anyhow::{bail, Context};
 use phytac_models::{phy_ldm::PhyLdm, RgbImage};
 use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
 use rand::Rng;
@@ -231,6 +231,13 @@ impl Rig<'_> {
 /// friction of the day and the lift; `seed` the sensor noise and the goal's
 /// DDIM noise. Fails on a transport error or a server refusal; a grasp that
 /// fails physically is a result, not an error.
+///
+/// With [`EpisodeConfig::refresh_goal_below`], the first SERVO frame whose D
+/// is at most that value ends the stream and its session, the goal is
+/// predicted again from that frame (same conditions and seed, the current
+/// command) while the gripper holds still, and a new stream drives the new
+/// session. The wait, rounded up to whole 40 Hz frames, is skipped in the
+/// step indices and counts against `max_servo_frames`.
 pub async fn run_episode(
     client: &mut PhytacClient<Channel>,
     scene: &Scene,
@@ -323,7 +330,7 @@ pub async fn run_episode(
 
     // The goal.
     let t_goal = std::time::Instant::now();
-    let (start, goal_image) = match &cfg.goal {
+    let (start, mut goal_image) = match &cfg.goal {
         GoalSource::Predicted => {
             let query = GoalQuery {
                 depth: &depth,
@@ -381,7 +388,6 @@ pub async fn run_episode(
         }
     };
     let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
-    let mut goal_image = goal_image;
 
     // Servo, lock-step: each frame's answer moves the gripper before the
     // next frame is taken (the real loop at 40 Hz does the same within a

@@ -2,14 +2,16 @@
 //! latency of one request at 10, 20 and 50 DDIM steps, and 8 concurrent
 //! requests against the same 8 sent one by one (the batcher's gain); then
 //! one request averaging 1, 2, 4 and 8 draws at 10 and 20 steps (the cost
-//! of a steadier goal). Prints medians in ms.
+//! of a steadier goal), and the batcher's gain for 8 requests at the
+//! server's defaults (10 steps, 4 draws). Prints medians in ms.
 //!
 //! Run: `cargo bench -p phytac-e2e --bench goal_grpc`.
 
 use std::time::Instant;
 
 use phytac_e2e::server_and_client;
-use phytac_proto::v1::{self as pb, image::Data};
+use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient};
+use tonic::transport::Channel;
 
 fn request(steps: u32, seed: u64) -> pb::PredictTactileGoalRequest {
     request_of_draws(steps, 1, seed)
@@ -66,27 +68,7 @@ async fn run() -> anyhow::Result<()> {
             c.predict_tactile_goal(request(steps, i as u64)).await?;
             one.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let mut serial = Vec::new();
-        let mut concurrent = Vec::new();
-        for _ in 0..3 {
-            let t = Instant::now();
-            for i in 0..8u64 {
-                c.predict_tactile_goal(request(steps, i)).await?;
-            }
-            serial.push(t.elapsed().as_secs_f64() * 1e3);
-            let t = Instant::now();
-            let tasks: Vec<_> = (0..8u64)
-                .map(|i| {
-                    let mut c = client.clone();
-                    tokio::spawn(async move { c.predict_tactile_goal(request(steps, i)).await })
-                })
-                .collect();
-            for task in tasks {
-                task.await??;
-            }
-            concurrent.push(t.elapsed().as_secs_f64() * 1e3);
-        }
-        let (s, p) = (median(serial), median(concurrent));
+        let (s, p) = one_by_one_and_concurrent(&client, |i| request(steps, i)).await?;
         println!(
             "{steps:>3} steps: one request {:>7.1} ms | 8 one by one {:>7.1} ms | 8 concurrent {:>7.1} ms | throughput ×{:.2}",
             median(one),
@@ -113,5 +95,45 @@ async fn run() -> anyhow::Result<()> {
         }
         println!("{line}");
     }
+    let (s, p) = one_by_one_and_concurrent(&client, |i| pb::PredictTactileGoalRequest {
+        ddim_steps: None,
+        samples: None,
+        ..request(10, i)
+    })
+    .await?;
+    println!(
+        "server defaults (10 steps, 4 draws): 8 one by one {s:>7.1} ms | 8 concurrent {p:>7.1} ms | throughput ×{:.2}",
+        s / p
+    );
     server.shutdown().await
+}
+
+/// Medians over 3 rounds of 8 requests `make(0..8)`: sent one by one, and
+/// all at once (the batcher's work), in ms.
+async fn one_by_one_and_concurrent(
+    client: &PhytacClient<Channel>,
+    make: impl Fn(u64) -> pb::PredictTactileGoalRequest,
+) -> anyhow::Result<(f64, f64)> {
+    let mut c = client.clone();
+    let mut serial = Vec::new();
+    let mut concurrent = Vec::new();
+    for _ in 0..3 {
+        let t = Instant::now();
+        for i in 0..8u64 {
+            c.predict_tactile_goal(make(i)).await?;
+        }
+        serial.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        let tasks: Vec<_> = (0..8u64)
+            .map(|i| {
+                let (mut c, req) = (client.clone(), make(i));
+                tokio::spawn(async move { c.predict_tactile_goal(req).await })
+            })
+            .collect();
+        for task in tasks {
+            task.await??;
+        }
+        concurrent.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok((median(serial), median(concurrent)))
 }

@@ -460,18 +460,18 @@ pub fn goal_readout(
     samples: usize,
     progress: &ProgressBar,
 ) -> Result<(GoalReadout, BTreeMap<String, GoalReadout>), ModelError> {
-    let firsts = query_pairs(test, control, query)?;
-    progress.set_length(firsts.len() as u64);
+    let queries = query_pairs(test, control, query)?;
+    progress.set_length(queries.len() as u64);
     let img = |i: usize| set_image(test, i);
     let mut rows: Vec<ReadoutRow> = Vec::new();
-    for chunk in firsts.chunks((16 / samples.max(1)).max(1)) {
+    for chunk in queries.chunks((16 / samples.max(1)).max(1)) {
         let inputs = goal_inputs(test, chunk, samples);
         let goals = model.predict(&inputs, steps)?;
         let truths: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_s)).collect();
-        let firsts: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();
+        let queried: Vec<RgbImage> = chunk.iter().map(|&p| img(test.pairs[p].x_c)).collect();
         let recon = model.round_trip(
             &truths.iter().collect::<Vec<_>>(),
-            &firsts.iter().collect::<Vec<_>>(),
+            &queried.iter().collect::<Vec<_>>(),
         )?;
         for (k, &p) in chunk.iter().enumerate() {
             let z = control.encode(&[&truths[k], &goals[k].image, &recon[k]])?;
@@ -502,7 +502,7 @@ pub fn goal_readout(
     Ok((summarise(&all), per_cat))
 }
 
-/// One first-contact query: `[F̂ ratio, D]` of the goal and of the VAE
+/// One readout query: `[F̂ ratio, D]` of the goal and of the VAE
 /// round trip of x_s.
 struct ReadoutRow {
     category: String,
@@ -560,7 +560,11 @@ struct FrictionTruth {
     friction: f64,
     slip_force_n: f64,
     /// F_slip with the object at rest (no lift acceleration).
+    #[serde(default)]
     slip_force_rest_n: f64,
+    /// 0 where the truth predates it: then only the lift's own F_slip is
+    /// known.
+    #[serde(default)]
     lift_accel_m_s2: f64,
     frames: FrictionTruthFrames,
 }
@@ -568,8 +572,10 @@ struct FrictionTruth {
 impl FrictionTruth {
     /// F_slip under lift acceleration `accel`, interpolated linearly in
     /// the load M·(g + a) between the trial's rest and lift values: exact
-    /// where the translational condition binds (2·μ·F_n ≥ M·(g + a)), and
-    /// within 6 % of the rest value where the rotational one does.
+    /// where the translational condition binds (2·μ·F_n ≥ M·(g + a));
+    /// where the rotational one does, F_slip grows a little less than
+    /// linearly with the load (the simulated rest values lie within 6 % of
+    /// the linear law).
     fn slip_force_at(&self, accel: f64) -> f64 {
         if self.lift_accel_m_s2 <= 0.0 {
             return self.slip_force_n;

@@ -810,14 +810,13 @@ fn dispatch(cli: Cli) -> Result<()> {
                 model.config.decode = d.into();
             }
             let control = load_control_for_readout(control.as_deref().unwrap_or(&weights))?;
+            let (w, h) = (model.config.image_width, model.config.image_height);
+            let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
+            let sp = split(&ds, &split_args)?;
             if let Some(fraction) = readout_at {
                 let ctl = control
                     .as_ref()
                     .context("--readout-at needs the servo's E_p (--control)")?;
-                let ds =
-                    Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
-                let sp = split(&ds, &split_args)?;
-                let (w, h) = (model.config.image_width, model.config.image_height);
                 for (name, test_idx) in sp.tests.iter().filter(|(_, t)| !t.is_empty()) {
                     let test = TensorSet::load(&ds, test_idx, w, h)?;
                     let pb = bar(&format!("E_p {name}"));
@@ -842,9 +841,6 @@ fn dispatch(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let mut config = model.config.clone();
-            let (w, h) = (model.config.image_width, model.config.image_height);
-            let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
-            let sp = split(&ds, &split_args)?;
             let train = TensorSet::load(&ds, &sp.train, w, h)?;
             println!("{}: {} train trials", sp.description, sp.train.len());
             let opts = EvalOptions {

@@ -357,6 +357,8 @@ pub async fn servo_eval(
                 "force_n": r.frames.iter().map(|f| f.force_n).collect::<Vec<_>>(),
                 "estimated_force_n": r.frames.iter().map(|f| f.estimated_force_n).collect::<Vec<_>>(),
                 "error_vector": r.frames.iter().map(|f| &f.error_vector).collect::<Vec<_>>(),
+                "delta_u_mm": r.frames.iter().map(|f| f.delta_u_mm).collect::<Vec<_>>(),
+                "feedback_mm": r.frames.iter().map(|f| f.feedback_mm).collect::<Vec<_>>(),
             })
         })
         .collect();

@@ -601,6 +601,11 @@ pub fn save_control(dir: &Path, config: &ControlConfig, varmap: &VarMap) -> Resu
         source,
     })?;
     varmap.save(dir.join(CONTROL_WEIGHTS_FILE))?;
+    save_control_config(dir, config)
+}
+
+/// Writes `control.json` alone into `dir` (the weights beside it kept).
+pub fn save_control_config(dir: &Path, config: &ControlConfig) -> Result<(), ModelError> {
     let path = dir.join(CONTROL_CONFIG_FILE);
     let json = serde_json::to_vec_pretty(config).map_err(|e| ModelError::Corrupt {
         path: path.clone(),
@@ -956,25 +961,45 @@ pub fn latent_scale(model: &ControlModel, set: &TrackSet) -> Result<Vec<f64>, Mo
         .collect())
 }
 
-/// The least-squares fit of `e_{c+1} = A·e_c + B·Δu_c`.
+/// The least-squares fits of `e_{c+1} = A·e_c + B·Δu_c`.
+///
+/// The servo uses the goal-invariant one, `A = I`: the gripper does not
+/// know the goal, so `z_{c+1} − z_c` cannot depend on `z_g`, and with
+/// `e = diag(1/S)(z − z_g)` that forces `A = I` (a held gripper's frame
+/// does not drift toward whatever goal was asked). The free fit is kept
+/// for comparison: it predicts one step better (the shipped E_p: residual
+/// 0.144 against 0.196), because on these trajectories e also stands for
+/// where along the closure the gripper is, and the gain changes along it;
+/// but its diagonal (0.82, 0.76, 1.01) says the force and area errors
+/// decay with the gripper still, so an LQR designed on it neglects them
+/// and chases the indentation where a goal asks for a mix no closure
+/// makes.
 #[derive(Debug, Clone)]
 pub struct Identification {
-    /// A0.
+    /// A0 of the goal-invariant model: the identity.
     pub a: DMatrix<f64>,
-    /// B0.
+    /// B0 of the goal-invariant model: least squares of `e_{c+1} − e_c`
+    /// on `Δu_c` through the origin.
     pub b: DMatrix<f64>,
     /// Transitions used.
     pub samples: usize,
-    /// RMS of the one-step residual, in units of e.
+    /// RMS of the goal-invariant model's one-step residual, in units of e.
     pub residual_rms: f64,
     /// RMS of ‖e_{c+1} − e_c‖ (the residual of the model A = I, B = 0).
     pub baseline_rms: f64,
+    /// A of the unconstrained fit.
+    pub free_a: DMatrix<f64>,
+    /// B of the unconstrained fit.
+    pub free_b: DMatrix<f64>,
+    /// RMS of the unconstrained fit's one-step residual.
+    pub free_residual_rms: f64,
 }
 
 /// Fits A0, B0 on every transition between consecutive in-contact frames
 /// (`start` ≤ c < `end`) of the tracks, with each track's goal the latent of
-/// its `best` frame and Δu_c = cmd_{c+1} − cmd_c. Ridge 1e-6 keeps the
-/// normal equations regular.
+/// its `best` frame and Δu_c = cmd_{c+1} − cmd_c: the goal-invariant model
+/// (A = I, the one the servo uses) and, for comparison, the unconstrained
+/// one. Ridge 1e-6 keeps the normal equations regular.
 pub fn identify(
     model: &ControlModel,
     set: &TrackSet,
@@ -1015,17 +1040,30 @@ pub fn identify(
         .solve(&(x.transpose() * &y));
     // theta is (m+1) × m: rows are regressors, so [A B] = thetaᵀ.
     let ab = theta.transpose();
-    let a = ab.columns(0, m).into_owned();
-    let b = ab.columns(m, 1).into_owned();
+    let free_a = ab.columns(0, m).into_owned();
+    let free_b = ab.columns(m, 1).into_owned();
+    let rms = |r: &DMatrix<f64>| (r.norm_squared() / samples as f64).sqrt();
     let resid = &y - &x * &theta;
     let diff = &y - x.columns(0, m);
-    let rms = |r: &DMatrix<f64>| (r.norm_squared() / samples as f64).sqrt();
+    // A = I: Δe = B·Δu, one regressor.
+    let du = x.column(m);
+    let du2 = du.norm_squared();
+    if du2 <= 1e-12 {
+        return Err(ModelError::Input(
+            "the gripper never moved in the training transitions: B0 is not identifiable".into(),
+        ));
+    }
+    let b = (diff.transpose() * du) / du2;
+    let static_resid = &diff - du * b.transpose();
     Ok(Identification {
-        residual_rms: rms(&resid),
-        baseline_rms: rms(&diff),
-        a,
-        b,
+        a: DMatrix::identity(m, m),
+        b: DMatrix::from_column_slice(m, 1, b.as_slice()),
         samples,
+        residual_rms: rms(&static_resid),
+        baseline_rms: rms(&diff),
+        free_a,
+        free_b,
+        free_residual_rms: rms(&resid),
     })
 }
 

@@ -28,15 +28,14 @@ fn untrained(width: usize, height: usize, s_scale: Vec<f64>) -> ControlModel {
     ControlModel::from_parts(cfg, enc, &Device::Cpu).expect("model")
 }
 
-#[test]
-fn identification_recovers_a_known_plant() {
-    // Latents of a known plant e' = A e + B Δu, S = (2, 1, 0.5); the fit
-    // sees z and the commands only.
+/// Tracks of a known plant e' = A e + B Δu with S = (2, 1, 0.5), each
+/// toward its own goal; the fit sees z and the commands only.
+fn known_plant_tracks(
+    a: &nalgebra::DMatrix<f64>,
+    b: &nalgebra::DMatrix<f64>,
+) -> (ControlModel, TrackSet, Vec<Vec<f64>>) {
     let s = vec![2.0, 1.0, 0.5];
     let model = untrained(8, 8, s.clone());
-    let a =
-        nalgebra::DMatrix::from_row_slice(3, 3, &[0.9, 0.05, 0.0, 0.0, 0.8, 0.1, 0.02, 0.0, 0.95]);
-    let b = nalgebra::DMatrix::from_column_slice(3, 1, &[-0.5, 0.3, -0.2]);
     let mut z_all: Vec<Vec<f64>> = Vec::new();
     let mut tracks = Vec::new();
     let mut state = 12345u64;
@@ -62,7 +61,7 @@ fn identification_recovers_a_known_plant() {
             commands.push(cmd);
             let du = uniform() * 0.4;
             cmd += du;
-            e = &a * &e + &b * du;
+            e = a * &e + b * du;
         }
         // Frame 1 is the goal itself (the best frame); 2..=n+1 the run.
         let mut frames = vec![1u32];
@@ -92,10 +91,39 @@ fn identification_recovers_a_known_plant() {
         images: Vec::new(),
         tracks,
     };
+    (model, set, z_all)
+}
+
+#[test]
+fn identification_recovers_a_known_plant() {
+    let a =
+        nalgebra::DMatrix::from_row_slice(3, 3, &[0.9, 0.05, 0.0, 0.0, 0.8, 0.1, 0.02, 0.0, 0.95]);
+    let b = nalgebra::DMatrix::from_column_slice(3, 1, &[-0.5, 0.3, -0.2]);
+    let (model, set, z_all) = known_plant_tracks(&a, &b);
     let id = identify(&model, &set, &z_all).expect("fit");
-    assert!((&id.a - &a).abs().max() < 1e-6, "A = {}", id.a);
+    assert!((&id.free_a - &a).abs().max() < 1e-6, "A = {}", id.free_a);
+    assert!((&id.free_b - &b).abs().max() < 1e-6, "B = {}", id.free_b);
+    assert!(id.free_residual_rms < 1e-6);
+    // The goal-invariant model the servo uses cannot explain this plant.
+    assert_eq!(id.a, nalgebra::DMatrix::identity(3, 3));
+    assert!(id.residual_rms > 1e-3);
+}
+
+#[test]
+fn a_goal_invariant_plant_is_identified_exactly_by_both_fits() {
+    let a = nalgebra::DMatrix::identity(3, 3);
+    let b = nalgebra::DMatrix::from_column_slice(3, 1, &[-0.6, -0.5, -0.3]);
+    let (model, set, z_all) = known_plant_tracks(&a, &b);
+    let id = identify(&model, &set, &z_all).expect("fit");
+    assert_eq!(id.a, a);
     assert!((&id.b - &b).abs().max() < 1e-6, "B = {}", id.b);
     assert!(id.residual_rms < 1e-6);
+    assert!(
+        (&id.free_a - &a).abs().max() < 1e-6,
+        "free A = {}",
+        id.free_a
+    );
+    assert!(id.free_residual_rms < 1e-6);
 }
 
 #[test]

@@ -17,8 +17,8 @@ use candle_core::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use phytac_models::control::{
-    encode_all, identify, monotonicity, save_control, train_control, ControlModel,
-    ControlTrainOptions, TrackMonotonicity, TrackSet,
+    encode_all, identify, monotonicity, save_control, save_control_config, train_control,
+    ControlModel, ControlTrainOptions, TrackMonotonicity, TrackSet,
 };
 use phytac_models::dataset::Dataset;
 use phytac_models::ddim::Schedule;
@@ -240,6 +240,11 @@ enum Command {
         /// Share of E_p's training frames shown through the goal model's VAE.
         #[arg(long, default_value_t = ControlTrainOptions::default().decoded_fraction)]
         decoded_fraction: f64,
+        /// Keep the E_p already in `--out` and its training record; only
+        /// identify A0 and B0 again and measure monotonicity (seconds, not
+        /// the training's minutes).
+        #[arg(long)]
+        identify_only: bool,
     },
     /// Predict one goal image.
     Predict {
@@ -444,6 +449,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             steps,
             goal_model,
             decoded_fraction,
+            identify_only,
         } => control(
             &data,
             real.as_deref(),
@@ -457,6 +463,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 ..Default::default()
             },
             goal_model.as_deref(),
+            identify_only,
         )?,
         Command::Train {
             stage,
@@ -1025,31 +1032,15 @@ fn d_plot(title: &str, tracks: &[TrackMonotonicity], best: impl Fn(&str) -> Opti
     .to_svg()
 }
 
-#[allow(clippy::too_many_arguments)]
-fn control(
-    data: &Path,
-    real: Option<&Path>,
-    out: &Path,
-    report: &Path,
-    split_args: &SplitArgs,
-    resolution: &str,
-    opts: ControlTrainOptions,
+/// E_p trained on `train`, half its frames through the goal model's VAE
+/// when one is given; prints its final loss.
+fn train_encoder(
+    train: &TrackSet,
+    opts: &ControlTrainOptions,
     goal_model: Option<&Path>,
-) -> Result<()> {
-    let steps = opts.steps;
-    let t_all = Instant::now();
-    let (w, h) = parse_resolution(resolution)?;
-    let ds = Dataset::open(data).with_context(|| format!("opening {}", data.display()))?;
-    let sp = split(&ds, split_args)?;
-    let t = Instant::now();
-    let train = TrackSet::load(&ds, &sp.train, w, h)?;
-    println!(
-        "{}: {} training tracks, {} frames at {w}x{h}, decoded in {:.1} s",
-        data.display(),
-        train.tracks.len(),
-        train.images.len(),
-        t.elapsed().as_secs_f64()
-    );
+    w: usize,
+    h: usize,
+) -> Result<(ControlModel, candle_nn::VarMap)> {
     let decoded = match goal_model {
         Some(dir) => {
             let ldm = PhyLdm::load(dir, &Device::Cpu)?;
@@ -1081,43 +1072,98 @@ fn control(
         None => None,
     };
     let pb = bar("E_p");
-    let (mut model, varmap, losses) = train_control(&train, decoded.as_deref(), &opts, &pb)?;
+    let (model, varmap, losses) = train_control(train, decoded.as_deref(), opts, &pb)?;
     pb.finish();
+    println!(
+        "E_p: final MSE {:.4} (standardised)",
+        losses.iter().rev().take(100).sum::<f64>() / losses.len().clamp(1, 100) as f64,
+    );
+    Ok((model, varmap))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn control(
+    data: &Path,
+    real: Option<&Path>,
+    out: &Path,
+    report: &Path,
+    split_args: &SplitArgs,
+    resolution: &str,
+    opts: ControlTrainOptions,
+    goal_model: Option<&Path>,
+    identify_only: bool,
+) -> Result<()> {
+    let steps = opts.steps;
+    let t_all = Instant::now();
+    let (w, h) = parse_resolution(resolution)?;
+    let ds = Dataset::open(data).with_context(|| format!("opening {}", data.display()))?;
+    let sp = split(&ds, split_args)?;
+    let t = Instant::now();
+    let train = TrackSet::load(&ds, &sp.train, w, h)?;
+    println!(
+        "{}: {} training tracks, {} frames at {w}x{h}, decoded in {:.1} s",
+        data.display(),
+        train.tracks.len(),
+        train.images.len(),
+        t.elapsed().as_secs_f64()
+    );
+    let (mut model, varmap) = if identify_only {
+        let model = ControlModel::load(out, &Device::Cpu)
+            .with_context(|| format!("--identify-only needs E_p in {}", out.display()))?;
+        println!("E_p of {} kept as it is", out.display());
+        (model, None)
+    } else {
+        let (model, varmap) = train_encoder(&train, &opts, goal_model, w, h)?;
+        (model, Some(varmap))
+    };
     let z = encode_all(&model, &train)?;
     let id = identify(&model, &train, &z)?;
     println!(
-        "E_p: final MSE {:.4} (standardised); S_scale {:?}\nA0, B0 from {} transitions: one-step residual {:.4} (A = I, B = 0: {:.4})\nA0 = {:.4}B0 = {:.4}",
-        losses.iter().rev().take(100).sum::<f64>() / losses.len().clamp(1, 100) as f64,
+        "S_scale {:?}\nA0 = I, B0 from {} transitions: one-step residual {:.4} (A = I, B = 0: {:.4}; A free: {:.4})\nB0 = {:.4}the free fit's A = {:.4}",
         model.config.s_scale,
         id.samples,
         id.residual_rms,
         id.baseline_rms,
-        id.a,
-        id.b.transpose()
+        id.free_residual_rms,
+        id.b.transpose(),
+        id.free_a,
     );
     model.config.a0 = id.a.transpose().as_slice().to_vec();
     model.config.b0 = id.b.as_slice().to_vec();
     std::fs::create_dir_all(report).with_context(|| format!("creating {}", report.display()))?;
-    let decoded_note = match goal_model {
-        Some(dir) => format!(
-            " A share {} of each batch was shown through the VAE of {} (D(E(x)), the decoder every goal passes), with the frame's own targets.",
-            opts.decoded_fraction,
-            dir.display()
-        ),
-        None => String::new(),
+    let trained = if identify_only {
+        format!(
+            "E_p as trained before (`{}`); A0 and B0 identified again on the {} training frames of {} tracks ({}).",
+            model.config.training["command"].as_str().unwrap_or("unrecorded"),
+            train.images.len(),
+            train.tracks.len(),
+            sp.description,
+        )
+    } else {
+        let decoded_note = match goal_model {
+            Some(dir) => format!(
+                " A share {} of each batch was shown through the VAE of {} (D(E(x)), the decoder every goal passes), with the frame's own targets.",
+                opts.decoded_fraction,
+                dir.display()
+            ),
+            None => String::new(),
+        };
+        model.config.training["goal_model"] =
+            serde_json::json!(goal_model.map(|d| d.display().to_string()));
+        format!(
+            "Trained on {} frames of {} tracks ({}), {steps} steps in {:.0} s.{decoded_note}",
+            train.images.len(),
+            train.tracks.len(),
+            sp.description,
+            t_all.elapsed().as_secs_f64(),
+        )
     };
-    model.config.training["goal_model"] =
-        serde_json::json!(goal_model.map(|d| d.display().to_string()));
     let mut md = format!(
-        "# Control encoder E_p\n\nTrained on {} frames of {} tracks ({}), {} steps in {:.0} s.{decoded_note} One-step fit of e_{{c+1}} = A·e_c + B·Δu_c on {} transitions: residual RMS {:.4} (A = I, B = 0 gives {:.4}).\n\nSpearman ρ between the distance to the best frame and D (frames from first contact to slip). The simulator's protocol closes past the goal force, settles, lifts, then opens until slip, and its best frame lies in that release: the closing phase passes the same force earlier, so there the distance in frames is not a distance in state and ρ over |F − F_best| is the measure. The real trials close once and reopen around their best frame, so ρ over frames is.\n\n",
-        train.images.len(),
-        train.tracks.len(),
-        sp.description,
-        steps,
-        t_all.elapsed().as_secs_f64(),
+        "# Control encoder E_p\n\n{trained} One-step fit of e_{{c+1}} = A·e_c + B·Δu_c on {} transitions, with A = I (the plant cannot depend on the goal): residual RMS {:.4} (A = I, B = 0 gives {:.4}; A fitted freely {:.4}, but a free A makes the frames' motion depend on the goal asked, which no gripper can).\n\nSpearman ρ between the distance to the best frame and D (frames from first contact to slip). The simulator's protocol closes past the goal force, settles, lifts, then opens until slip, and its best frame lies in that release: the closing phase passes the same force earlier, so there the distance in frames is not a distance in state and ρ over |F − F_best| is the measure. The real trials close once and reopen around their best frame, so ρ over frames is.\n\n",
         id.samples,
         id.residual_rms,
-        id.baseline_rms
+        id.baseline_rms,
+        id.free_residual_rms,
     );
     let mut results = serde_json::Map::new();
     let mut sets: Vec<(String, TrackSet)> = Vec::new();
@@ -1171,16 +1217,29 @@ fn control(
         );
     }
     model.config.training["split"] = serde_json::json!(sp.description);
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
     model.config.training["identification"] = serde_json::json!({
+        "model": "A = I (goal-invariant plant), B by least squares",
         "samples": id.samples,
         "residual_rms": id.residual_rms,
         "baseline_rms": id.baseline_rms,
+        "free_fit": {
+            "a": id.free_a.transpose().as_slice(),
+            "b": id.free_b.as_slice(),
+            "residual_rms": id.free_residual_rms,
+        },
+        "command": command,
     });
     model.config.training["monotonicity"] = serde_json::Value::Object(results);
-    model.config.training["command"] =
-        serde_json::json!(std::env::args().collect::<Vec<_>>().join(" "));
-    model.config.training["total_seconds"] = serde_json::json!(t_all.elapsed().as_secs_f64());
-    save_control(out, &model.config, &varmap)?;
+    match varmap {
+        Some(varmap) => {
+            model.config.training["command"] = serde_json::json!(command);
+            model.config.training["total_seconds"] =
+                serde_json::json!(t_all.elapsed().as_secs_f64());
+            save_control(out, &model.config, &varmap)?;
+        }
+        None => save_control_config(out, &model.config)?,
+    }
     let md_path = report.join("control.md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     println!(

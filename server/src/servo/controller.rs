@@ -54,6 +54,14 @@ pub struct ControllerConfig {
     pub q: f64,
     /// Input weight.
     pub r: f64,
+    /// γ of the discounted cost `J = Σ γᶜ (eᵀQe + ΔuᵀRΔu)`, in (0, 1].
+    /// One actuator cannot zero an m-dimensional error: with `A = I` the
+    /// components no closure changes are uncontrollable at eigenvalue one,
+    /// and the undiscounted Riccati equation has no stabilising solution.
+    /// Discounted, the gain acts on the controllable part only and the
+    /// servo settles where `e` is orthogonal to B, the reachable latent
+    /// nearest the goal (to first order).
+    pub discount: f64,
 }
 
 impl Default for ControllerConfig {
@@ -72,6 +80,7 @@ impl Default for ControllerConfig {
             force_limit_n: f64::INFINITY,
             q: 1.0,
             r: 0.1,
+            discount: 0.96,
         }
     }
 }
@@ -122,10 +131,7 @@ impl Controller {
         config: ControllerConfig,
         rls: RlsConfig,
     ) -> Result<Self, ControllerError> {
-        let n = a0.nrows();
-        let q = DMatrix::identity(n, n) * config.q;
-        let r = DMatrix::identity(b0.ncols(), b0.ncols()) * config.r;
-        let k = solve_dare(a0, b0, &q, &r)?.k;
+        let k = discounted_gain(a0, b0, &config)?;
         Ok(Self {
             config,
             rls: Rls::new(a0, b0, rls),
@@ -268,11 +274,8 @@ impl Controller {
     }
 
     fn refresh_gain(&mut self) {
-        let n = self.rls.a().nrows();
-        let q = DMatrix::identity(n, n) * self.config.q;
-        let r = DMatrix::identity(1, 1) * self.config.r;
-        match solve_dare(&self.rls.a(), &self.rls.b(), &q, &r) {
-            Ok(sol) => self.k = sol.k,
+        match discounted_gain(&self.rls.a(), &self.rls.b(), &self.config) {
+            Ok(k) => self.k = k,
             Err(_) => self.gain_fallbacks += 1,
         }
     }
@@ -284,6 +287,20 @@ impl Controller {
             mode: self.mode.clone(),
         }
     }
+}
+
+/// K of the discounted LQR: the Riccati equation of (√γ·A, √γ·B), whose
+/// undiscounted cost equals the discounted one of (A, B).
+fn discounted_gain(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    config: &ControllerConfig,
+) -> Result<DMatrix<f64>, super::lqr::RiccatiError> {
+    let n = a.nrows();
+    let q = DMatrix::identity(n, n) * config.q;
+    let r = DMatrix::identity(b.ncols(), b.ncols()) * config.r;
+    let g = config.discount.clamp(1e-6, 1.0).sqrt();
+    Ok(solve_dare(&(a * g), &(b * g), &q, &r)?.k)
 }
 
 #[cfg(test)]
@@ -332,6 +349,42 @@ mod tests {
             .iter()
             .all(|c| c.delta_u_mm == 0.0 && c.mode == Mode::Hold));
         assert!(cmds.iter().all(|c| c.delta_u_mm.abs() <= 0.2 + 1e-12));
+    }
+
+    #[test]
+    fn an_unreachable_goal_settles_at_the_nearest_reachable_error() {
+        // A goal-invariant plant with one actuator and three latents: the
+        // goal lies off the line the gripper can move e along, so the best
+        // any servo can do is e's projection orthogonal to B.
+        let a = DMatrix::identity(3, 3);
+        let b = DMatrix::from_row_slice(3, 1, &[-0.6, -0.5, -0.3]);
+        let e0 = DVector::from_vec(vec![-1.0, -0.4, 0.5]);
+        let bv = b.column(0).into_owned();
+        let nearest = &e0 - &bv * (bv.dot(&e0) / bv.norm_squared());
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("the discounted gain exists");
+        let cmds = run(&mut ctrl, e0.clone(), &a, &b, 200);
+        let mut e = e0;
+        for c in &cmds {
+            e += &b * DVector::from_element(1, c.delta_u_mm);
+        }
+        assert!(
+            (&e - &nearest).norm() < 1e-3,
+            "e = {e}, nearest = {nearest}"
+        );
+        let last = cmds.last().expect("commands");
+        assert!((last.error - nearest.norm()).abs() < 1e-3);
+        assert_eq!(last.mode, Mode::Servo, "D = {} > δ_in: no HOLD", last.error);
+
+        // Undiscounted, the same plant has no stabilising gain, and says so.
+        let undiscounted = ControllerConfig {
+            discount: 1.0,
+            ..ControllerConfig::default()
+        };
+        assert!(matches!(
+            Controller::new(&a, &b, undiscounted, RlsConfig::default()),
+            Err(ControllerError::Offline(_))
+        ));
     }
 
     #[test]

@@ -3,6 +3,14 @@
 //! session needs: a bounded covariance (no wind-up when the gripper holds
 //! still and the data carry no information), and a reset to the offline
 //! model when the online one starts predicting worse than it.
+//!
+//! The servo refines B alone ([`RlsConfig::refine_a`] off): A = I is a
+//! property of the plant, not an estimate (the gripper does not know the
+//! goal), and a regressor `[e; Δu]` keeps teaching A while the gripper
+//! holds still, from whatever the frames do then (settling, noise), until
+//! the gain chases a component no closure can change. With `Δu` as the
+//! only regressor, a frame without motion carries no information and
+//! changes nothing.
 
 use nalgebra::{DMatrix, DVector};
 
@@ -20,6 +28,9 @@ pub struct RlsConfig {
     pub divergence_ratio: f64,
     /// Length of that comparison window.
     pub window: usize,
+    /// Estimate A too (regressor `[e; Δu]`); off, A stays A0 and only B is
+    /// refined (regressor `Δu`).
+    pub refine_a: bool,
 }
 
 impl Default for RlsConfig {
@@ -30,15 +41,19 @@ impl Default for RlsConfig {
             max_trace: 1e4,
             divergence_ratio: 4.0,
             window: 10,
+            refine_a: false,
         }
     }
 }
 
-/// The estimator: Θ = [A B]ᵀ, regressor φ = [e; Δu].
+/// The estimator: Θ = [A B]ᵀ with regressor φ = [e; Δu], or Θ = Bᵀ with
+/// φ = Δu when A is held at A0.
 #[derive(Debug, Clone)]
 pub struct Rls {
     theta: DMatrix<f64>,
     theta0: DMatrix<f64>,
+    /// A0 when A is not estimated.
+    fixed_a: Option<DMatrix<f64>>,
     p: DMatrix<f64>,
     config: RlsConfig,
     n: usize,
@@ -52,15 +67,21 @@ impl Rls {
     /// Starts from the offline model (A0 n×n, B0 n×m).
     pub fn new(a0: &DMatrix<f64>, b0: &DMatrix<f64>, config: RlsConfig) -> Self {
         let n = a0.nrows();
-        let d = n + b0.ncols();
-        let mut theta = DMatrix::zeros(d, n);
-        theta.view_mut((0, 0), (n, n)).copy_from(&a0.transpose());
-        theta
-            .view_mut((n, 0), (b0.ncols(), n))
-            .copy_from(&b0.transpose());
+        let (theta, fixed_a) = if config.refine_a {
+            let mut theta = DMatrix::zeros(n + b0.ncols(), n);
+            theta.view_mut((0, 0), (n, n)).copy_from(&a0.transpose());
+            theta
+                .view_mut((n, 0), (b0.ncols(), n))
+                .copy_from(&b0.transpose());
+            (theta, None)
+        } else {
+            (b0.transpose(), Some(a0.clone()))
+        };
+        let d = theta.nrows();
         Self {
             theta0: theta.clone(),
             theta,
+            fixed_a,
             p: DMatrix::identity(d, d) * config.p0,
             config,
             n,
@@ -72,13 +93,26 @@ impl Rls {
 
     /// The current A.
     pub fn a(&self) -> DMatrix<f64> {
-        self.theta.view((0, 0), (self.n, self.n)).transpose()
+        match &self.fixed_a {
+            Some(a) => a.clone(),
+            None => self.theta.view((0, 0), (self.n, self.n)).transpose(),
+        }
     }
 
     /// The current B.
     pub fn b(&self) -> DMatrix<f64> {
-        let m = self.theta.nrows() - self.n;
-        self.theta.view((self.n, 0), (m, self.n)).transpose()
+        let first = self.state_regressors();
+        let m = self.theta.nrows() - first;
+        self.theta.view((first, 0), (m, self.n)).transpose()
+    }
+
+    /// Rows of Θ that multiply e: n when A is estimated, else none.
+    fn state_regressors(&self) -> usize {
+        if self.fixed_a.is_some() {
+            0
+        } else {
+            self.n
+        }
     }
 
     /// Trace of the covariance.
@@ -89,7 +123,8 @@ impl Rls {
     /// One observation (e_c, Δu_c) → e_{c+1}. Non-finite data are ignored
     /// (returns false). O(d²·n) with d = n + m.
     pub fn update(&mut self, e: &DVector<f64>, du: &DVector<f64>, e_next: &DVector<f64>) -> bool {
-        if e.len() != self.n || e_next.len() != self.n || du.len() != self.theta.nrows() - self.n {
+        let first = self.state_regressors();
+        if e.len() != self.n || e_next.len() != self.n || du.len() != self.theta.nrows() - first {
             return false;
         }
         if e.iter()
@@ -100,19 +135,25 @@ impl Rls {
             return false;
         }
         let mut phi = DVector::zeros(self.theta.nrows());
-        phi.rows_mut(0, self.n).copy_from(e);
-        phi.rows_mut(self.n, du.len()).copy_from(du);
+        phi.rows_mut(0, first).copy_from(&e.rows(0, first));
+        phi.rows_mut(first, du.len()).copy_from(du);
+        // The part of e_{c+1} the estimate explains: all of it, or what
+        // the fixed A leaves.
+        let target = match &self.fixed_a {
+            Some(a) => e_next - a * e,
+            None => e_next.clone(),
+        };
         let pred = self.theta.transpose() * &phi;
         let pred0 = self.theta0.transpose() * &phi;
         self.push_errors(
-            (e_next - &pred).norm_squared(),
-            (e_next - pred0).norm_squared(),
+            (&target - &pred).norm_squared(),
+            (&target - pred0).norm_squared(),
         );
         let lambda = self.config.forgetting;
         let p_phi = &self.p * &phi;
         let denom = lambda + phi.dot(&p_phi);
         let gain = &p_phi / denom;
-        let innovation = e_next - pred;
+        let innovation = target - pred;
         self.theta += &gain * innovation.transpose();
         self.p = (&self.p - &gain * p_phi.transpose()) / lambda;
         self.p = (&self.p + self.p.transpose()) * 0.5;
@@ -181,6 +222,7 @@ mod tests {
             RlsConfig {
                 forgetting: 0.995,
                 p0: 100.0,
+                refine_a: true,
                 ..RlsConfig::default()
             },
         );
@@ -195,6 +237,59 @@ mod tests {
         }
         assert!((rls.a() - &a_true).abs().max() < 0.01, "A = {}", rls.a());
         assert!((rls.b() - &b_true).abs().max() < 0.01, "B = {}", rls.b());
+    }
+
+    #[test]
+    fn recovers_b_of_a_goal_invariant_plant_under_noise() {
+        let b_true = DMatrix::from_row_slice(3, 1, &[-0.6, -0.5, -0.3]);
+        let a = DMatrix::identity(3, 3);
+        let mut rls = Rls::new(
+            &a,
+            &DMatrix::from_row_slice(3, 1, &[-0.2, -0.2, -0.2]),
+            RlsConfig::default(),
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut e = DVector::from_vec(vec![-2.0, -1.5, 0.4]);
+        for _ in 0..500 {
+            let du = DVector::from_vec(vec![rng.random_range(-0.2..0.2)]);
+            let noise = DVector::from_fn(3, |_, _| 0.002 * (rng.random::<f64>() - 0.5));
+            let e_next = &e + &b_true * &du + noise;
+            assert!(rls.update(&e, &du, &e_next));
+            e = e_next;
+        }
+        assert_eq!(rls.a(), a, "A is not estimated");
+        assert!((rls.b() - &b_true).abs().max() < 0.01, "B = {}", rls.b());
+    }
+
+    #[test]
+    fn a_still_gripper_teaches_nothing() {
+        // The servo parked short of a goal it cannot reach: e constant,
+        // Δu = 0, the frames jittering. B must stay what it was; the
+        // estimator of [A B] drifts on the same data.
+        let a0 = DMatrix::from_row_slice(2, 2, &[0.8, 0.1, 0.0, 1.0]);
+        let b0 = DMatrix::from_row_slice(2, 1, &[-0.5, -0.4]);
+        let mut b_only = Rls::new(&a0, &b0, RlsConfig::default());
+        let mut full = Rls::new(
+            &a0,
+            &b0,
+            RlsConfig {
+                refine_a: true,
+                ..RlsConfig::default()
+            },
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let e = DVector::from_vec(vec![0.5, -0.2]);
+        let still = DVector::zeros(1);
+        for _ in 0..60 {
+            let jitter = DVector::from_fn(2, |_, _| 0.01 * (rng.random::<f64>() - 0.5));
+            let e_next = &e + jitter;
+            b_only.update(&e, &still, &e_next);
+            full.update(&e, &still, &e_next);
+        }
+        assert_eq!(b_only.b(), b0);
+        assert_eq!(b_only.a(), a0);
+        assert!((full.a() * &e - &e).norm() < 0.05, "learns A·e = e");
+        assert!((full.a() - &a0).abs().max() > 0.05, "and so moves A");
     }
 
     #[test]

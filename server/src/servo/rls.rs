@@ -21,7 +21,10 @@ pub struct RlsConfig {
     pub forgetting: f64,
     /// Initial covariance scale: P₀ = p0·I (confidence in the offline model).
     pub p0: f64,
-    /// Largest trace(P); beyond it P is scaled back (anti-wind-up).
+    /// Largest trace(P); beyond it P is scaled back (anti-wind-up). A
+    /// gripper holding still grows P by 1/λ a frame (×10 in 2.9 s at 40 Hz
+    /// and λ = 0.98); left unbounded, the first frame after a long HOLD
+    /// would set B from one noisy sample.
     pub max_trace: f64,
     /// Reset when the online model's mean squared prediction error over the
     /// last `window` steps exceeds `divergence_ratio` × the offline model's.
@@ -38,7 +41,7 @@ impl Default for RlsConfig {
         Self {
             forgetting: 0.98,
             p0: 1.0,
-            max_trace: 1e4,
+            max_trace: 10.0,
             divergence_ratio: 4.0,
             window: 10,
             refine_a: false,
@@ -121,7 +124,8 @@ impl Rls {
     }
 
     /// One observation (e_c, Δu_c) → e_{c+1}. Non-finite data are ignored
-    /// (returns false). O(d²·n) with d = n + m.
+    /// (returns false). O(d²·n) with d the regressor's length (n + m, or
+    /// m when A is fixed).
     pub fn update(&mut self, e: &DVector<f64>, du: &DVector<f64>, e_next: &DVector<f64>) -> bool {
         let first = self.state_regressors();
         if e.len() != self.n || e_next.len() != self.n || du.len() != self.theta.nrows() - first {
@@ -290,6 +294,26 @@ mod tests {
         assert_eq!(b_only.a(), a0);
         assert!((full.a() * &e - &e).norm() < 0.05, "learns A·e = e");
         assert!((full.a() - &a0).abs().max() > 0.05, "and so moves A");
+    }
+
+    #[test]
+    fn a_long_hold_does_not_let_one_frame_flip_b() {
+        // Five minutes of HOLD at 40 Hz, then the gripper moves once with
+        // a frame whose change is all noise, against the motion.
+        let b0 = DMatrix::from_row_slice(3, 1, &[-0.6, -0.5, -0.3]);
+        let mut rls = Rls::new(&DMatrix::identity(3, 3), &b0, RlsConfig::default());
+        let e = DVector::from_vec(vec![0.05, -0.03, 0.02]);
+        for _ in 0..12_000 {
+            rls.update(&e, &DVector::zeros(1), &e);
+        }
+        let du = DVector::from_element(1, -0.2);
+        let e_next = &e - DVector::from_vec(vec![0.03, 0.03, 0.03]);
+        rls.update(&e, &du, &e_next);
+        let b = rls.b();
+        assert!(
+            b.iter().zip(b0.iter()).all(|(x, x0)| x * x0 > 0.0),
+            "B = {b}: closing must still raise every component"
+        );
     }
 
     #[test]

@@ -243,7 +243,7 @@ enum Command {
         /// Keep the E_p already in `--out` and its training record; only
         /// identify A0 and B0 again and measure monotonicity (seconds, not
         /// the training's minutes).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "goal_model")]
         identify_only: bool,
     },
     /// Predict one goal image.
@@ -1110,6 +1110,13 @@ fn control(
     let (mut model, varmap) = if identify_only {
         let model = ControlModel::load(out, &Device::Cpu)
             .with_context(|| format!("--identify-only needs E_p in {}", out.display()))?;
+        let (ew, eh) = (model.config.image_width, model.config.image_height);
+        if (ew, eh) != (w, h) {
+            bail!(
+                "the E_p in {} reads {ew}x{eh} frames, not the --resolution {w}x{h}",
+                out.display()
+            );
+        }
         println!("E_p of {} kept as it is", out.display());
         (model, None)
     } else {

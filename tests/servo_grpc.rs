@@ -121,6 +121,26 @@ fn scene(name: &str) -> anyhow::Result<Scene> {
     Ok(Scene::new(spec)?)
 }
 
+/// Asserts that the grasp `r` reached HOLD within the 80 frames and ended
+/// with its force ratio F/F_slip inside `band`.
+fn assert_held_in_band(
+    r: &phytac_client::episode::EpisodeResult,
+    name: &str,
+    band: std::ops::RangeInclusive<f64>,
+) -> anyhow::Result<()> {
+    let held = r
+        .frames_to_hold
+        .ok_or_else(|| anyhow::anyhow!("{name}: never reached HOLD: {:?}", r.reason))?;
+    assert!(held <= 80, "{name}: HOLD after {held} frames");
+    assert!(
+        band.contains(&r.force_ratio()),
+        "{name}: final force {:.3} N is {:.2}·F_slip",
+        r.final_force_n,
+        r.force_ratio()
+    );
+    Ok(())
+}
+
 #[tokio::test]
 async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()> {
     // The simulator judges: the servo must stop inside the band around the
@@ -135,16 +155,7 @@ async fn oracle_goal_grasps_reach_hold_at_a_stable_force() -> anyhow::Result<()>
         let scene = scene(name)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let r = run_episode(&mut client, &scene, &cfg, &mut rng, 3).await?;
-        let held = r
-            .frames_to_hold
-            .ok_or_else(|| anyhow::anyhow!("{name}: never reached HOLD: {:?}", r.reason))?;
-        assert!(held <= 80, "{name}: HOLD after {held} frames");
-        assert!(
-            (0.95..=1.4).contains(&r.force_ratio()),
-            "{name}: final force {:.3} N is {:.2}·F_slip",
-            r.final_force_n,
-            r.force_ratio()
-        );
+        assert_held_in_band(&r, name, 0.95..=1.4)?;
         assert!(r.outcome.success, "{name}: dropped in the lift");
         // The servo closed from first contact (Δu < 0 overall) and never
         // stepped past its bound.
@@ -192,15 +203,7 @@ async fn the_true_goal_through_the_vae_is_held_on_a_fruit() -> anyhow::Result<()
         (w, h),
         "the goal at the model's resolution"
     );
-    let held = r
-        .frames_to_hold
-        .ok_or_else(|| anyhow::anyhow!("never reached HOLD: {:?}", r.reason))?;
-    assert!(held <= 80, "HOLD after {held} frames");
-    assert!(
-        (1.0..=1.3).contains(&r.force_ratio()),
-        "final force {:.2}·F_slip",
-        r.force_ratio()
-    );
+    assert_held_in_band(&r, "Apple through the VAE", 1.0..=1.3)?;
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

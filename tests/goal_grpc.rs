@@ -165,6 +165,13 @@ async fn model_info_hashes_the_shipped_files() -> anyhow::Result<()> {
         meta.get("train_pairs").is_some(),
         "training metadata travels"
     );
+    // Whether the goal model takes a lever arm is its config's word.
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("phy_ldm.json"))?)?;
+    assert_eq!(
+        info.takes_lever_arm,
+        config["unet"]["lever_arm_scale_mm"].is_number()
+    );
     server.shutdown().await
 }
 
@@ -219,6 +226,12 @@ async fn bad_goal_inputs_are_invalid_argument_and_the_server_keeps_serving() -> 
             "command_mm",
             Box::new(|r| r.command_mm = Some(f64::INFINITY)),
         ),
+        (
+            "lever_arm_mm",
+            Box::new(|r| r.lever_arm_mm = Some(f64::NAN)),
+        ),
+        ("lever_arm_mm", Box::new(|r| r.lever_arm_mm = Some(-0.5))),
+        ("lever_arm_mm", Box::new(|r| r.lever_arm_mm = Some(1.0e4))),
         (
             "session_options.max_step_mm",
             Box::new(|r| {

@@ -67,8 +67,8 @@ pub async fn demo(
     };
     let r = run_episode(client, &scene, &cfg, &mut rng, seed).await?;
     println!(
-        "{} ({}, {:.1} g, {}): candidate {} ranked first; first contact after {} frames; goal in {:.0} ms",
-        r.object, r.category, scene.spec.mass_g, scene.spec.material, r.chosen, r.approach_frames, r.goal_ms
+        "{} ({}, {:.1} g, {}): candidate {} ranked first (lever arm {:.1} mm); first contact after {} frames; goal in {:.0} ms",
+        r.object, r.category, scene.spec.mass_g, scene.spec.material, r.chosen, r.lever_arm_mm, r.approach_frames, r.goal_ms
     );
     println!(
         "{:>5} {:>8} {:>9} {:>8} {:>8} {:>9}  mode",
@@ -343,6 +343,7 @@ pub async fn servo_eval(
             serde_json::json!({
                 "object": r.object,
                 "category": r.category,
+                "lever_arm_mm": r.lever_arm_mm,
                 "slip_force_n": r.slip_force_n,
                 "final_force_n": r.final_force_n,
                 "force_ratio": r.force_ratio(),

@@ -76,6 +76,9 @@ pub struct EpisodeConfig {
     pub refresh_goal_below: Option<f64>,
     /// Perception noise of the point cloud the planner sees, mm (σ).
     pub cloud_noise_mm: f64,
+    /// Give PredictTactileGoal RankGrasps' lever arm of the cloud's
+    /// centroid (off: the model's "unknown", as for the real sample).
+    pub pass_lever_arm: bool,
     /// Keep every servo frame's image in the result.
     pub record_frames: bool,
 }
@@ -96,6 +99,7 @@ impl Default for EpisodeConfig {
             goal: GoalSource::Predicted,
             refresh_goal_below: None,
             cloud_noise_mm: 0.2,
+            pass_lever_arm: true,
             record_frames: false,
         }
     }
@@ -131,6 +135,8 @@ pub struct EpisodeResult {
     pub category: String,
     /// The candidate RankGrasps put first (index among the planner's).
     pub chosen: usize,
+    /// Its lever arm as RankGrasps estimates it, mm.
+    pub lever_arm_mm: f64,
     /// True slip force under the lift, N.
     pub slip_force_n: f64,
     /// Normal force after the servo and settling, before the lift, N.
@@ -300,6 +306,8 @@ pub async fn run_episode(
         .as_ref()
         .and_then(|l| l.depth.clone())
         .context("RankGrasps returned no contact depth for the left finger")?;
+    let best_lever_arm_mm = best.lever_arm_mm;
+    let lever_arm_mm = cfg.pass_lever_arm.then_some(best_lever_arm_mm);
 
     let contact = scene.contact(&plan.actual, &cfg.sensor);
     let load = scene.load(&plan.actual, plan.friction);
@@ -334,6 +342,7 @@ pub async fn run_episode(
         GoalSource::Predicted => {
             let query = GoalQuery {
                 depth: &depth,
+                lever_arm_mm,
                 scene,
                 cfg,
                 seed,
@@ -446,6 +455,7 @@ pub async fn run_episode(
             stream.close(client).await?;
             let query = GoalQuery {
                 depth: &depth,
+                lever_arm_mm,
                 scene,
                 cfg,
                 seed,
@@ -505,6 +515,7 @@ pub async fn run_episode(
         object: scene.spec.name.clone(),
         category: scene.spec.category.folder().to_string(),
         chosen,
+        lever_arm_mm: best_lever_arm_mm,
         slip_force_n,
         final_force_n,
         frames_to_hold,
@@ -523,6 +534,7 @@ pub async fn run_episode(
 /// What PredictTactileGoal is asked about one grasp, whatever the frame.
 struct GoalQuery<'a> {
     depth: &'a pb::ContactDepthImage,
+    lever_arm_mm: Option<f64>,
     scene: &'a Scene,
     cfg: &'a EpisodeConfig,
     seed: u64,
@@ -545,6 +557,7 @@ impl GoalQuery<'_> {
                 mass_g: self.scene.spec.mass_g,
                 texture: self.scene.spec.material.clone(),
                 command_mm: Some(command_mm),
+                lever_arm_mm: self.lever_arm_mm,
                 ddim_steps: Some(self.cfg.ddim_steps),
                 samples: self.cfg.goal_samples,
                 seed: self.seed,

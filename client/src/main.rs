@@ -185,6 +185,10 @@ struct EpisodeArgs {
     /// this (predicted goals only).
     #[arg(long)]
     refresh_goal_below: Option<f64>,
+    /// Leave PredictTactileGoal's lever arm unset (the model's "unknown"),
+    /// instead of RankGrasps' estimate: the ablation of that input.
+    #[arg(long)]
+    no_lever_arm: bool,
     /// Tactile image size, WxH (native 400x700).
     #[arg(long, default_value = "100x175", value_parser = parse_resolution)]
     resolution: (u32, u32),
@@ -211,6 +215,7 @@ impl EpisodeArgs {
             ddim_steps: self.steps,
             goal_samples: self.samples,
             refresh_goal_below: self.refresh_goal_below,
+            pass_lever_arm: !self.no_lever_arm,
             goal,
             ..d
         })

@@ -7,7 +7,10 @@ use phytac_client::sim::{
     sensor::SensorParams,
     trial::GripperParams,
 };
-use phytac_models::{dataset::Dataset, RgbImage};
+use phytac_models::{
+    dataset::{Dataset, LEVER_ARM_FILE},
+    RgbImage,
+};
 
 fn tiny(out: &std::path::Path, seed: u64) -> phytac_client::sim::dataset::DatasetSummary {
     let objects: Vec<_> = library()
@@ -49,6 +52,14 @@ fn tiny_dataset_round_trips_through_the_reader() {
             _ => 60.0,
         };
         assert_eq!(t.mass_g, want_mass);
+        // The planner's lever arm is written, and it is a horizontal
+        // offset inside the object (none here is 60 mm across).
+        let lever = t.lever_arm_mm.expect("lever arm");
+        assert!(
+            (0.0..30.0).contains(&lever),
+            "{}: lever arm {lever}",
+            t.id()
+        );
         for f in &t.fingers {
             // Every frame has one log row; best lies in the release, after
             // the first contact and before the slip.
@@ -96,6 +107,11 @@ fn tiny_dataset_round_trips_through_the_reader() {
             rel.display()
         );
     }
+    // A lever-arm file that is not a number stops the reader, naming it.
+    let bad = dir.join(ds.trials[0].id()).join(LEVER_ARM_FILE);
+    std::fs::write(&bad, "eleven").expect("write");
+    let err = Dataset::open(&dir).expect_err("a malformed lever arm is an error");
+    assert!(err.to_string().contains(LEVER_ARM_FILE), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&dir2);
 }

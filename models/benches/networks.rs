@@ -83,6 +83,7 @@ fn run() -> candle_core::Result<()> {
             mass_g: Tensor::from_vec(vec![50f32; b], b, &dev)?,
             texture: Tensor::from_vec(vec![1u32; b], b, &dev)?,
             command: None,
+            lever_arm: None,
         })
     };
     println!(
@@ -231,6 +232,7 @@ fn run() -> candle_core::Result<()> {
                     mass_g: 30.0,
                     texture: "PLA".into(),
                     command_mm: None,
+                    lever_arm_mm: None,
                     seed: i as u64,
                     samples: 1,
                 })

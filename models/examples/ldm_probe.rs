@@ -40,6 +40,7 @@ fn main() -> anyhow::Result<()> {
             mass_g: pr.mass_g,
             texture: pr.texture.clone(),
             command_mm: pr.command_mm,
+            lever_arm_mm: pr.lever_arm_mm,
             seed: 0,
             samples: 1,
         });
@@ -68,6 +69,10 @@ fn main() -> anyhow::Result<()> {
             &Device::Cpu,
         )?,
         command: None,
+        lever_arm: Some(phytac_models::unet::Condition::optional(
+            &inputs.iter().map(|g| g.lever_arm_mm).collect::<Vec<_>>(),
+            &Device::Cpu,
+        )?),
     };
     let ctx = model.unet.embedder.forward(&cond)?;
     let eps = Tensor::randn(0f32, 1.0, z0.dims(), &Device::Cpu)?;

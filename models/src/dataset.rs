@@ -8,6 +8,7 @@
 //! <Category>/<Object>/<trial>/{L,R}/difference/<n>.png
 //! <Category>/<Object>/<trial>/{L,R}/contact_depth.png
 //! <Category>/<Object>/<trial>/{L,R}/F.txt  start end best
+//! <Category>/<Object>/<trial>/lever_arm.txt     mm (optional; the simulator writes it)
 //! ```
 //!
 //! A training pair is (frame n of a trial's finger, its `best` frame), for
@@ -20,6 +21,14 @@ use std::{
     collections::BTreeMap,
     path::{Path, PathBuf},
 };
+
+/// Optional per-trial file: the planner's estimate of the horizontal lever
+/// arm of the object's centre of mass about the closing axis, mm (one
+/// number). The simulator writes it; the real sample has none.
+pub const LEVER_ARM_FILE: &str = "lever_arm.txt";
+
+/// Largest lever arm a data set or a request may give, mm.
+pub const MAX_LEVER_ARM_MM: f64 = 1000.0;
 
 /// Environment variable naming the real sample's folder.
 pub const SAMPLE_ENV: &str = "PHYTAC_SAMPLE_DIR";
@@ -118,6 +127,9 @@ pub struct Trial {
     pub fingers: Vec<FingerTrial>,
     /// The simulator's ground truth, when present.
     pub truth: Option<PathBuf>,
+    /// The planner's lever arm of the centre of mass, mm
+    /// ([`LEVER_ARM_FILE`]), when present.
+    pub lever_arm_mm: Option<f64>,
 }
 
 impl Trial {
@@ -155,6 +167,8 @@ pub struct Pair {
     pub texture: String,
     /// Command at x_c, mm, when the log has the row.
     pub command_mm: Option<f64>,
+    /// The trial's lever arm, mm, when the data set has it.
+    pub lever_arm_mm: Option<f64>,
 }
 
 /// The index of a data set.
@@ -227,6 +241,7 @@ impl Dataset {
                         }
                     }
                     let truth = Some(trial_dir.join("truth.json")).filter(|p| p.exists());
+                    let lever_arm_mm = read_lever_arm(&trial_dir.join(LEVER_ARM_FILE))?;
                     let name = |p: &Path| {
                         p.file_name()
                             .map(|n| n.to_string_lossy().into_owned())
@@ -241,6 +256,7 @@ impl Dataset {
                         log,
                         fingers,
                         truth,
+                        lever_arm_mm,
                     });
                 }
             }
@@ -268,6 +284,7 @@ impl Dataset {
                         mass_g: t.mass_g,
                         texture: t.texture.clone(),
                         command_mm: t.command_at(n),
+                        lever_arm_mm: t.lever_arm_mm,
                     });
                 }
             }
@@ -342,6 +359,29 @@ fn shuffle(v: &mut [usize], seed: u64) {
         z ^= z >> 31;
         v.swap(i, (z % (i as u64 + 1)) as usize);
     }
+}
+
+/// `None` when the file is absent; an error naming it when it is not one
+/// number in [0, [`MAX_LEVER_ARM_MM`]].
+fn read_lever_arm(path: &Path) -> Result<Option<f64>, DatasetError> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = read_text(path)?;
+    text.trim()
+        .parse()
+        .ok()
+        .filter(|r: &f64| r.is_finite() && (0.0..=MAX_LEVER_ARM_MM).contains(r))
+        .map(Some)
+        .ok_or_else(|| {
+            format_err(
+                path,
+                format!(
+                    "not a lever arm in [0, {MAX_LEVER_ARM_MM}] mm: {:?}",
+                    text.trim()
+                ),
+            )
+        })
 }
 
 fn read_log(path: &Path) -> Result<Vec<LogRow>, DatasetError> {

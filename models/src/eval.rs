@@ -199,6 +199,7 @@ fn goal_inputs(set: &TensorSet, pairs: &[usize], samples: usize) -> Vec<GoalInpu
                 mass_g: pr.mass_g,
                 texture: pr.texture.clone(),
                 command_mm: pr.command_mm,
+                lever_arm_mm: pr.lever_arm_mm,
                 seed: p as u64,
                 samples,
             }
@@ -836,6 +837,7 @@ mod tests {
                     log: Vec::new(),
                     fingers: Vec::new(),
                     truth: None,
+                    lever_arm_mm: None,
                 })
                 .collect(),
         };

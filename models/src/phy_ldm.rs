@@ -201,6 +201,10 @@ pub struct GoalInput {
     pub texture: String,
     /// Gripper command at x_c, mm.
     pub command_mm: Option<f32>,
+    /// Lever arm of the centre of mass about the closing axis, mm
+    /// (RankGrasps' estimate), when known; weights without the lever-arm
+    /// input ignore it.
+    pub lever_arm_mm: Option<f32>,
     /// Seed of the initial noise: equal seeds give equal goals, alone or in
     /// a batch.
     pub seed: u64,
@@ -584,18 +588,13 @@ impl PhyLdm {
             .iter()
             .map(|g| self.config.unet.texture_index(&g.texture))
             .collect();
-        let cmd: Vec<f32> = inputs.iter().map(|g| g.command_mm.unwrap_or(0.0)).collect();
-        let present: Vec<f32> = inputs
-            .iter()
-            .map(|g| if g.command_mm.is_some() { 1.0 } else { 0.0 })
-            .collect();
+        let cmd: Vec<Option<f32>> = inputs.iter().map(|g| g.command_mm).collect();
+        let lever: Vec<Option<f32>> = inputs.iter().map(|g| g.lever_arm_mm).collect();
         Ok(Condition {
             mass_g: Tensor::from_vec(mass, b, &self.device)?,
             texture: Tensor::from_vec(tex, b, &self.device)?,
-            command: Some((
-                Tensor::from_vec(cmd, b, &self.device)?,
-                Tensor::from_vec(present, b, &self.device)?,
-            )),
+            command: Some(Condition::optional(&cmd, &self.device)?),
+            lever_arm: Some(Condition::optional(&lever, &self.device)?),
         })
     }
 }

@@ -59,6 +59,8 @@ pub struct PairRef {
     pub texture: String,
     /// Gripper command at x_c, mm.
     pub command_mm: Option<f32>,
+    /// The trial's lever arm of the centre of mass, mm, when known.
+    pub lever_arm_mm: Option<f32>,
     /// Category of the object.
     pub category: String,
     /// Object name.
@@ -143,6 +145,7 @@ impl TensorSet {
                 mass_g: p.mass_g as f32,
                 texture: p.texture,
                 command_mm: p.command_mm.map(|c| c as f32),
+                lever_arm_mm: p.lever_arm_mm.map(|r| r as f32),
                 category: t.category.clone(),
                 object: t.object.clone(),
             });
@@ -255,6 +258,7 @@ pub(crate) mod tests {
             mass_g: 1.0,
             texture: String::new(),
             command_mm: None,
+            lever_arm_mm: None,
             category: String::new(),
             object: String::new(),
         }

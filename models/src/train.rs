@@ -50,6 +50,11 @@ pub struct TrainOptions {
     /// Probability of hiding the command token (U-Net only), so requests
     /// without a command are served.
     pub command_dropout: f64,
+    /// Probability of hiding the lever arm (U-Net only), so data and
+    /// requests without one (the real sample) are served. Absent in older
+    /// options: 0.
+    #[serde(default)]
+    pub lever_arm_dropout: f64,
     /// The U-Net's target (U-Net only).
     #[serde(default)]
     pub prediction: crate::ddim::Prediction,
@@ -83,6 +88,7 @@ impl TrainOptions {
             kl_warmup_epochs: 0.5,
             texture_dropout: 0.0,
             command_dropout: 0.0,
+            lever_arm_dropout: 0.0,
             prediction: crate::ddim::Prediction::Epsilon,
             first_pair_fraction: 0.0,
             target: DiffusionTarget::Goal,
@@ -104,6 +110,7 @@ impl TrainOptions {
             kl_warmup_epochs: 0.0,
             texture_dropout: 0.1,
             command_dropout: 0.3,
+            lever_arm_dropout: 0.2,
             prediction: crate::ddim::Prediction::V,
             first_pair_fraction: 0.5,
             target: DiffusionTarget::Goal,
@@ -233,12 +240,16 @@ impl Checkpoint {
 /// Overwrites every variable with the tensor of the same name in `init`.
 /// Variables whose names start with one of `new_prefixes` may be absent
 /// from the file (a path added to a trained architecture) and keep their
-/// initialisation; any other absent name, or a shape mismatch, is an error
-/// naming the file.
+/// initialisation; a variable named in `widened` may be a matrix with more
+/// columns than the file's (an input added to a trained layer): the file's
+/// columns come first and the new ones are zero, so the layer computes what
+/// it did. Any other absent name, or a shape mismatch, is an error naming
+/// the file.
 fn load_init(
     varmap: &mut VarMap,
     init: Option<&Path>,
     new_prefixes: &[&str],
+    widened: &[&str],
 ) -> Result<(), ModelError> {
     let Some(path) = init else {
         return Ok(());
@@ -255,6 +266,21 @@ fn load_init(
         .map_err(|_| mismatch("variable map poisoned".into()))?;
     for (name, var) in vars.iter() {
         match file.get(name) {
+            Some(t) if widened.contains(&name.as_str()) && t.dims() != var.dims() => {
+                let (rows, cols) = var.dims2().map_err(|e| mismatch(format!("{name}: {e}")))?;
+                let widen = || -> candle_core::Result<Tensor> {
+                    let (r, c) = t.dims2()?;
+                    if r != rows || c > cols {
+                        candle_core::bail!("{:?} cannot widen to {:?}", t.dims(), var.dims());
+                    }
+                    Tensor::cat(
+                        &[t, &Tensor::zeros((rows, cols - c), t.dtype(), t.device())?],
+                        1,
+                    )
+                };
+                let w = widen().map_err(|e| mismatch(format!("{name}: {e}")))?;
+                var.set(&w).map_err(|e| mismatch(format!("{name}: {e}")))?
+            }
             Some(t) => var.set(t).map_err(|e| mismatch(format!("{name}: {e}")))?,
             None if new_prefixes.iter().any(|p| name.starts_with(p)) => {}
             None => return Err(mismatch(format!("no tensor {name}"))),
@@ -312,7 +338,7 @@ pub fn train_vae(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, init, &[])?;
+    load_init(&mut varmap, init, &[], &[])?;
     let mut adam = AdamW::new(&varmap, 0.0)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -491,7 +517,7 @@ pub fn pair_condition(
     let mut mass = Vec::with_capacity(b);
     let mut tex = Vec::with_capacity(b);
     let mut cmd = Vec::with_capacity(b);
-    let mut present = Vec::with_capacity(b);
+    let mut lever = Vec::with_capacity(b);
     for &p in pairs {
         let pr = &set.pairs[p];
         mass.push(pr.mass_g);
@@ -501,24 +527,15 @@ pub fn pair_condition(
             config.texture_index(&pr.texture)
         });
         let keep = rng.random::<f64>() >= opts.command_dropout;
-        match pr.command_mm.filter(|_| keep) {
-            Some(c) => {
-                cmd.push(c);
-                present.push(1.0f32);
-            }
-            None => {
-                cmd.push(0.0);
-                present.push(0.0);
-            }
-        }
+        cmd.push(pr.command_mm.filter(|_| keep));
+        let keep = rng.random::<f64>() >= opts.lever_arm_dropout;
+        lever.push(pr.lever_arm_mm.filter(|_| keep));
     }
     Ok(Condition {
         mass_g: Tensor::from_vec(mass, b, device)?,
         texture: Tensor::from_vec(tex, b, device)?,
-        command: Some((
-            Tensor::from_vec(cmd, b, device)?,
-            Tensor::from_vec(present, b, device)?,
-        )),
+        command: Some(Condition::optional(&cmd, device)?),
+        lever_arm: Some(Condition::optional(&lever, device)?),
     })
 }
 
@@ -543,7 +560,15 @@ pub fn train_ldm(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, init, &[crate::unet::GLOBAL_CONDITION_VARS])?;
+    load_init(
+        &mut varmap,
+        init,
+        &[
+            crate::unet::GLOBAL_CONDITION_VARS,
+            crate::unet::LEVER_ARM_VARS,
+        ],
+        &[crate::unet::GLOBAL_CONDITION_WEIGHT],
+    )?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -660,15 +685,103 @@ mod tests {
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let a = vb.get_with_hints(3, "a.weight", candle_nn::Init::Const(0.0))?;
         let _new = vb.get_with_hints(2, "cond_proj.bias", candle_nn::Init::Const(0.0))?;
-        load_init(&mut varmap, Some(&file), &["cond_proj."])?;
+        load_init(&mut varmap, Some(&file), &["cond_proj."], &[])?;
         assert_eq!(a.to_vec1::<f32>()?, vec![1.0, 2.0, 3.0]);
-        match load_init(&mut varmap, Some(&file), &[]) {
+        match load_init(&mut varmap, Some(&file), &[], &[]) {
             Err(ModelError::Mismatch { path, message }) => {
                 assert_eq!(path, file);
                 assert!(message.contains("cond_proj.bias"), "{message}");
             }
             other => panic!("expected a mismatch, got {other:?}"),
         }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// Trained weights without the lever arm, loaded into a U-Net that
+    /// takes it (the new embedder fresh, the global path's weight widened
+    /// by zero columns), compute exactly what they did, whatever lever arm
+    /// is given; and the widened weight keeps the file's columns.
+    #[test]
+    fn adding_the_lever_arm_to_trained_weights_keeps_their_function() -> Result<(), ModelError> {
+        use crate::unet::{Condition, UNet, UNetConfig};
+        let dev = Device::Cpu;
+        let dir = std::env::temp_dir().join(format!("phytac-lever-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        let mut cfg = UNetConfig::with_textures(&["PLA".into()]);
+        cfg.latent_channels = 4;
+        cfg.channels = vec![8, 16];
+        cfg.context_dim = 8;
+        cfg.heads = 2;
+        cfg.time_dim = 8;
+        let old_cfg = UNetConfig {
+            lever_arm_scale_mm: None,
+            ..cfg.clone()
+        };
+        let old_map = VarMap::new();
+        let old = UNet::new(VarBuilder::from_varmap(&old_map, DType::F32, &dev), old_cfg)?;
+        // A trained global path: non-zero, so a wrong column order shows.
+        for (name, var) in old_map.data().lock().expect("varmap lock").iter() {
+            if name == crate::unet::GLOBAL_CONDITION_WEIGHT {
+                var.set(&Tensor::randn(0f32, 0.1, var.shape(), &dev)?)?;
+            }
+        }
+        let file = dir.join("old.safetensors");
+        old_map.save(&file)?;
+        let mut new_map = VarMap::new();
+        let new = UNet::new(VarBuilder::from_varmap(&new_map, DType::F32, &dev), cfg)?;
+        load_init(
+            &mut new_map,
+            Some(&file),
+            &[
+                crate::unet::GLOBAL_CONDITION_VARS,
+                crate::unet::LEVER_ARM_VARS,
+            ],
+            &[crate::unet::GLOBAL_CONDITION_WEIGHT],
+        )?;
+        let b = 3;
+        let z = || Tensor::randn(0f32, 1.0, (b, 4, 8, 14), &dev);
+        let (z_t, z_in, z_cdp) = (z()?, z()?, z()?);
+        let t = Tensor::new(&[5f32, 400.0, 990.0], &dev)?;
+        let cond = |lever| -> candle_core::Result<Condition> {
+            Ok(Condition {
+                mass_g: Tensor::new(&[20f32, 150.0, 400.0], &dev)?,
+                texture: Tensor::new(&[0u32, 1, 1], &dev)?,
+                command: None,
+                lever_arm: lever,
+            })
+        };
+        let before = old.forward(
+            &z_t,
+            &t,
+            &z_in,
+            &z_cdp,
+            &old.embedder.forward(&cond(None)?)?,
+        )?;
+        for lever in [
+            None,
+            Some(Condition::optional(&[Some(0.0), Some(7.5), None], &dev)?),
+        ] {
+            let ctx = new.embedder.forward(&cond(lever)?)?;
+            assert_eq!(ctx.dim(1)?, 4);
+            let after = new.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+            let diff = (&after - &before)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert_eq!(diff, 0.0, "the widened U-Net changed its output by {diff}");
+        }
+        let file_w = candle_core::safetensors::load(&file, &dev)?;
+        let old_w = &file_w[crate::unet::GLOBAL_CONDITION_WEIGHT];
+        let data = new_map.data().lock().expect("varmap lock");
+        let new_w = data[crate::unet::GLOBAL_CONDITION_WEIGHT].as_tensor();
+        let (rows, cols) = old_w.dims2()?;
+        assert_eq!(new_w.dims2()?, (rows, cols * 4 / 3));
+        let kept = (new_w.narrow(1, 0, cols)? - old_w)?.abs()?.max_all()?;
+        assert_eq!(kept.to_scalar::<f32>()?, 0.0);
+        let added = new_w.narrow(1, cols, cols / 3)?.abs()?.max_all()?;
+        assert_eq!(added.to_scalar::<f32>()?, 0.0);
+        drop(data);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -36,11 +36,29 @@ pub struct UNetConfig {
     /// cross-attention. Absent in older configs: false.
     #[serde(default)]
     pub global_condition: bool,
+    /// When set, the model also takes the lever arm of the object's centre
+    /// of mass about the closing axis, as `r / lever_arm_scale_mm` through
+    /// an MLP (or a learned "unknown" vector), on the global path only: it
+    /// scales how hard the grasp must squeeze (the rotational slip
+    /// condition), a whole-image property the global path carries, and
+    /// keeping it out of cross-attention lets it be added to trained
+    /// weights without changing their function. Absent in older configs
+    /// (none). Requires `global_condition`.
+    #[serde(default)]
+    pub lever_arm_scale_mm: Option<f64>,
 }
 
 /// Variable prefix of the global condition path: the variables a U-Net
 /// trained without it lacks.
 pub const GLOBAL_CONDITION_VARS: &str = "cond_proj.";
+
+/// Variable prefix of the lever-arm embedder: the variables a U-Net trained
+/// without it lacks.
+pub const LEVER_ARM_VARS: &str = "embedder.lever.";
+
+/// The global path's weight, whose input widens by one token when the
+/// lever arm is added to trained weights.
+pub const GLOBAL_CONDITION_WEIGHT: &str = "cond_proj.weight";
 
 /// The label every texture outside the vocabulary maps to.
 pub const UNKNOWN_TEXTURE: &str = "<unk>";
@@ -64,6 +82,7 @@ impl UNetConfig {
             textures: vocab,
             command_scale_mm: 100.0,
             global_condition: true,
+            lever_arm_scale_mm: Some(10.0),
         }
     }
 
@@ -87,6 +106,27 @@ pub struct Condition {
     /// `[B]` f32 gripper commands in mm, with `[B]` f32 presence flags
     /// (1 present, 0 absent: the learned "no command" token is used).
     pub command: Option<(Tensor, Tensor)>,
+    /// `[B]` f32 lever arms in mm with `[B]` f32 presence flags, as
+    /// `command`; ignored by a model without the lever-arm input, and
+    /// `None` means absent for every sample.
+    pub lever_arm: Option<(Tensor, Tensor)>,
+}
+
+impl Condition {
+    /// `[B]` values and `[B]` presence flags of an optional scalar input
+    /// (absent values read as 0 and flag 0). O(B).
+    pub fn optional(values: &[Option<f32>], device: &Device) -> Result<(Tensor, Tensor)> {
+        let b = values.len();
+        let x: Vec<f32> = values.iter().map(|v| v.unwrap_or(0.0)).collect();
+        let p: Vec<f32> = values
+            .iter()
+            .map(|v| f32::from(u8::from(v.is_some())))
+            .collect();
+        Ok((
+            Tensor::from_vec(x, b, device)?,
+            Tensor::from_vec(p, b, device)?,
+        ))
+    }
 }
 
 /// Turns (M, T, u_c) into context tokens: mass through log1p and a 2-layer
@@ -101,11 +141,60 @@ pub struct ConditionEmbedder {
     cmd2: Linear,
     no_command: Tensor,
     command_scale_mm: f64,
+    lever: Option<ScalarEmbedder>,
+}
+
+/// A scalar through `x / scale` and a 2-layer MLP, or a learned vector
+/// where the scalar is absent.
+#[derive(Debug, Clone)]
+struct ScalarEmbedder {
+    l1: Linear,
+    l2: Linear,
+    absent: Tensor,
+    scale: f64,
+}
+
+impl ScalarEmbedder {
+    fn new(vb: VarBuilder, d: usize, scale: f64) -> Result<Self> {
+        Ok(Self {
+            l1: linear(1, d, vb.pp("l1"))?,
+            l2: linear(d, d, vb.pp("l2"))?,
+            absent: vb.get_with_hints(
+                (1, d),
+                "absent",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            )?,
+            scale,
+        })
+    }
+
+    /// `[B, d]`.
+    fn forward(&self, b: usize, value: Option<&(Tensor, Tensor)>) -> Result<Tensor> {
+        let absent = self.absent.broadcast_as((b, self.absent.dim(1)?))?;
+        match value {
+            Some((x, present)) => {
+                let x = (x.to_dtype(DType::F32)? / self.scale)?.unsqueeze(1)?;
+                let e = self.l2.forward(&silu(&self.l1.forward(&x)?)?)?;
+                let p = present.to_dtype(DType::F32)?.unsqueeze(1)?;
+                e.broadcast_mul(&p)? + absent.broadcast_mul(&(1.0 - p)?)?
+            }
+            None => absent.contiguous(),
+        }
+    }
 }
 
 impl ConditionEmbedder {
-    /// Tokens per sample: mass, texture, command.
-    pub const TOKENS: usize = 3;
+    /// Tokens the U-Net attends to: mass, texture, command.
+    pub const ATTENTION_TOKENS: usize = 3;
+
+    /// Tokens per sample: the attention tokens, then the lever arm when the
+    /// model takes it.
+    pub fn tokens(&self) -> usize {
+        Self::ATTENTION_TOKENS + usize::from(self.lever.is_some())
+    }
 
     /// Variables under `vb`.
     pub fn new(vb: VarBuilder, cfg: &UNetConfig) -> Result<Self> {
@@ -133,10 +222,14 @@ impl ConditionEmbedder {
                 },
             )?,
             command_scale_mm: cfg.command_scale_mm,
+            lever: cfg
+                .lever_arm_scale_mm
+                .map(|scale| ScalarEmbedder::new(vb.pp("lever"), d, scale))
+                .transpose()?,
         })
     }
 
-    /// `[B, 3, context_dim]` tokens.
+    /// `[B, tokens(), context_dim]` tokens.
     pub fn forward(&self, c: &Condition) -> Result<Tensor> {
         let b = c.mass_g.dim(0)?;
         let m = (c.mass_g.to_dtype(DType::F32)? + 1.0)?
@@ -154,7 +247,13 @@ impl ConditionEmbedder {
             }
             None => absent.contiguous()?,
         };
-        Tensor::stack(&[e_m, e_t, e_u], 1)
+        match &self.lever {
+            Some(lever) => {
+                let e_r = lever.forward(b, c.lever_arm.as_ref())?;
+                Tensor::stack(&[e_m, e_t, e_u, e_r], 1)
+            }
+            None => Tensor::stack(&[e_m, e_t, e_u], 1),
+        }
     }
 }
 
@@ -236,11 +335,15 @@ impl UNet {
                 ups.push(Upsample::new(vbl.pp("up"), c)?);
             }
         }
+        if config.lever_arm_scale_mm.is_some() && !config.global_condition {
+            candle_core::bail!("the lever-arm input needs the global condition path");
+        }
+        let embedder = ConditionEmbedder::new(vb.pp("embedder"), &config)?;
         // Zero-initialised, so adding the path to trained weights starts
         // from the same function.
         let cond_proj = if config.global_condition {
             let vbc = vb.pp(GLOBAL_CONDITION_VARS.trim_end_matches('.'));
-            let n_tokens = ConditionEmbedder::TOKENS;
+            let n_tokens = embedder.tokens();
             Some(Linear::new(
                 vbc.get_with_hints(
                     (temb, n_tokens * ctx),
@@ -266,7 +369,7 @@ impl UNet {
             ups,
             norm_out: group_norm_silu(c, vb.pp("norm_out"))?,
             conv_out: Conv2d::new(vb.pp("conv_out"), c, config.latent_channels, 3, SAME, true)?,
-            embedder: ConditionEmbedder::new(vb.pp("embedder"), &config)?,
+            embedder,
             config,
         })
     }
@@ -288,6 +391,12 @@ impl UNet {
         if let Some(proj) = &self.cond_proj {
             temb = (temb + proj.forward(&ctx.flatten_from(1)?)?)?;
         }
+        let ctx = &if ctx.dim(1)? > ConditionEmbedder::ATTENTION_TOKENS {
+            ctx.narrow(1, 0, ConditionEmbedder::ATTENTION_TOKENS)?
+                .contiguous()?
+        } else {
+            ctx.clone()
+        };
         let x = Tensor::cat(&[z_t, z_in, z_cdp], 1)?;
         let mut h = self.conv_in.forward(&x)?;
         let mut skips = Vec::new();

@@ -11,7 +11,7 @@ use phytac_models::phy_ldm::{
     save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm,
     CONFIG_FILE, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
-use phytac_models::unet::{Condition, UNet, UNetConfig};
+use phytac_models::unet::{Condition, UNet, UNetConfig, GLOBAL_CONDITION_WEIGHT, LEVER_ARM_VARS};
 use phytac_models::vae::{Vae, VaeConfig};
 use phytac_models::RgbImage;
 
@@ -216,7 +216,19 @@ fn every_unet_variable_gets_a_gradient() -> candle_core::Result<()> {
             Tensor::new(&[80.0f32, 60.0, 70.0, 75.0], &dev)?,
             Tensor::new(&[1.0f32, 0.0, 1.0, 0.0], &dev)?,
         )),
+        lever_arm: Some(Condition::optional(
+            &[Some(0.0), None, Some(4.5), Some(12.0)],
+            &dev,
+        )?),
     };
+    // The global path starts at zero (so it can be added to trained
+    // weights); the lever arm reaches the output only through it, so it
+    // trains once the projection has moved off zero, as after one step.
+    for (name, var) in varmap.data().lock().expect("varmap lock").iter() {
+        if name == GLOBAL_CONDITION_WEIGHT {
+            var.set(&Tensor::randn(0f32, 0.05, var.shape(), &dev)?)?;
+        }
+    }
     let ctx = unet.embedder.forward(&cond)?;
     let t = Tensor::new(&[10f32, 500.0, 999.0, 0.0], &dev)?;
     let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
@@ -243,11 +255,12 @@ fn a_fresh_global_condition_path_leaves_the_unet_unchanged() -> candle_core::Res
         .lock()
         .expect("varmap lock")
         .iter()
-        .filter(|(k, _)| !k.starts_with("cond_proj."))
+        .filter(|(k, _)| !k.starts_with("cond_proj.") && !k.starts_with(LEVER_ARM_VARS))
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
     let without_cfg = UNetConfig {
         global_condition: false,
+        lever_arm_scale_mm: None,
         ..small_unet_config()
     };
     let without = UNet::new(
@@ -261,6 +274,7 @@ fn a_fresh_global_condition_path_leaves_the_unet_unchanged() -> candle_core::Res
         mass_g: Tensor::new(&[16.7f32, 300.0], &dev)?,
         texture: Tensor::new(&[1u32, 2], &dev)?,
         command: None,
+        lever_arm: None,
     };
     let t = Tensor::new(&[10f32, 700.0], &dev)?;
     let ctx = with.embedder.forward(&cond)?;
@@ -366,6 +380,7 @@ fn weights_round_trip_and_batching_does_not_change_a_goal() {
         mass_g: 20.0,
         texture: "PLA".into(),
         command_mm: None,
+        lever_arm_mm: None,
         seed,
         samples: 1,
     };
@@ -403,6 +418,7 @@ fn averaging_draws_divides_the_spread_of_goals_by_their_number() {
         mass_g: 20.0,
         texture: "PLA".into(),
         command_mm: None,
+        lever_arm_mm: None,
         seed,
         samples,
     };

@@ -27,6 +27,8 @@ fn reads_both_trials_with_their_frames_and_labels() {
     );
     assert!((t1.mass_g - 16.7).abs() < 1e-12);
     assert_eq!(t1.texture, "PLA");
+    // The real sample records no grasp pose, so no lever arm.
+    assert!(ds.trials.iter().all(|t| t.lever_arm_mm.is_none()));
     // Frame counts as listed in the sample: 156 and 170, one log row each.
     assert_eq!(t1.fingers.len(), 2);
     assert_eq!(t1.fingers[0].frames.len(), 156);

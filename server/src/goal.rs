@@ -299,6 +299,7 @@ mod tests {
             mass_g: 50.0,
             texture: String::new(),
             command_mm: None,
+            lever_arm_mm: None,
             seed: 0,
             samples,
         };

@@ -113,6 +113,7 @@ pub fn model_info(model: &PhyLdm, control: Option<&ControlModel>) -> pb::ModelIn
         control_latent: control
             .map(|_| LATENT_NAMES.iter().map(|n| n.to_string()).collect())
             .unwrap_or_default(),
+        takes_lever_arm: c.unet.lever_arm_scale_mm.is_some(),
         ..Default::default()
     }
 }

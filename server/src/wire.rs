@@ -4,6 +4,7 @@
 //! checks live in the constructors this module calls.
 
 use nalgebra::{Point3, Vector3};
+use phytac_models::dataset::MAX_LEVER_ARM_MM;
 use phytac_models::phy_ldm::GoalInput;
 use phytac_models::RgbImage;
 use phytac_proto::v1 as pb;
@@ -263,6 +264,7 @@ pub fn ranked_to_pb(r: &RankedCandidate) -> pb::RankedGrasp {
         left: Some(finger_to_pb(&r.fingers[0])),
         right: Some(finger_to_pb(&r.fingers[1])),
         in_contact: r.in_contact,
+        lever_arm_mm: finite(r.lever_arm_mm),
     }
 }
 
@@ -499,6 +501,13 @@ pub fn goal_request(
             )));
         }
     }
+    if let Some(r) = req.lever_arm_mm {
+        if !(r.is_finite() && (0.0..=MAX_LEVER_ARM_MM).contains(&r)) {
+            return Err(Status::invalid_argument(format!(
+                "lever_arm_mm: {r} (must be finite and in [0, {MAX_LEVER_ARM_MM}] mm)"
+            )));
+        }
+    }
     if req.texture.len() > 256 {
         return Err(Status::invalid_argument(format!(
             "texture: {} bytes (at most 256)",
@@ -527,6 +536,7 @@ pub fn goal_request(
             mass_g: req.mass_g as f32,
             texture: req.texture.trim().to_string(),
             command_mm: req.command_mm.map(|c| c as f32),
+            lever_arm_mm: req.lever_arm_mm.map(|r| r as f32),
             seed: req.seed,
             samples: samples as usize,
         },

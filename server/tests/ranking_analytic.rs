@@ -359,3 +359,56 @@ fn a_candidate_that_misses_the_object_is_ranked_last() {
     assert_eq!(ranked[0].index, 1);
     assert!(!ranked[1].in_contact);
 }
+
+#[test]
+fn the_lever_arm_is_the_centroids_horizontal_offset_across_the_closing_axis() {
+    // A 40 × 30 × 60 mm box centred at the origin: its surface sample's
+    // centroid is the origin (each face has its mirror image). Gravity
+    // along −z pulls the centroid about the line through the grasp centre
+    // along the closing axis with the arm of its offset along the
+    // horizontal direction perpendicular to that axis: for closing along
+    // x, a centre offset by (dx, dy, dz) has the arm |dy| (dx lies on the
+    // axis, dz along gravity); rotated by θ about z, the arm is
+    // |−dx·sin θ + dy·cos θ|.
+    let (pts, nrm) = box_cloud(20.0, 15.0, 30.0, 1.0);
+    let cloud = SurfaceCloud::new(pts, Some(nrm)).expect("valid cloud");
+    let theta = 30f64.to_radians();
+    let (dx, dy, dz) = (2.0, -4.0, 7.0);
+    let candidates = [
+        Grasp::new(
+            Point3::new(dx, dy, dz),
+            Vector3::x(),
+            Vector3::z(),
+            50.0,
+            0.9,
+        ),
+        Grasp::new(
+            Point3::new(dx, dy, dz),
+            Vector3::new(theta.cos(), theta.sin(), 0.0),
+            Vector3::z(),
+            50.0,
+            0.8,
+        ),
+        // A vertical closing axis: gravity has no torque about it.
+        Grasp::new(
+            Point3::new(dx, dy, 0.0),
+            Vector3::z(),
+            Vector3::x(),
+            70.0,
+            0.7,
+        ),
+    ]
+    .map(|g| g.expect("valid grasp"));
+    let expected = [dy.abs(), (-dx * theta.sin() + dy * theta.cos()).abs(), 0.0];
+    let ranked = rank(&cloud, &candidates, &RankParams::default()).expect("ranks");
+    assert_eq!(ranked.len(), 3);
+    for r in &ranked {
+        let want = expected[r.index];
+        assert!(
+            (r.lever_arm_mm - want).abs() < 1e-9,
+            "candidate {}: lever arm {} mm, expected {want} mm",
+            r.index,
+            r.lever_arm_mm
+        );
+    }
+}

@@ -266,6 +266,17 @@ fn write_trial(
     }
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     write(&dir.join("gripper_log.csv"), log.as_bytes())?;
+    // What the planner knows of gravity's torque: the planned pose about
+    // the surface sample's centroid, as RankGrasps computes it from a
+    // cloud (not the true centre of mass in truth.json).
+    let lever = result
+        .plan
+        .planned
+        .gravity_lever_arm(&scene.cloud.centroid());
+    write(
+        &dir.join(phytac_models::dataset::LEVER_ARM_FILE),
+        format!("{lever:.3}\n").as_bytes(),
+    )?;
 
     // Contact-depth images from the planned pose, by the server's own patch
     // code on the object's surface sample: what RankGrasps would hand the

@@ -39,14 +39,7 @@ impl Load {
     /// The lever arm of `com` about the line through `center` along the
     /// (horizontal) `closing` axis: the horizontal offset perpendicular to it.
     pub fn lever_arm(com: &Point3<f64>, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
-        let v = com - center;
-        let side = Vector3::z().cross(closing);
-        let len = side.norm();
-        if len < 1e-9 {
-            // A vertical closing axis: gravity has no torque about it.
-            return 0.0;
-        }
-        (v.dot(&side) / len).abs()
+        phytac_server::ranking::grasp::gravity_lever_arm(com, center, closing)
     }
 }
 

@@ -202,6 +202,10 @@ enum Command {
         /// to a U-Net trained without it.
         #[arg(long, requires = "init")]
         add_global_condition: bool,
+        /// With --init: add the lever-arm input (on the global path, its
+        /// new weights zero) to a U-Net trained without it.
+        #[arg(long, requires = "init")]
+        add_lever_arm: bool,
         /// Folder of the servo's E_p, to report after training how the
         /// goals read through it (see `eval --control`).
         #[arg(long)]
@@ -262,6 +266,10 @@ enum Command {
         texture: String,
         #[arg(long)]
         command_mm: Option<f32>,
+        /// Lever arm of the centre of mass about the closing axis, mm
+        /// (RankGrasps' `lever_arm_mm`); unset means unknown.
+        #[arg(long)]
+        lever_arm_mm: Option<f32>,
         #[arg(long, default_value_t = DEFAULT_DDIM_STEPS as usize)]
         steps: usize,
         /// Draws averaged into the goal.
@@ -488,6 +496,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             target,
             first_pair_fraction,
             add_global_condition,
+            add_lever_arm,
             control,
         } => {
             let t_all = Instant::now();
@@ -596,7 +605,12 @@ fn dispatch(cli: Cli) -> Result<()> {
                     ..UNetConfig::with_textures(&train.textures())
                 },
                 |c| UNetConfig {
-                    global_condition: c.unet.global_condition || add_global_condition,
+                    global_condition: c.unet.global_condition
+                        || add_global_condition
+                        || add_lever_arm,
+                    lever_arm_scale_mm: c.unet.lever_arm_scale_mm.or(add_lever_arm
+                        .then_some(UNetConfig::with_textures(&[]).lever_arm_scale_mm)
+                        .flatten()),
                     ..c.unet.clone()
                 },
             );
@@ -718,6 +732,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             mass_g,
             texture,
             command_mm,
+            lever_arm_mm,
             steps,
             samples,
             seed,
@@ -734,6 +749,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 mass_g,
                 texture,
                 command_mm,
+                lever_arm_mm,
                 seed,
                 samples: samples as usize,
             };

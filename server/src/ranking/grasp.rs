@@ -91,6 +91,15 @@ impl Grasp {
             z,
         }
     }
+    /// Horizontal lever arm, mm, of `com` about the line through the grasp
+    /// centre along the closing axis, gravity along −z of the frame the
+    /// pose is given in: the arm of gravity's torque that the patches'
+    /// friction moment must resist (DESIGN §5's rotational condition), so
+    /// the slip force grows with it. 0 for a vertical closing axis
+    /// (gravity has no torque about it). O(1).
+    pub fn gravity_lever_arm(&self, com: &Point3<f64>) -> f64 {
+        gravity_lever_arm(com, &self.center, &self.closing)
+    }
 }
 
 fn unit_axis(v: Vector3<f64>, field: &str) -> Result<Unit<Vector3<f64>>, RankError> {
@@ -175,6 +184,18 @@ impl Pad {
         }
         Ok(Self { width, height })
     }
+}
+
+/// The lever arm of [`Grasp::gravity_lever_arm`] for a centre and a closing
+/// axis of any length: the horizontal offset of `com` from `center`
+/// perpendicular to `closing`. O(1).
+pub fn gravity_lever_arm(com: &Point3<f64>, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
+    let side = Vector3::z().cross(closing);
+    let len = side.norm();
+    if len < 1e-9 {
+        return 0.0;
+    }
+    ((com - center).dot(&side) / len).abs()
 }
 
 #[cfg(test)]

@@ -133,6 +133,12 @@ pub struct RankedCandidate {
     pub fingers: [FingerPatch; 2],
     /// Both fingers touch at least [`patch::MIN_PATCH_POINTS`] points.
     pub in_contact: bool,
+    /// Lever arm of the cloud's centroid (the estimate of the centre of
+    /// mass a robot without an object model has) about the closing axis,
+    /// gravity along −z: [`Grasp::gravity_lever_arm`], mm. The goal model
+    /// takes it, because the rotational slip condition makes the force a
+    /// grasp needs grow with it.
+    pub lever_arm_mm: f64,
 }
 
 /// Everything [`rank`] needs besides the geometry.
@@ -175,6 +181,7 @@ pub fn rank(
         }
         Some(n) => n,
     };
+    let centroid = cloud.centroid();
     let mut order: Vec<usize> = (0..candidates.len()).collect();
     // Stable: equal scores keep the caller's order.
     order.sort_by(|&a, &b| candidates[b].score.total_cmp(&candidates[a].score));
@@ -205,6 +212,7 @@ pub fn rank(
             normalized: Terms::default(),
             fingers,
             in_contact,
+            lever_arm_mm: grasp.gravity_lever_arm(&centroid),
         }
     };
     let mut ranked = parallel_map(&order, score_one);

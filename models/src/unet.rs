@@ -137,15 +137,13 @@ pub struct ConditionEmbedder {
     mass1: Linear,
     mass2: Linear,
     texture: Embedding,
-    cmd1: Linear,
-    cmd2: Linear,
-    no_command: Tensor,
-    command_scale_mm: f64,
+    command: ScalarEmbedder,
     lever: Option<ScalarEmbedder>,
 }
 
 /// A scalar through `x / scale` and a 2-layer MLP, or a learned vector
-/// where the scalar is absent.
+/// where the scalar is absent. Its variables are `names` = [first layer,
+/// second layer, absent vector] under the builder it is given.
 #[derive(Debug, Clone)]
 struct ScalarEmbedder {
     l1: Linear,
@@ -155,13 +153,13 @@ struct ScalarEmbedder {
 }
 
 impl ScalarEmbedder {
-    fn new(vb: VarBuilder, d: usize, scale: f64) -> Result<Self> {
+    fn new(vb: VarBuilder, d: usize, scale: f64, names: [&str; 3]) -> Result<Self> {
         Ok(Self {
-            l1: linear(1, d, vb.pp("l1"))?,
-            l2: linear(d, d, vb.pp("l2"))?,
+            l1: linear(1, d, vb.pp(names[0]))?,
+            l2: linear(d, d, vb.pp(names[1]))?,
             absent: vb.get_with_hints(
                 (1, d),
-                "absent",
+                names[2],
                 candle_nn::Init::Randn {
                     mean: 0.0,
                     stdev: 1.0,
@@ -211,20 +209,15 @@ impl ConditionEmbedder {
             mass1: linear(1, d, vb.pp("mass1"))?,
             mass2: linear(d, d, vb.pp("mass2"))?,
             texture: Embedding::new(texture, d),
-            cmd1: linear(1, d, vb.pp("cmd1"))?,
-            cmd2: linear(d, d, vb.pp("cmd2"))?,
-            no_command: vb.get_with_hints(
-                (1, d),
-                "no_command",
-                candle_nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
+            command: ScalarEmbedder::new(
+                vb.clone(),
+                d,
+                cfg.command_scale_mm,
+                ["cmd1", "cmd2", "no_command"],
             )?,
-            command_scale_mm: cfg.command_scale_mm,
             lever: cfg
                 .lever_arm_scale_mm
-                .map(|scale| ScalarEmbedder::new(vb.pp("lever"), d, scale))
+                .map(|scale| ScalarEmbedder::new(vb.pp("lever"), d, scale, ["l1", "l2", "absent"]))
                 .transpose()?,
         })
     }
@@ -237,16 +230,7 @@ impl ConditionEmbedder {
             .unsqueeze(1)?;
         let e_m = self.mass2.forward(&silu(&self.mass1.forward(&m)?)?)?;
         let e_t = self.texture.forward(&c.texture)?;
-        let absent = self.no_command.broadcast_as((b, self.no_command.dim(1)?))?;
-        let e_u = match &c.command {
-            Some((u, present)) => {
-                let u = (u.to_dtype(DType::F32)? / self.command_scale_mm)?.unsqueeze(1)?;
-                let e = self.cmd2.forward(&silu(&self.cmd1.forward(&u)?)?)?;
-                let p = present.to_dtype(DType::F32)?.unsqueeze(1)?;
-                (e.broadcast_mul(&p)? + absent.broadcast_mul(&(1.0 - p)?)?)?
-            }
-            None => absent.contiguous()?,
-        };
+        let e_u = self.command.forward(b, c.command.as_ref())?;
         match &self.lever {
             Some(lever) => {
                 let e_r = lever.forward(b, c.lever_arm.as_ref())?;

@@ -146,6 +146,10 @@ struct GoalArgs {
     /// Material label (unknown labels map to <unk>).
     #[arg(long, default_value = "")]
     texture: String,
+    /// Lever arm of the centre of mass about the closing axis, mm
+    /// (RankGrasps' `lever_arm_mm`); unset means unknown.
+    #[arg(long)]
+    lever_arm_mm: Option<f64>,
     /// DDIM steps.
     #[arg(long, default_value_t = 10)]
     steps: u32,
@@ -348,6 +352,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 contact_depth: encoded(read(&args.depth)?),
                 mass_g: args.mass_g,
                 texture: args.texture,
+                lever_arm_mm: args.lever_arm_mm,
                 ddim_steps: Some(args.steps),
                 samples: args.samples,
                 seed: args.seed,

@@ -34,8 +34,8 @@ pub fn format_table(resp: &pb::RankGraspsResponse) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:>4} {:>5} {:>6} {:>7} {:>7} {:>9} {:>7} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6}  centre (mm) / closing axis",
-        "rank", "cand", "S", "W_p", "F", "Srough mm", "C_N", "U_C", "Sr~", "CN~", "UC~", "ptsL", "ptsR"
+        "{:>4} {:>5} {:>6} {:>7} {:>7} {:>9} {:>7} {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>8}  centre (mm) / closing axis",
+        "rank", "cand", "S", "W_p", "F", "Srough mm", "C_N", "U_C", "Sr~", "CN~", "UC~", "ptsL", "ptsR", "lever mm"
     );
     for (i, r) in resp.ranked.iter().enumerate() {
         let c = r.candidate.unwrap_or_default();
@@ -46,7 +46,7 @@ pub fn format_table(resp: &pb::RankGraspsResponse) -> String {
         let pts = |f: &Option<pb::FingerContact>| f.as_ref().map_or(0, |f| f.num_points);
         let _ = writeln!(
             out,
-            "{:>4} {:>5} {:>6.3} {:>7} {:>7} {:>9.4} {:>7.4} {:>8.5} {:>6.3} {:>6.3} {:>6.3} {:>6} {:>6}  {} / {}",
+            "{:>4} {:>5} {:>6.3} {:>7} {:>7} {:>9.4} {:>7.4} {:>8.5} {:>6.3} {:>6.3} {:>6.3} {:>6} {:>6} {:>8.2}  {} / {}",
             i + 1,
             r.candidate_index,
             c.score,
@@ -60,6 +60,7 @@ pub fn format_table(resp: &pb::RankGraspsResponse) -> String {
             r.u_c_norm,
             pts(&r.left),
             pts(&r.right),
+            r.lever_arm_mm,
             v(c.center),
             v(c.closing_axis),
         );

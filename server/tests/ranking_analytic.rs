@@ -369,10 +369,13 @@ fn the_lever_arm_is_the_centroids_horizontal_offset_across_the_closing_axis() {
     // horizontal direction perpendicular to that axis: for closing along
     // x, a centre offset by (dx, dy, dz) has the arm |dy| (dx lies on the
     // axis, dz along gravity); rotated by θ about z, the arm is
-    // |−dx·sin θ + dy·cos θ|.
+    // |−dx·sin θ + dy·cos θ|. Gravity's torque about a unit axis â is
+    // M·g·r·(ẑ × â), so an axis tilted by φ out of the horizontal, â =
+    // (cos φ, 0, sin φ), has ẑ × â = (0, cos φ, 0) and the arm |dy|·cos φ.
     let (pts, nrm) = box_cloud(20.0, 15.0, 30.0, 1.0);
     let cloud = SurfaceCloud::new(pts, Some(nrm)).expect("valid cloud");
     let theta = 30f64.to_radians();
+    let phi = 50f64.to_radians();
     let (dx, dy, dz) = (2.0, -4.0, 7.0);
     let candidates = [
         Grasp::new(
@@ -397,11 +400,23 @@ fn the_lever_arm_is_the_centroids_horizontal_offset_across_the_closing_axis() {
             70.0,
             0.7,
         ),
+        Grasp::new(
+            Point3::new(dx, dy, dz),
+            Vector3::new(phi.cos(), 0.0, phi.sin()),
+            Vector3::new(-phi.sin(), 0.0, phi.cos()),
+            60.0,
+            0.6,
+        ),
     ]
     .map(|g| g.expect("valid grasp"));
-    let expected = [dy.abs(), (-dx * theta.sin() + dy * theta.cos()).abs(), 0.0];
+    let expected = [
+        dy.abs(),
+        (-dx * theta.sin() + dy * theta.cos()).abs(),
+        0.0,
+        dy.abs() * phi.cos(),
+    ];
     let ranked = rank(&cloud, &candidates, &RankParams::default()).expect("ranks");
-    assert_eq!(ranked.len(), 3);
+    assert_eq!(ranked.len(), 4);
     for r in &ranked {
         let want = expected[r.index];
         assert!(

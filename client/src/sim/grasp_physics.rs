@@ -36,8 +36,9 @@ pub struct Load {
 }
 
 impl Load {
-    /// The lever arm of `com` about the line through `center` along the
-    /// (horizontal) `closing` axis: the horizontal offset perpendicular to it.
+    /// The lever arm of gravity's torque on `com` about the line through
+    /// `center` along `closing`: for the simulator's horizontal closing
+    /// axes, the horizontal offset perpendicular to it.
     pub fn lever_arm(com: &Point3<f64>, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
         phytac_server::ranking::grasp::gravity_lever_arm(com, center, closing)
     }

@@ -91,12 +91,14 @@ impl Grasp {
             z,
         }
     }
-    /// Horizontal lever arm, mm, of `com` about the line through the grasp
-    /// centre along the closing axis, gravity along −z of the frame the
-    /// pose is given in: the arm of gravity's torque that the patches'
-    /// friction moment must resist (DESIGN §5's rotational condition), so
-    /// the slip force grows with it. 0 for a vertical closing axis
-    /// (gravity has no torque about it). O(1).
+
+    /// Lever arm, mm, of gravity's torque on `com` about the line through
+    /// the grasp centre along the closing axis, gravity along −z of the
+    /// frame the pose is given in: the torque the patches' friction moment
+    /// must resist (DESIGN §5's rotational condition) is M·g times it, so
+    /// the slip force grows with it. For a horizontal axis it is the
+    /// horizontal offset of `com` across the axis; it shrinks with the
+    /// axis' tilt as cos(tilt) and is 0 for a vertical one. O(1).
     pub fn gravity_lever_arm(&self, com: &Point3<f64>) -> f64 {
         gravity_lever_arm(com, &self.center, &self.closing)
     }
@@ -187,15 +189,15 @@ impl Pad {
 }
 
 /// The lever arm of [`Grasp::gravity_lever_arm`] for a centre and a closing
-/// axis of any length: the horizontal offset of `com` from `center`
-/// perpendicular to `closing`. O(1).
+/// axis of any non-zero length: |(com − center)·(ẑ × â)| for the unit axis
+/// â, since gravity's torque about the axis is (r × (−M·g·ẑ))·â =
+/// M·g·r·(ẑ × â). 0 for a zero axis. O(1).
 pub fn gravity_lever_arm(com: &Point3<f64>, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
-    let side = Vector3::z().cross(closing);
-    let len = side.norm();
-    if len < 1e-9 {
+    let len = closing.norm();
+    if len == 0.0 || !len.is_finite() {
         return 0.0;
     }
-    ((com - center).dot(&side) / len).abs()
+    (com - center).dot(&Vector3::z().cross(closing)).abs() / len
 }
 
 #[cfg(test)]

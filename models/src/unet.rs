@@ -322,6 +322,14 @@ impl UNet {
         if config.lever_arm_scale_mm.is_some() && !config.global_condition {
             candle_core::bail!("the lever-arm input needs the global condition path");
         }
+        for (name, scale) in [
+            ("command_scale_mm", Some(config.command_scale_mm)),
+            ("lever_arm_scale_mm", config.lever_arm_scale_mm),
+        ] {
+            if let Some(s) = scale.filter(|s| !(s.is_finite() && *s > 0.0)) {
+                candle_core::bail!("{name} must be finite and positive, got {s}");
+            }
+        }
         let embedder = ConditionEmbedder::new(vb.pp("embedder"), &config)?;
         // Zero-initialised, so adding the path to trained weights starts
         // from the same function.

@@ -605,3 +605,44 @@ fn resize_averages_areas_and_keeps_constants() {
     let s = r.resize(32, 56).expect("resize");
     assert!((mean(&s.data) - mean(&r.data)).abs() < 0.6);
 }
+
+/// A config whose input scales would divide by zero, or a lever arm without
+/// the global path it enters by, is refused at construction, naming why.
+#[test]
+fn unusable_condition_configs_are_refused() {
+    let dev = Device::Cpu;
+    let build = |c: UNetConfig| {
+        let varmap = VarMap::new();
+        UNet::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), c).map(|_| ())
+    };
+    let bad = [
+        (
+            UNetConfig {
+                lever_arm_scale_mm: Some(0.0),
+                ..small_unet_config()
+            },
+            "lever_arm_scale_mm",
+        ),
+        (
+            UNetConfig {
+                command_scale_mm: f64::NAN,
+                ..small_unet_config()
+            },
+            "command_scale_mm",
+        ),
+        (
+            UNetConfig {
+                global_condition: false,
+                ..small_unet_config()
+            },
+            "global condition",
+        ),
+    ];
+    for (config, what) in bad {
+        match build(config) {
+            Err(e) => assert!(e.to_string().contains(what), "{what}: {e}"),
+            Ok(()) => panic!("{what}: accepted"),
+        }
+    }
+    assert!(build(small_unet_config()).is_ok());
+}

@@ -22,9 +22,10 @@ use std::{
     path::{Path, PathBuf},
 };
 
-/// Optional per-trial file: the planner's estimate of the horizontal lever
-/// arm of the object's centre of mass about the closing axis, mm (one
-/// number). The simulator writes it; the real sample has none.
+/// Optional per-trial file: the planner's estimate of the lever arm of
+/// gravity's torque on the object's centre of mass about the closing axis,
+/// mm (one number; RankGrasps' `lever_arm_mm`). The simulator writes it;
+/// the real sample has none.
 pub const LEVER_ARM_FILE: &str = "lever_arm.txt";
 
 /// Largest lever arm a data set or a request may give, mm.

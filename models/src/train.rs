@@ -669,11 +669,7 @@ mod tests {
     #[test]
     fn init_tolerates_only_the_new_paths_variables() -> Result<(), ModelError> {
         let dev = Device::Cpu;
-        let dir = std::env::temp_dir().join(format!("phytac-init-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
-            path: dir.clone(),
-            source,
-        })?;
+        let dir = test_dir("init")?;
         let file = dir.join("init.safetensors");
         let old: HashMap<String, Tensor> = [(
             "a.weight".to_string(),
@@ -698,6 +694,16 @@ mod tests {
         Ok(())
     }
 
+    /// A fresh per-process temporary folder for one test.
+    fn test_dir(tag: &str) -> Result<std::path::PathBuf, ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        Ok(dir)
+    }
+
     /// Trained weights without the lever arm, loaded into a U-Net that
     /// takes it (the new embedder fresh, the global path's weight widened
     /// by zero columns), compute exactly what they did, whatever lever arm
@@ -706,11 +712,7 @@ mod tests {
     fn adding_the_lever_arm_to_trained_weights_keeps_their_function() -> Result<(), ModelError> {
         use crate::unet::{Condition, UNet, UNetConfig};
         let dev = Device::Cpu;
-        let dir = std::env::temp_dir().join(format!("phytac-lever-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
-            path: dir.clone(),
-            source,
-        })?;
+        let dir = test_dir("lever")?;
         let mut cfg = UNetConfig::with_textures(&["PLA".into()]);
         cfg.latent_channels = 4;
         cfg.channels = vec![8, 16];

@@ -15,8 +15,6 @@
 //!   budget) would demand somewhat more force off-centre.
 //! - **damage**: `F_n ≥ F_damage`.
 
-use nalgebra::{Point3, Vector3};
-
 use super::contact::GraspContact;
 
 /// Standard gravity, m/s².
@@ -33,15 +31,6 @@ pub struct Load {
     pub lever_arm: f64,
     /// Normal force that damages the object, N.
     pub damage_force: f64,
-}
-
-impl Load {
-    /// The lever arm of gravity's torque on `com` about the line through
-    /// `center` along `closing`: for the simulator's horizontal closing
-    /// axes, the horizontal offset perpendicular to it.
-    pub fn lever_arm(com: &Point3<f64>, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
-        phytac_server::ranking::grasp::gravity_lever_arm(com, center, closing)
-    }
 }
 
 /// The stability verdict at one closure.

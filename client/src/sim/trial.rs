@@ -107,7 +107,7 @@ impl Scene {
         Load {
             mass_kg: self.spec.mass_g / 1000.0,
             friction,
-            lever_arm: Load::lever_arm(&self.spec.center_of_mass, &grasp.center, &grasp.closing),
+            lever_arm: grasp.gravity_lever_arm(&self.spec.center_of_mass),
             damage_force: self.spec.damage_force,
         }
     }

@@ -244,15 +244,15 @@ impl Checkpoint {
 /// columns than the file's (an input added to a trained layer): the file's
 /// columns come first and the new ones are zero, so the layer computes what
 /// it did. Any other absent name, or a shape mismatch, is an error naming
-/// the file.
+/// the file. Returns the names of the variables the file lacked.
 fn load_init(
     varmap: &mut VarMap,
     init: Option<&Path>,
     new_prefixes: &[&str],
     widened: &[&str],
-) -> Result<(), ModelError> {
+) -> Result<Vec<String>, ModelError> {
     let Some(path) = init else {
-        return Ok(());
+        return Ok(Vec::new());
     };
     let mismatch = |message: String| ModelError::Mismatch {
         path: path.to_path_buf(),
@@ -260,6 +260,7 @@ fn load_init(
     };
     let file =
         candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| mismatch(e.to_string()))?;
+    let mut fresh = Vec::new();
     let vars = varmap
         .data()
         .lock()
@@ -282,8 +283,28 @@ fn load_init(
                 var.set(&w).map_err(|e| mismatch(format!("{name}: {e}")))?
             }
             Some(t) => var.set(t).map_err(|e| mismatch(format!("{name}: {e}")))?,
-            None if new_prefixes.iter().any(|p| name.starts_with(p)) => {}
+            None if new_prefixes.iter().any(|p| name.starts_with(p)) => fresh.push(name.clone()),
             None => return Err(mismatch(format!("no tensor {name}"))),
+        }
+    }
+    Ok(fresh)
+}
+
+/// Zeroes the ending variables ([`crate::unet::BLOCK_OUTPUTS`]) of the
+/// blocks that `fresh` (from [`load_init`]) shows were added under
+/// [`crate::unet::DEPTH_VARS`], so that each starts as the identity and the
+/// deepened U-Net computes what the trained one did. O(new variables).
+fn start_new_blocks_at_identity(varmap: &VarMap, fresh: &[String]) -> Result<(), ModelError> {
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Input("variable map poisoned".into()))?;
+    for name in fresh.iter().filter(|n| {
+        n.starts_with(crate::unet::DEPTH_VARS)
+            && crate::unet::BLOCK_OUTPUTS.iter().any(|s| n.ends_with(s))
+    }) {
+        if let Some(var) = vars.get(name) {
+            var.set(&var.as_tensor().zeros_like()?)?;
         }
     }
     Ok(())
@@ -560,15 +581,17 @@ pub fn train_ldm(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(
+    let fresh = load_init(
         &mut varmap,
         init,
         &[
             crate::unet::GLOBAL_CONDITION_VARS,
             crate::unet::LEVER_ARM_VARS,
+            crate::unet::DEPTH_VARS,
         ],
         &[crate::unet::GLOBAL_CONDITION_WEIGHT],
     )?;
+    start_new_blocks_at_identity(&varmap, &fresh)?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -783,6 +806,84 @@ mod tests {
         assert_eq!(kept.to_scalar::<f32>()?, 0.0);
         let added = new_w.narrow(1, cols, cols / 3)?.abs()?.max_all()?;
         assert_eq!(added.to_scalar::<f32>()?, 0.0);
+        drop(data);
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// Trained weights loaded into a U-Net with an extra block per level
+    /// compute exactly what they did (each new block starts as the
+    /// identity), while the new blocks' inner variables keep a random
+    /// initialisation (else their gradients would stay zero after the
+    /// first step too) and a gradient step moves their ending variables.
+    #[test]
+    fn deepening_trained_weights_keeps_their_function() -> Result<(), ModelError> {
+        use crate::unet::{Condition, UNet, UNetConfig, BLOCK_OUTPUTS, DEPTH_VARS};
+        let dev = Device::Cpu;
+        let dir = test_dir("deepen")?;
+        let mut cfg = UNetConfig::with_textures(&["PLA".into()]);
+        cfg.latent_channels = 4;
+        cfg.channels = vec![8, 16];
+        cfg.context_dim = 8;
+        cfg.heads = 2;
+        cfg.time_dim = 8;
+        let old_map = VarMap::new();
+        let old = UNet::new(
+            VarBuilder::from_varmap(&old_map, DType::F32, &dev),
+            cfg.clone(),
+        )?;
+        let file = dir.join("old.safetensors");
+        old_map.save(&file)?;
+        let mut new_map = VarMap::new();
+        let deep_cfg = UNetConfig {
+            extra_blocks: 1,
+            ..cfg
+        };
+        let new = UNet::new(
+            VarBuilder::from_varmap(&new_map, DType::F32, &dev),
+            deep_cfg,
+        )?;
+        let fresh = load_init(&mut new_map, Some(&file), &[DEPTH_VARS], &[])?;
+        // Two levels, down and up, one residual and one transformer block each.
+        assert_eq!(
+            fresh
+                .iter()
+                .filter(|n| BLOCK_OUTPUTS.iter().any(|s| n.ends_with(s)))
+                .count(),
+            4 * BLOCK_OUTPUTS.len()
+        );
+        start_new_blocks_at_identity(&new_map, &fresh)?;
+        let b = 3;
+        let z = || Tensor::randn(0f32, 1.0, (b, 4, 8, 14), &dev);
+        let (z_t, z_in, z_cdp) = (z()?, z()?, z()?);
+        let t = Tensor::new(&[5f32, 400.0, 990.0], &dev)?;
+        let cond = Condition {
+            mass_g: Tensor::new(&[20f32, 150.0, 400.0], &dev)?,
+            texture: Tensor::new(&[0u32, 1, 1], &dev)?,
+            command: None,
+            lever_arm: Some(Condition::optional(&[Some(3.0), None, Some(9.0)], &dev)?),
+        };
+        let before = old.forward(&z_t, &t, &z_in, &z_cdp, &old.embedder.forward(&cond)?)?;
+        let after = new.forward(&z_t, &t, &z_in, &z_cdp, &new.embedder.forward(&cond)?)?;
+        let diff = (&after - &before)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0, "the deepened U-Net changed its output by {diff}");
+        let loss = after.sqr()?.mean_all()?;
+        let grads = loss.backward()?;
+        let data = new_map.data().lock().expect("varmap lock");
+        for name in &fresh {
+            let var = data[name].as_tensor();
+            let size = var.abs()?.max_all()?.to_scalar::<f32>()?;
+            let ends = BLOCK_OUTPUTS.iter().any(|s| name.ends_with(s));
+            if ends {
+                assert_eq!(size, 0.0, "{name} does not start at zero");
+                let g = grads
+                    .get(var)
+                    .map_or(Ok(0.0), |g| g.abs()?.max_all()?.to_scalar::<f32>())?;
+                assert!(g > 0.0, "{name} receives no gradient");
+            } else if name.ends_with("conv1.weight") || name.contains(".q.") {
+                assert!(size > 0.0, "{name} is not randomly initialised");
+            }
+        }
         drop(data);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())

@@ -46,6 +46,12 @@ pub struct UNetConfig {
     /// (none). Requires `global_condition`.
     #[serde(default)]
     pub lever_arm_scale_mm: Option<f64>,
+    /// Residual + transformer blocks after each level's first, in the down
+    /// and in the up path (variables under [`DEPTH_VARS`]). Each adds the
+    /// cost of one such block at its level, about 1/7 of a forward pass at
+    /// 0. Absent in older configs: 0.
+    #[serde(default)]
+    pub extra_blocks: usize,
 }
 
 /// Variable prefix of the global condition path: the variables a U-Net
@@ -59,6 +65,21 @@ pub const LEVER_ARM_VARS: &str = "embedder.lever.";
 /// The global path's weight, whose input widens by one token when the
 /// lever arm is added to trained weights.
 pub const GLOBAL_CONDITION_WEIGHT: &str = "cond_proj.weight";
+
+/// Variable prefix of the blocks added by [`UNetConfig::extra_blocks`]: the
+/// variables a shallower U-Net lacks.
+pub const DEPTH_VARS: &str = "deep.";
+
+/// Suffixes of the variables that end each residual and transformer block
+/// (the second convolution, the output projection). Both blocks add their
+/// output to their input, so a block whose ending variables are zero is the
+/// identity: a new block starts there when it deepens trained weights.
+pub const BLOCK_OUTPUTS: [&str; 4] = [
+    "conv2.weight",
+    "conv2.bias",
+    "proj_out.weight",
+    "proj_out.bias",
+];
 
 /// The label every texture outside the vocabulary maps to.
 pub const UNKNOWN_TEXTURE: &str = "<unk>";
@@ -83,6 +104,7 @@ impl UNetConfig {
             command_scale_mm: 100.0,
             global_condition: true,
             lever_arm_scale_mm: Some(10.0),
+            extra_blocks: 0,
         }
     }
 
@@ -246,19 +268,47 @@ const SAME: ConvConfig = ConvConfig {
     padding: 1,
 };
 
+/// The `config.extra_blocks` blocks that follow a level's first, on
+/// `channels` features, under `deep.{level}.{k}`.
+fn extra_blocks(
+    vb: &VarBuilder,
+    level: &str,
+    config: &UNetConfig,
+    channels: usize,
+) -> Result<Vec<(ResBlock, SpatialTransformer)>> {
+    let temb = 4 * config.time_dim;
+    (0..config.extra_blocks)
+        .map(|k| {
+            let vbk = vb
+                .pp(DEPTH_VARS.trim_end_matches('.'))
+                .pp(level)
+                .pp(k.to_string());
+            Ok((
+                ResBlock::new(vbk.pp("res"), channels, channels, Some(temb))?,
+                SpatialTransformer::new(
+                    vbk.pp("attn"),
+                    channels,
+                    config.context_dim,
+                    config.heads,
+                )?,
+            ))
+        })
+        .collect()
+}
+
 /// ε_θ(z_t, t, z_in, z_cdp, C) (or v_θ, per the model's prediction).
 #[derive(Debug, Clone)]
 pub struct UNet {
     time1: Linear,
     time2: Linear,
     conv_in: Conv2d,
-    down_blocks: Vec<(ResBlock, SpatialTransformer)>,
+    down_blocks: Vec<Vec<(ResBlock, SpatialTransformer)>>,
     downs: Vec<Downsample>,
     cond_proj: Option<Linear>,
     mid1: ResBlock,
     mid_attn: SpatialTransformer,
     mid2: ResBlock,
-    up_blocks: Vec<(ResBlock, SpatialTransformer)>,
+    up_blocks: Vec<Vec<(ResBlock, SpatialTransformer)>>,
     ups: Vec<Upsample>,
     norm_out: GroupNormAct,
     conv_out: Conv2d,
@@ -292,11 +342,13 @@ impl UNet {
         let mut c = first;
         for (i, &co) in ch.iter().enumerate() {
             let vbl = vb.pp(format!("down{i}"));
-            down_blocks.push((
+            let mut blocks = vec![(
                 ResBlock::new(vbl.pp("res"), c, co, Some(temb))?,
                 SpatialTransformer::new(vbl.pp("attn"), co, ctx, heads)?,
-            ));
+            )];
             c = co;
+            blocks.extend(extra_blocks(&vb, &format!("down{i}"), &config, c)?);
+            down_blocks.push(blocks);
             skips.push(c);
             if i + 1 < ch.len() {
                 downs.push(Downsample::new(vbl.pp("down"), c)?);
@@ -310,11 +362,13 @@ impl UNet {
         for (i, &co) in ch.iter().rev().enumerate() {
             let vbl = vb.pp(format!("up{i}"));
             let skip = skips.pop().unwrap_or(co);
-            up_blocks.push((
+            let mut blocks = vec![(
                 ResBlock::new(vbl.pp("res"), c + skip, co, Some(temb))?,
                 SpatialTransformer::new(vbl.pp("attn"), co, ctx, heads)?,
-            ));
+            )];
             c = co;
+            blocks.extend(extra_blocks(&vb, &format!("up{i}"), &config, c)?);
+            up_blocks.push(blocks);
             if i + 1 < ch.len() {
                 ups.push(Upsample::new(vbl.pp("up"), c)?);
             }
@@ -392,9 +446,11 @@ impl UNet {
         let x = Tensor::cat(&[z_t, z_in, z_cdp], 1)?;
         let mut h = self.conv_in.forward(&x)?;
         let mut skips = Vec::new();
-        for (i, (res, attn)) in self.down_blocks.iter().enumerate() {
-            h = res.forward(&h, Some(&temb))?;
-            h = attn.forward(&h, ctx)?;
+        for (i, blocks) in self.down_blocks.iter().enumerate() {
+            for (res, attn) in blocks {
+                h = res.forward(&h, Some(&temb))?;
+                h = attn.forward(&h, ctx)?;
+            }
             skips.push(h.clone());
             if let Some(d) = self.downs.get(i) {
                 h = d.forward(&h)?;
@@ -403,13 +459,15 @@ impl UNet {
         h = self.mid1.forward(&h, Some(&temb))?;
         h = self.mid_attn.forward(&h, ctx)?;
         h = self.mid2.forward(&h, Some(&temb))?;
-        for (i, (res, attn)) in self.up_blocks.iter().enumerate() {
+        for (i, blocks) in self.up_blocks.iter().enumerate() {
             let Some(skip) = skips.pop() else {
                 candle_core::bail!("U-Net skip stack underflow");
             };
             h = Tensor::cat(&[&h, &skip], 1)?;
-            h = res.forward(&h, Some(&temb))?;
-            h = attn.forward(&h, ctx)?;
+            for (res, attn) in blocks {
+                h = res.forward(&h, Some(&temb))?;
+                h = attn.forward(&h, ctx)?;
+            }
             if let (Some(u), Some(next)) = (self.ups.get(i), skips.last()) {
                 let (_, _, hh, ww) = next.dims4()?;
                 h = u.forward_to(&h, hh, ww)?;

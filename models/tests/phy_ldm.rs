@@ -153,6 +153,8 @@ fn small_unet_config() -> UNetConfig {
     c.context_dim = 16;
     c.heads = 2;
     c.time_dim = 16;
+    // One extra block per level, so the deeper path is under every test.
+    c.extra_blocks = 1;
     c
 }
 

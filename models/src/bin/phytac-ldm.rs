@@ -206,6 +206,12 @@ enum Command {
         /// new weights zero) to a U-Net trained without it.
         #[arg(long, requires = "init")]
         add_lever_arm: bool,
+        /// Residual + transformer blocks after each level's first, in the
+        /// down and the up path; default: those of `--init`, or none. More
+        /// than `--init` has deepens it: the new blocks start as the
+        /// identity, so training starts from the trained function.
+        #[arg(long)]
+        extra_blocks: Option<usize>,
         /// Folder of the servo's E_p, to report after training how the
         /// goals read through it (see `eval --control`).
         #[arg(long)]
@@ -497,6 +503,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             first_pair_fraction,
             add_global_condition,
             add_lever_arm,
+            extra_blocks,
             control,
         } => {
             let t_all = Instant::now();
@@ -599,9 +606,18 @@ fn dispatch(cli: Cli) -> Result<()> {
             let pb = bar("encode");
             let latents = encode_set(&frozen, &train, scale, &pb)?;
             pb.finish();
+            if let (Some(c), Some(n)) = (&init_config, extra_blocks) {
+                if n < c.unet.extra_blocks {
+                    bail!(
+                        "--extra-blocks {n} is fewer than the {} of --init: its blocks cannot be dropped",
+                        c.unet.extra_blocks
+                    );
+                }
+            }
             let unet_cfg = init_config.as_ref().map_or_else(
                 || UNetConfig {
                     latent_channels: vae_cfg.latent_channels,
+                    extra_blocks: extra_blocks.unwrap_or(0),
                     ..UNetConfig::with_textures(&train.textures())
                 },
                 |c| UNetConfig {
@@ -611,6 +627,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                     lever_arm_scale_mm: c.unet.lever_arm_scale_mm.or(add_lever_arm
                         .then_some(UNetConfig::with_textures(&[]).lever_arm_scale_mm)
                         .flatten()),
+                    extra_blocks: extra_blocks.unwrap_or(c.unet.extra_blocks),
                     ..c.unet.clone()
                 },
             );

@@ -31,8 +31,10 @@ pub const UNET_FILE: &str = "unet.safetensors";
 /// 2 added [`ModelConfig::target`]: a version-1 reader would ignore the
 /// field and sample the change from first contact as if it were the goal
 /// latent, so such a reader must refuse the file rather than serve wrong
-/// goals.
-pub const FORMAT_VERSION: u32 = 2;
+/// goals. Version 3 added [`UNetConfig::extra_blocks`]: a version-2 reader
+/// would ignore it and build the shallower U-Net from the file's other
+/// tensors.
+pub const FORMAT_VERSION: u32 = 3;
 
 /// The oldest config version this code reads (absent fields take their
 /// defaults).
@@ -291,6 +293,42 @@ pub(crate) fn load_tensors(
     })
 }
 
+/// Refuses a weight file holding a tensor that the network `build` makes
+/// from the config does not read: the file was written for another
+/// architecture (deeper, or with an input this config lacks), and building
+/// the config's network from the tensors it shares would serve a network
+/// nobody trained. Cost: one build of the network on a scratch variable map
+/// (a few ms for the shipped sizes).
+fn refuse_unused_tensors(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<()>,
+) -> Result<(), ModelError> {
+    let scratch = candle_nn::VarMap::new();
+    build(VarBuilder::from_varmap(&scratch, DType::F32, &Device::Cpu)).map_err(|e| {
+        ModelError::Mismatch {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
+    })?;
+    let read = scratch.data().lock().map_err(|_| ModelError::Mismatch {
+        path: path.to_path_buf(),
+        message: "variable map poisoned".into(),
+    })?;
+    let mut unused: Vec<&String> = tensors.keys().filter(|k| !read.contains_key(*k)).collect();
+    unused.sort();
+    match unused.first() {
+        None => Ok(()),
+        Some(first) => Err(ModelError::Mismatch {
+            path: path.to_path_buf(),
+            message: format!(
+                "{} tensor(s) the config's network does not use, first {first}: the file was written for another architecture",
+                unused.len()
+            ),
+        }),
+    }
+}
+
 /// Reads and checks a weights folder's config.
 pub fn read_config(dir: &Path) -> Result<ModelConfig, ModelError> {
     let path = dir.join(CONFIG_FILE);
@@ -363,6 +401,14 @@ impl PhyLdm {
         let unet_bytes = read_file(&unet_path)?;
         let vae_tensors = load_tensors(&vae_path, &vae_bytes, device)?;
         let unet_tensors = load_tensors(&unet_path, &unet_bytes, device)?;
+        let vae_cfg = config.vae.clone();
+        refuse_unused_tensors(&vae_path, &vae_tensors, |vb| {
+            Vae::new(vb, vae_cfg).map(drop)
+        })?;
+        let unet_cfg = config.unet.clone();
+        refuse_unused_tensors(&unet_path, &unet_tensors, |vb| {
+            UNet::new(vb, unet_cfg).map(drop)
+        })?;
         let mismatch = |path: &Path| {
             let path = path.to_path_buf();
             move |e: candle_core::Error| ModelError::Mismatch {

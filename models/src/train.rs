@@ -420,7 +420,8 @@ pub fn train_vae(
 
 fn report(losses: &[f64], opts: &TrainOptions, t0: Instant) -> TrainReport {
     let seconds = t0.elapsed().as_secs_f64();
-    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+    // A fold from +0, not `sum` (which starts at −0): no steps reads 0.
+    let mean = |s: &[f64]| s.iter().fold(0.0, |a, b| a + b) / s.len().max(1) as f64;
     let k = losses.len().min(100);
     TrainReport {
         steps_run: losses.len(),

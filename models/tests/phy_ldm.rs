@@ -565,6 +565,29 @@ fn bad_weight_files_are_named() {
         Err(ModelError::Mismatch { path, .. }) => assert!(path.ends_with(UNET_FILE)),
         other => panic!("expected Mismatch, got {other:?}"),
     }
+    // Mismatched: weights of a deeper U-Net (one more block per level)
+    // under a config of the shallower one; built from the tensors they
+    // share, it would be a network nobody trained.
+    let config = tiny_model_dir(&dir);
+    let shallow = ModelConfig {
+        unet: UNetConfig {
+            extra_blocks: config.unet.extra_blocks - 1,
+            ..config.unet.clone()
+        },
+        ..config
+    };
+    std::fs::write(
+        dir.join(CONFIG_FILE),
+        serde_json::to_vec(&shallow).expect("json"),
+    )
+    .expect("write");
+    match PhyLdm::load(&dir, &Device::Cpu) {
+        Err(ModelError::Mismatch { path, message }) => {
+            assert!(path.ends_with(UNET_FILE), "{path:?}");
+            assert!(message.contains("deep."), "{message}");
+        }
+        other => panic!("expected Mismatch, got {other:?}"),
+    }
     // Missing.
     std::fs::remove_file(dir.join(UNET_FILE)).expect("rm");
     match PhyLdm::load(&dir, &Device::Cpu) {

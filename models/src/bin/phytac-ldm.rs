@@ -36,7 +36,7 @@ use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
     change_scale, encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors,
-    vae_from_tensors, TrainOptions,
+    vae_from_tensors, TrainOptions, TrainReport,
 };
 use phytac_models::unet::UNetConfig;
 use phytac_models::vae::VaeConfig;
@@ -347,6 +347,18 @@ enum Command {
     },
 }
 
+/// One line on a training stage: steps, time, speed and the loss's first
+/// and last 100-step means (or that it had no steps to run).
+fn training_summary(stage: &str, r: &TrainReport) -> String {
+    if r.steps_run == 0 {
+        return format!("{stage}: no steps run");
+    }
+    format!(
+        "{stage}: {} steps in {:.0} s, {:.1} samples/s, loss (100-step means) {:.4} → {:.4}",
+        r.steps_run, r.seconds, r.samples_per_second, r.first_loss, r.final_loss
+    )
+}
+
 fn bar(msg: &str) -> ProgressBar {
     let pb = ProgressBar::new(0);
     pb.set_style(
@@ -572,14 +584,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                     &pb,
                 )?;
                 pb.finish();
-                println!(
-                    "VAE: {} steps in {:.0} s, {:.1} samples/s, loss {:.4} → {:.4}",
-                    r.3.steps_run,
-                    r.3.seconds,
-                    r.3.samples_per_second,
-                    r.3.first_loss,
-                    r.3.final_loss
-                );
+                println!("{}", training_summary("VAE", &r.3));
                 r
             } else {
                 // Restores the finished checkpoint; no step is left to run.
@@ -666,14 +671,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 &pb,
             )?;
             pb.finish();
-            println!(
-                "LDM: {} steps in {:.0} s, {:.1} samples/s, loss {:.4} → {:.4}",
-                ldm_report.steps_run,
-                ldm_report.seconds,
-                ldm_report.samples_per_second,
-                ldm_report.first_loss,
-                ldm_report.final_loss
-            );
+            println!("{}", training_summary("LDM", &ldm_report));
             let unet_tensors = unet_ema.tensors();
             let mut config = ModelConfig {
                 format_version: FORMAT_VERSION,

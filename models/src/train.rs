@@ -728,6 +728,18 @@ mod tests {
         Ok(dir)
     }
 
+    /// A U-Net small enough to build in a test in milliseconds.
+    fn tiny_unet_config() -> crate::unet::UNetConfig {
+        crate::unet::UNetConfig {
+            latent_channels: 4,
+            channels: vec![8, 16],
+            context_dim: 8,
+            heads: 2,
+            time_dim: 8,
+            ..crate::unet::UNetConfig::with_textures(&["PLA".into()])
+        }
+    }
+
     /// Trained weights without the lever arm, loaded into a U-Net that
     /// takes it (the new embedder fresh, the global path's weight widened
     /// by zero columns), compute exactly what they did, whatever lever arm
@@ -737,12 +749,7 @@ mod tests {
         use crate::unet::{Condition, UNet, UNetConfig};
         let dev = Device::Cpu;
         let dir = test_dir("lever")?;
-        let mut cfg = UNetConfig::with_textures(&["PLA".into()]);
-        cfg.latent_channels = 4;
-        cfg.channels = vec![8, 16];
-        cfg.context_dim = 8;
-        cfg.heads = 2;
-        cfg.time_dim = 8;
+        let cfg = tiny_unet_config();
         let old_cfg = UNetConfig {
             lever_arm_scale_mm: None,
             ..cfg.clone()
@@ -822,12 +829,7 @@ mod tests {
         use crate::unet::{Condition, UNet, UNetConfig, BLOCK_OUTPUTS, DEPTH_VARS};
         let dev = Device::Cpu;
         let dir = test_dir("deepen")?;
-        let mut cfg = UNetConfig::with_textures(&["PLA".into()]);
-        cfg.latent_channels = 4;
-        cfg.channels = vec![8, 16];
-        cfg.context_dim = 8;
-        cfg.heads = 2;
-        cfg.time_dim = 8;
+        let cfg = tiny_unet_config();
         let old_map = VarMap::new();
         let old = UNet::new(
             VarBuilder::from_varmap(&old_map, DType::F32, &dev),

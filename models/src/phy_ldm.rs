@@ -10,6 +10,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -293,39 +294,78 @@ pub(crate) fn load_tensors(
     })
 }
 
-/// Refuses a weight file holding a tensor that the network `build` makes
-/// from the config does not read: the file was written for another
-/// architecture (deeper, or with an input this config lacks), and building
-/// the config's network from the tensors it shares would serve a network
-/// nobody trained. Cost: one build of the network on a scratch variable map
-/// (a few ms for the shipped sizes).
-fn refuse_unused_tensors(
-    path: &Path,
-    tensors: &HashMap<String, Tensor>,
-    build: impl FnOnce(VarBuilder) -> candle_core::Result<()>,
-) -> Result<(), ModelError> {
-    let scratch = candle_nn::VarMap::new();
-    build(VarBuilder::from_varmap(&scratch, DType::F32, &Device::Cpu)).map_err(|e| {
-        ModelError::Mismatch {
-            path: path.to_path_buf(),
-            message: e.to_string(),
+/// The tensors of one weight file, lent to a network's constructor, noting
+/// which names it reads: what it leaves unread shows a file written for
+/// another architecture (deeper, or with an input the config lacks), from
+/// whose shared tensors the config's network would be one nobody trained.
+struct ReadTracking {
+    tensors: HashMap<String, Tensor>,
+    read: std::sync::Arc<std::sync::Mutex<std::collections::HashSet<String>>>,
+}
+
+impl SimpleBackend for ReadTracking {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        name: &str,
+        h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        if let Ok(mut read) = self.read.lock() {
+            read.insert(name.to_string());
         }
-    })?;
-    let read = scratch.data().lock().map_err(|_| ModelError::Mismatch {
+        SimpleBackend::get(&self.tensors, s, name, h, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if let Ok(mut read) = self.read.lock() {
+            read.insert(name.to_string());
+        }
+        SimpleBackend::get_unchecked(&self.tensors, name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        SimpleBackend::contains_tensor(&self.tensors, name)
+    }
+}
+
+/// Builds a network from one weight file's tensors (`build` given the
+/// builder) and refuses the file, naming it, when a tensor is absent, of
+/// the wrong shape, or left unread. One build; O(tensors) bookkeeping.
+fn build_exactly<T>(
+    path: &Path,
+    tensors: HashMap<String, Tensor>,
+    device: &Device,
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+) -> Result<T, ModelError> {
+    let mismatch = |message: String| ModelError::Mismatch {
         path: path.to_path_buf(),
-        message: "variable map poisoned".into(),
-    })?;
-    let mut unused: Vec<&String> = tensors.keys().filter(|k| !read.contains_key(*k)).collect();
-    unused.sort();
-    match unused.first() {
-        None => Ok(()),
-        Some(first) => Err(ModelError::Mismatch {
-            path: path.to_path_buf(),
-            message: format!(
-                "{} tensor(s) the config's network does not use, first {first}: the file was written for another architecture",
-                unused.len()
-            ),
-        }),
+        message,
+    };
+    let mut names: Vec<String> = tensors.keys().cloned().collect();
+    let read = std::sync::Arc::new(std::sync::Mutex::new(std::collections::HashSet::new()));
+    let backend = ReadTracking {
+        tensors,
+        read: read.clone(),
+    };
+    let network = build(VarBuilder::from_backend(
+        Box::new(backend),
+        DType::F32,
+        device.clone(),
+    ))
+    .map_err(|e| mismatch(e.to_string()))?;
+    let read = read
+        .lock()
+        .map_err(|_| mismatch("read set poisoned".into()))?;
+    names.retain(|n| !read.contains(n));
+    names.sort();
+    match names.first() {
+        None => Ok(network),
+        Some(first) => Err(mismatch(format!(
+            "{} tensor(s) the config's network does not use, first {first}: the file was written for another architecture",
+            names.len()
+        ))),
     }
 }
 
@@ -401,31 +441,12 @@ impl PhyLdm {
         let unet_bytes = read_file(&unet_path)?;
         let vae_tensors = load_tensors(&vae_path, &vae_bytes, device)?;
         let unet_tensors = load_tensors(&unet_path, &unet_bytes, device)?;
-        let vae_cfg = config.vae.clone();
-        refuse_unused_tensors(&vae_path, &vae_tensors, |vb| {
-            Vae::new(vb, vae_cfg).map(drop)
+        let vae = build_exactly(&vae_path, vae_tensors, device, |vb| {
+            Vae::new(vb, config.vae.clone())
         })?;
-        let unet_cfg = config.unet.clone();
-        refuse_unused_tensors(&unet_path, &unet_tensors, |vb| {
-            UNet::new(vb, unet_cfg).map(drop)
+        let unet = build_exactly(&unet_path, unet_tensors, device, |vb| {
+            UNet::new(vb, config.unet.clone())
         })?;
-        let mismatch = |path: &Path| {
-            let path = path.to_path_buf();
-            move |e: candle_core::Error| ModelError::Mismatch {
-                path,
-                message: e.to_string(),
-            }
-        };
-        let vae = Vae::new(
-            VarBuilder::from_tensors(vae_tensors, DType::F32, device),
-            config.vae.clone(),
-        )
-        .map_err(mismatch(&vae_path))?;
-        let unet = UNet::new(
-            VarBuilder::from_tensors(unet_tensors, DType::F32, device),
-            config.unet.clone(),
-        )
-        .map_err(mismatch(&unet_path))?;
         if config.unet.latent_channels != config.vae.latent_channels {
             return Err(ModelError::Mismatch {
                 path: dir.join(CONFIG_FILE),

@@ -1,7 +1,7 @@
 //! PredictTactileGoal over real gRPC on loopback with the shipped weights:
 //! latency of one request at 10, 20 and 50 DDIM steps, and 8 concurrent
 //! requests against the same 8 sent one by one (the batcher's gain); then
-//! one request averaging 1, 2, 4 and 8 draws at 10 and 20 steps (the cost
+//! one request averaging 1, 2, 4, 8 and 16 draws at 10 and 20 steps (the cost
 //! of a steadier goal), and the batcher's gain for 8 requests at the
 //! server's defaults (10 steps, 4 draws). Prints medians in ms.
 //!
@@ -81,7 +81,7 @@ async fn run() -> anyhow::Result<()> {
     for steps in [10u32, 20] {
         let mut c = client.clone();
         let mut line = format!("{steps:>3} steps:");
-        for draws in [1u32, 2, 4, 8] {
+        for draws in [1u32, 2, 4, 8, 16] {
             c.predict_tactile_goal(request_of_draws(steps, draws, 0))
                 .await?;
             let mut t_ms = Vec::new();

@@ -171,6 +171,10 @@ enum Command {
         /// stage with the seed of the one before replays its exact batches.
         #[arg(long, default_value_t = TrainOptions::ldm().seed)]
         ldm_seed: u64,
+        /// Seed of the VAE's batches and latent noise. A fine-tuning stage
+        /// with the seed of the one before replays its exact batches.
+        #[arg(long, default_value_t = TrainOptions::vae().seed)]
+        vae_seed: u64,
         /// Evaluate every n-th test pair after training (all).
         #[arg(long, default_value_t = 4)]
         eval_stride: usize,
@@ -505,6 +509,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             vae_lr,
             ldm_lr,
             ldm_seed,
+            vae_seed,
             decoder_only,
             eval_stride,
             init,
@@ -567,6 +572,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             vae_opts.steps = vae_steps;
             vae_opts.batch = vae_batch;
             vae_opts.lr = vae_lr;
+            vae_opts.seed = vae_seed;
             vae_opts.decoder_only = decoder_only;
             vae_opts.warmup = vae_opts.warmup.min(vae_steps / 5);
             // Fine-tuning the U-Net of a weights folder keeps its VAE.

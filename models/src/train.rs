@@ -71,6 +71,18 @@ pub struct TrainOptions {
     /// latents, and with them a U-Net trained on them, stay valid.
     #[serde(default)]
     pub decoder_only: bool,
+    /// Share of the U-Net's timesteps drawn from the `sampler_steps`-step
+    /// DDIM schedule's own ([`Schedule::ddim_timesteps`]), the rest
+    /// uniformly from all: a network of fixed size spends more of itself
+    /// where the sampler asks. 0 (the default) draws all uniformly. U-Net
+    /// only.
+    #[serde(default)]
+    pub sampler_fraction: f64,
+    /// DDIM step count whose timesteps `sampler_fraction` draws from. The
+    /// trailing schedule's 10 timesteps are a subset of its 20, so 20
+    /// serves both. U-Net only.
+    #[serde(default)]
+    pub sampler_steps: usize,
 }
 
 impl TrainOptions {
@@ -93,6 +105,8 @@ impl TrainOptions {
             first_pair_fraction: 0.0,
             target: DiffusionTarget::Goal,
             decoder_only: false,
+            sampler_fraction: 0.0,
+            sampler_steps: 20,
         }
     }
 
@@ -115,6 +129,8 @@ impl TrainOptions {
             first_pair_fraction: 0.5,
             target: DiffusionTarget::Goal,
             decoder_only: false,
+            sampler_fraction: 0.0,
+            sampler_steps: 20,
         }
     }
 }
@@ -562,8 +578,8 @@ pub fn pair_condition(
 }
 
 /// Trains the U-Net and its condition embedder with ε-prediction (Eq. 6) on
-/// precomputed scaled latents (`latents[i]` of `set.images[i]`), uniform
-/// per-sample timesteps. Checkpoints go to `ckpt_dir/ldm`.
+/// precomputed scaled latents (`latents[i]` of `set.images[i]`), per-sample
+/// timesteps (uniform, or partly the sampler's: `opts.sampler_fraction`). Checkpoints go to `ckpt_dir/ldm`.
 /// `init` as for [`train_vae`].
 #[allow(clippy::too_many_arguments)]
 pub fn train_ldm(
@@ -610,6 +626,12 @@ pub fn train_ldm(
     let mut losses = Vec::new();
     let dims = latents.dims().to_vec();
     let firsts = set.first_contact_pairs();
+    // Empty when off, so the default run draws exactly the numbers it did.
+    let sampler_ts = if opts.sampler_fraction > 0.0 {
+        schedule.ddim_timesteps(opts.sampler_steps)
+    } else {
+        Vec::new()
+    };
     for step in start..opts.steps {
         let mut rng = step_rng(opts.seed, step);
         let pairs: Vec<usize> = (0..opts.batch)
@@ -631,9 +653,13 @@ pub fn train_ldm(
             .target
             .to_diffused(&gather(&|p| set.pairs[p].x_s)?, &z_in)?;
         let z_cdp = gather(&|p| set.pairs[p].depth)?;
-        let ts: Vec<usize> = (0..opts.batch)
-            .map(|_| rng.random_range(0..schedule.len()))
-            .collect();
+        let ts = draw_timesteps(
+            &mut rng,
+            opts.batch,
+            schedule.len(),
+            &sampler_ts,
+            opts.sampler_fraction,
+        );
         let mut shape = dims.clone();
         shape[0] = opts.batch;
         let eps = randn(&mut rng, &shape, &device)?;
@@ -665,6 +691,28 @@ pub fn train_ldm(
     Ok((unet, varmap, ema, report))
 }
 
+/// `batch` training timesteps in `0..steps`: each with probability
+/// `fraction` one of `sampler_ts` (none when it is empty), else uniform.
+/// With `fraction` 0 or no `sampler_ts` it draws exactly what uniform
+/// draws alone would.
+fn draw_timesteps(
+    rng: &mut ChaCha8Rng,
+    batch: usize,
+    steps: usize,
+    sampler_ts: &[usize],
+    fraction: f64,
+) -> Vec<usize> {
+    (0..batch)
+        .map(|_| {
+            if fraction > 0.0 && !sampler_ts.is_empty() && rng.random::<f64>() < fraction {
+                sampler_ts[rng.random_range(0..sampler_ts.len())]
+            } else {
+                rng.random_range(0..steps)
+            }
+        })
+        .collect()
+}
+
 /// Rebuilds a network from EMA tensors (detached: sampling keeps no graph).
 pub fn vae_from_tensors(t: HashMap<String, Tensor>, config: VaeConfig) -> Result<Vae, ModelError> {
     Ok(Vae::new(
@@ -687,6 +735,44 @@ pub fn unet_from_tensors(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Off, the draws are the uniform ones the trainer always made (a
+    /// fine-tuning stage still replays its seed's batches); fully on, every
+    /// timestep is one the sampler queries; half on, about half are.
+    #[test]
+    fn sampler_timesteps_are_drawn_at_their_share() {
+        let schedule = Schedule::cosine(1000);
+        let sampler = schedule.ddim_timesteps(20);
+        let mut a = step_rng(3, 0);
+        let mut b = step_rng(3, 0);
+        let uniform: Vec<usize> = (0..64).map(|_| a.random_range(0..1000)).collect();
+        assert_eq!(draw_timesteps(&mut b, 64, 1000, &[], 0.7), uniform);
+        let mut b = step_rng(3, 0);
+        assert_eq!(draw_timesteps(&mut b, 64, 1000, &sampler, 0.0), uniform);
+        let mut r = step_rng(4, 0);
+        let all = draw_timesteps(&mut r, 500, 1000, &sampler, 1.0);
+        assert!(all.iter().all(|t| sampler.contains(t)));
+        // Every one of the 20 is drawn (500 draws: P(one missing) < 1e-10).
+        assert!(sampler.iter().all(|t| all.contains(t)));
+        let n = 4000;
+        let half = draw_timesteps(&mut r, n, 1000, &sampler, 0.5);
+        let hits = half.iter().filter(|t| sampler.contains(t)).count() as f64;
+        // Sampler draws plus the uniform ones that land on its 20 of 1000;
+        // binomial mean 0.5 + 0.5·0.02, sd ≈ 0.008: ±5 sd.
+        let share = hits / n as f64;
+        assert!((share - 0.51).abs() < 0.04, "share {share}");
+    }
+
+    /// The 10-step schedule's timesteps are among the 20-step one's, so
+    /// training on the 20 serves the server's default of 10.
+    #[test]
+    fn ten_ddim_timesteps_are_among_twenty() {
+        let schedule = Schedule::cosine(1000);
+        let twenty = schedule.ddim_timesteps(20);
+        for t in schedule.ddim_timesteps(10) {
+            assert!(twenty.contains(&t), "{t} not among {twenty:?}");
+        }
+    }
 
     /// `--init` may lack only the variables of a path added on purpose;
     /// anything else missing is a mismatch naming the file.

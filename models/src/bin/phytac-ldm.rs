@@ -202,6 +202,15 @@ enum Command {
         /// Share of each U-Net batch drawn from first-contact pairs.
         #[arg(long, default_value_t = TrainOptions::ldm().first_pair_fraction)]
         first_pair_fraction: f64,
+        /// Share of U-Net timesteps drawn from the DDIM schedule of
+        /// `--sampler-steps` (the rest uniform): training where the
+        /// server's sampler asks.
+        #[arg(long, default_value_t = TrainOptions::ldm().sampler_fraction)]
+        sampler_fraction: f64,
+        /// DDIM steps whose timesteps `--sampler-fraction` draws from
+        /// (20 holds the 10-step schedule's too).
+        #[arg(long, default_value_t = TrainOptions::ldm().sampler_steps)]
+        sampler_steps: usize,
         /// With --init: add the global condition path (zero-initialised)
         /// to a U-Net trained without it.
         #[arg(long, requires = "init")]
@@ -518,6 +527,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             decode,
             target,
             first_pair_fraction,
+            sampler_fraction,
+            sampler_steps,
             add_global_condition,
             add_lever_arm,
             extra_blocks,
@@ -651,6 +662,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             ldm_opts.seed = ldm_seed;
             ldm_opts.warmup = ldm_opts.warmup.min(ldm_steps / 5);
             ldm_opts.first_pair_fraction = first_pair_fraction;
+            if !(0.0..=1.0).contains(&sampler_fraction) {
+                bail!("--sampler-fraction {sampler_fraction} is not in [0, 1]");
+            }
+            ldm_opts.sampler_fraction = sampler_fraction;
+            ldm_opts.sampler_steps = sampler_steps.max(1);
             ldm_opts.prediction = match (&init_config, prediction) {
                 (Some(c), _) => c.prediction,
                 (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,

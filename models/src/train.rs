@@ -579,7 +579,8 @@ pub fn pair_condition(
 
 /// Trains the U-Net and its condition embedder with ε-prediction (Eq. 6) on
 /// precomputed scaled latents (`latents[i]` of `set.images[i]`), per-sample
-/// timesteps (uniform, or partly the sampler's: `opts.sampler_fraction`). Checkpoints go to `ckpt_dir/ldm`.
+/// timesteps (uniform, or partly the sampler's: `opts.sampler_fraction`).
+/// Checkpoints go to `ckpt_dir/ldm`.
 /// `init` as for [`train_vae`].
 #[allow(clippy::too_many_arguments)]
 pub fn train_ldm(
@@ -626,12 +627,7 @@ pub fn train_ldm(
     let mut losses = Vec::new();
     let dims = latents.dims().to_vec();
     let firsts = set.first_contact_pairs();
-    // Empty when off, so the default run draws exactly the numbers it did.
-    let sampler_ts = if opts.sampler_fraction > 0.0 {
-        schedule.ddim_timesteps(opts.sampler_steps)
-    } else {
-        Vec::new()
-    };
+    let sampler_ts = schedule.ddim_timesteps(opts.sampler_steps);
     for step in start..opts.steps {
         let mut rng = step_rng(opts.seed, step);
         let pairs: Vec<usize> = (0..opts.batch)

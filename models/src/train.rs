@@ -81,8 +81,13 @@ pub struct TrainOptions {
     /// DDIM step count whose timesteps `sampler_fraction` draws from. The
     /// trailing schedule's 10 timesteps are a subset of its 20, so 20
     /// serves both. U-Net only.
-    #[serde(default)]
+    #[serde(default = "default_sampler_steps")]
     pub sampler_steps: usize,
+}
+
+/// The server's 20-step schedule, which holds its default 10 steps too.
+fn default_sampler_steps() -> usize {
+    20
 }
 
 impl TrainOptions {
@@ -106,7 +111,7 @@ impl TrainOptions {
             target: DiffusionTarget::Goal,
             decoder_only: false,
             sampler_fraction: 0.0,
-            sampler_steps: 20,
+            sampler_steps: default_sampler_steps(),
         }
     }
 
@@ -130,7 +135,7 @@ impl TrainOptions {
             target: DiffusionTarget::Goal,
             decoder_only: false,
             sampler_fraction: 0.0,
-            sampler_steps: 20,
+            sampler_steps: default_sampler_steps(),
         }
     }
 }

@@ -666,7 +666,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 bail!("--sampler-fraction {sampler_fraction} is not in [0, 1]");
             }
             ldm_opts.sampler_fraction = sampler_fraction;
-            ldm_opts.sampler_steps = sampler_steps.max(1);
+            ldm_opts.sampler_steps = sampler_steps;
             ldm_opts.prediction = match (&init_config, prediction) {
                 (Some(c), _) => c.prediction,
                 (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,

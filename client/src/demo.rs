@@ -310,11 +310,13 @@ pub async fn servo_eval(
         Some(d) => format!(", predicted again from the servo's frame once D ≤ {d}"),
         None => String::new(),
     };
+    let steps = cfg
+        .ddim_steps
+        .map_or_else(|| "the server's default".to_string(), |n| n.to_string());
     let mut md = format!(
-        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
+        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {steps} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
         results.len(),
         failures.len(),
-        cfg.ddim_steps,
         cfg.sensor.width,
         cfg.sensor.height
     );

@@ -63,8 +63,8 @@ pub struct EpisodeConfig {
     pub settle_frames: u32,
     /// Lift frames (half accelerating, half at constant speed).
     pub lift_frames: u32,
-    /// DDIM steps of the goal.
-    pub ddim_steps: u32,
+    /// DDIM steps of the goal; `None` leaves them to the server's default.
+    pub ddim_steps: Option<u32>,
     /// Draws averaged into the predicted goal; `None` leaves it to the
     /// server's default.
     pub goal_samples: Option<u32>,
@@ -94,7 +94,7 @@ impl Default for EpisodeConfig {
             max_servo_frames: 80,
             settle_frames: 8,
             lift_frames: 8,
-            ddim_steps: 10,
+            ddim_steps: None,
             goal_samples: None,
             goal: GoalSource::Predicted,
             refresh_goal_below: None,
@@ -558,7 +558,7 @@ impl GoalQuery<'_> {
                 texture: self.scene.spec.material.clone(),
                 command_mm: Some(command_mm),
                 lever_arm_mm: self.lever_arm_mm,
-                ddim_steps: Some(self.cfg.ddim_steps),
+                ddim_steps: self.cfg.ddim_steps,
                 samples: self.cfg.goal_samples,
                 seed: self.seed,
                 open_session: true,

@@ -150,9 +150,9 @@ struct GoalArgs {
     /// (RankGrasps' `lever_arm_mm`); unset means unknown.
     #[arg(long)]
     lever_arm_mm: Option<f64>,
-    /// DDIM steps.
-    #[arg(long, default_value_t = 10)]
-    steps: u32,
+    /// DDIM steps (default: the server's).
+    #[arg(long)]
+    steps: Option<u32>,
     /// Draws averaged into the goal (default: the server's).
     #[arg(long)]
     samples: Option<u32>,
@@ -170,9 +170,9 @@ struct EpisodeArgs {
     /// Seed of the trial (poses, friction, lift, noise).
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// DDIM steps of the goal.
-    #[arg(long, default_value_t = 10)]
-    steps: u32,
+    /// DDIM steps of the goal (default: the server's).
+    #[arg(long)]
+    steps: Option<u32>,
     /// Draws averaged into the predicted goal (default: the server's).
     #[arg(long)]
     samples: Option<u32>,
@@ -353,7 +353,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 mass_g: args.mass_g,
                 texture: args.texture,
                 lever_arm_mm: args.lever_arm_mm,
-                ddim_steps: Some(args.steps),
+                ddim_steps: args.steps,
                 samples: args.samples,
                 seed: args.seed,
                 ..Default::default()
@@ -376,12 +376,14 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
             }
             std::fs::write(&args.out, img.to_png()?)
                 .with_context(|| format!("writing {}", args.out.display()))?;
+            let steps = args
+                .steps
+                .map_or_else(|| "the server's default".to_string(), |n| n.to_string());
             println!(
-                "goal {}x{} written to {} ({ms:.0} ms, {} DDIM steps)",
+                "goal {}x{} written to {} ({ms:.0} ms, {steps} DDIM steps)",
                 img.width,
                 img.height,
                 args.out.display(),
-                args.steps
             );
         }
         Command::Demo {

@@ -99,6 +99,18 @@ impl Schedule {
         v.broadcast_mul(&a)? + z_t.broadcast_mul(&s)?
     }
 
+    /// ẑ0 implied by a predicted velocity at `z_t`: `√ᾱ_t·z_t − √(1−ᾱ_t)·v`.
+    pub fn z0_from_velocity(&self, z_t: &Tensor, v: &Tensor, t: &[usize]) -> Result<Tensor> {
+        let (a, s) = self.coefficients(t, z_t.rank(), z_t.dtype(), z_t.device())?;
+        z_t.broadcast_mul(&a)? - v.broadcast_mul(&s)?
+    }
+
+    /// ẑ0 implied by a predicted ε at `z_t`: `(z_t − √(1−ᾱ_t)·ε)/√ᾱ_t`.
+    pub fn z0_from_eps(&self, z_t: &Tensor, eps: &Tensor, t: &[usize]) -> Result<Tensor> {
+        let (a, s) = self.coefficients(t, z_t.rank(), z_t.dtype(), z_t.device())?;
+        z_t.sub(&eps.broadcast_mul(&s)?)?.broadcast_div(&a)
+    }
+
     /// `(√ᾱ_t, √(1 − ᾱ_t))` per sample, shaped `[B, 1, …]` to broadcast.
     fn coefficients(
         &self,

@@ -179,17 +179,23 @@ pub enum ModelError {
     Candle(#[from] candle_core::Error),
 }
 
-/// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`).
-/// With [`DEFAULT_GOAL_SAMPLES`] draws, 10 steps give the held-out PSNR
-/// and SSIM of 20 (37.5 against 37.4 dB on the grasp split, stage-6
-/// weights) in about the time of one draw at 20 steps (114 against
-/// 98–117 ms on the 2-core machine).
-pub const DEFAULT_DDIM_STEPS: u32 = 10;
+/// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`;
+/// the server's `--goal-steps`). A goal is the mean of many draws, and
+/// the mean is settled after two steps: with 4 draws, 2, 5 and 10 steps
+/// score 41.03, 41.06 and 41.01 dB on held-out grasps (stage 16; one step
+/// 40.2 dB). More steps sharpen each draw, which the mean averages out.
+/// Cost: one U-Net pass per step.
+pub const DEFAULT_DDIM_STEPS: u32 = 2;
 
 /// Default draws averaged into a goal (the server's `--goal-samples`):
-/// four draws gain about 1 dB PSNR over one on held-out grasps, and their
-/// mean is a steadier target for the servo (see the README).
-pub const DEFAULT_GOAL_SAMPLES: u32 = 4;
+/// the mean estimates the goal's expectation, the least-squares goal, and
+/// at 2 steps 16 draws cost fewer U-Net rows than 4 draws at 10 (32
+/// against 40) for 41.22 against 41.01 dB on held-out grasps (stage 16;
+/// see the README). A request of 16 draws holds more rows than the
+/// server's default batch of 8 and runs as a batch of its own: past a few
+/// rows the U-Net's cost grows nearly with the rows, so there is little
+/// for batching to gain.
+pub const DEFAULT_GOAL_SAMPLES: u32 = 16;
 
 /// One goal query at model resolution.
 #[derive(Debug, Clone)]

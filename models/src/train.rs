@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::ddim::Schedule;
 use crate::optim::{learning_rate, AdamW, Ema};
 use crate::phy_ldm::{normal_vec, DiffusionTarget, ModelError};
-use crate::tensors::TensorSet;
+use crate::tensors::{rgb_batch_to_tensor, TensorSet};
 use crate::unet::{Condition, UNet, UNetConfig};
 use crate::vae::{Vae, VaeConfig};
 
@@ -83,6 +83,23 @@ pub struct TrainOptions {
     /// serves both. U-Net only.
     #[serde(default = "default_sampler_steps")]
     pub sampler_steps: usize,
+    /// Weight of the pixel loss (U-Net only; 0, the default, trains on the
+    /// latent loss alone): the mean squared error, in [0, 1] pixel units,
+    /// of the goal image that the U-Net's ẑ0 decodes to through the
+    /// frozen VAE and the residual decoding, `x_c + D(ẑ_s) − D(z_in)`,
+    /// against the true x_s ([`pixel_goal_mse`]). The latent loss weighs
+    /// every latent coordinate alike; the decoder does not, and the test
+    /// metrics are taken in pixels. Costs one decoder pass forward and
+    /// back, and one forward, per step.
+    #[serde(default)]
+    pub pixel_weight: f64,
+    /// How many of each batch's samples the pixel loss decodes (the first
+    /// ones; the batch is drawn at random, so they are a random subset);
+    /// 0, the default, decodes all. The decoder at full resolution costs
+    /// more than the U-Net on the latent, so a share of the batch keeps
+    /// the step's cost near the latent loss's.
+    #[serde(default)]
+    pub pixel_samples: usize,
 }
 
 /// The server's 20-step schedule, which holds its default 10 steps too.
@@ -112,6 +129,8 @@ impl TrainOptions {
             decoder_only: false,
             sampler_fraction: 0.0,
             sampler_steps: default_sampler_steps(),
+            pixel_weight: 0.0,
+            pixel_samples: 0,
         }
     }
 
@@ -136,6 +155,8 @@ impl TrainOptions {
             decoder_only: false,
             sampler_fraction: 0.0,
             sampler_steps: default_sampler_steps(),
+            pixel_weight: 0.0,
+            pixel_samples: 0,
         }
     }
 }
@@ -155,6 +176,10 @@ pub struct TrainReport {
     pub final_loss: f64,
     /// Mean loss over the first 100 steps (of this process).
     pub first_loss: f64,
+    /// The U-Net's pixel MSE ([`TrainOptions::pixel_weight`]) over the
+    /// first and last 100 steps, when it trained with one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_mse: Option<(f64, f64)>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -451,6 +476,7 @@ fn report(losses: &[f64], opts: &TrainOptions, t0: Instant) -> TrainReport {
         seconds,
         final_loss: mean(&losses[losses.len() - k..]),
         first_loss: mean(&losses[..k]),
+        pixel_mse: None,
     }
 }
 
@@ -587,6 +613,8 @@ pub fn pair_condition(
 /// timesteps (uniform, or partly the sampler's: `opts.sampler_fraction`).
 /// Checkpoints go to `ckpt_dir/ldm`.
 /// `init` as for [`train_vae`].
+/// With `opts.pixel_weight > 0` it needs `pixel`, the frozen VAE the
+/// latents came from.
 #[allow(clippy::too_many_arguments)]
 pub fn train_ldm(
     set: &TensorSet,
@@ -596,9 +624,19 @@ pub fn train_ldm(
     opts: &TrainOptions,
     ckpt_dir: &Path,
     init: Option<&Path>,
+    pixel: Option<PixelDecoder<'_>>,
     progress: &ProgressBar,
 ) -> Result<(UNet, VarMap, Ema, TrainReport), ModelError> {
     let device = Device::Cpu;
+    let pixel = match (opts.pixel_weight > 0.0, pixel) {
+        (false, _) => None,
+        (true, Some(p)) => Some(p),
+        (true, None) => {
+            return Err(ModelError::Input(
+                "a pixel loss weight needs the frozen VAE to decode through".into(),
+            ))
+        }
+    };
     let mut varmap = VarMap::new();
     let unet = UNet::new(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
@@ -630,6 +668,7 @@ pub fn train_ldm(
     progress.set_position(start as u64);
     let t0 = Instant::now();
     let mut losses = Vec::new();
+    let mut pixel_losses = Vec::new();
     let dims = latents.dims().to_vec();
     let firsts = set.first_contact_pairs();
     let sampler_ts = schedule.ddim_timesteps(opts.sampler_steps);
@@ -677,19 +716,97 @@ pub fn train_ldm(
             crate::ddim::Prediction::Epsilon => eps,
             crate::ddim::Prediction::V => schedule.velocity(&z0, &eps, &ts)?,
         };
-        let loss = (pred - &target)?.sqr()?.mean_all()?;
+        let latent_loss = (&pred - &target)?.sqr()?.mean_all()?;
         let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
-        adam.backward_step(&loss, lr)?;
-        ema.update(step)?;
-        let lv = loss.to_scalar::<f32>()?;
+        let lv = latent_loss.to_scalar::<f32>()?;
         losses.push(f64::from(lv));
-        append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
-        progress.set_message(format!("MSE {lv:.4}"));
+        match pixel {
+            None => {
+                adam.backward_step(&latent_loss, lr)?;
+                append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
+                progress.set_message(format!("MSE {lv:.4}"));
+            }
+            Some(decoder) => {
+                let z0_hat = match opts.prediction {
+                    crate::ddim::Prediction::Epsilon => schedule.z0_from_eps(&z_t, &pred, &ts)?,
+                    crate::ddim::Prediction::V => schedule.z0_from_velocity(&z_t, &pred, &ts)?,
+                };
+                let k = match opts.pixel_samples {
+                    0 => opts.batch,
+                    k => k.min(opts.batch),
+                };
+                let images = |f: &dyn Fn(usize) -> usize| -> Result<Tensor, ModelError> {
+                    let data: Vec<&[u8]> = pairs[..k]
+                        .iter()
+                        .map(|&p| set.images[f(p)].as_slice())
+                        .collect();
+                    Ok(rgb_batch_to_tensor(&data, set.width, set.height, &device)?)
+                };
+                let pixel_mse = pixel_goal_mse(
+                    decoder,
+                    &opts.target,
+                    &z0_hat.narrow(0, 0, k)?,
+                    &z_in.narrow(0, 0, k)?,
+                    &images(&|p| set.pairs[p].x_c)?,
+                    &images(&|p| set.pairs[p].x_s)?,
+                )?;
+                let loss = (&latent_loss + (&pixel_mse * opts.pixel_weight)?)?;
+                adam.backward_step(&loss, lr)?;
+                let pv = pixel_mse.to_scalar::<f32>()?;
+                pixel_losses.push(f64::from(pv));
+                append_log(
+                    &ckpt.log(),
+                    "step,loss,lr,pixel_mse",
+                    &format!("{step},{lv},{lr},{pv}"),
+                )?;
+                progress.set_message(format!("MSE {lv:.4}, pixel RMSE {:.4}", pv.sqrt()));
+            }
+        }
+        ema.update(step)?;
         progress.inc(1);
         ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
     }
-    let report = report(&losses, opts, t0);
+    let mut report = report(&losses, opts, t0);
+    if !pixel_losses.is_empty() {
+        let first = self::report(&pixel_losses, opts, t0);
+        report.pixel_mse = Some((first.first_loss, first.final_loss));
+    }
     Ok((unet, varmap, ema, report))
+}
+
+/// The frozen VAE a U-Net's pixel loss decodes through
+/// ([`TrainOptions::pixel_weight`]), and the scale of the latents it
+/// trains on (`latent_scale · E(x)`).
+#[derive(Debug, Clone, Copy)]
+pub struct PixelDecoder<'a> {
+    /// The VAE the latents came from.
+    pub vae: &'a Vae,
+    /// The config's `latent_scale`.
+    pub latent_scale: f64,
+}
+
+/// Mean squared error, in [0, 1] pixel units, of the goal images that
+/// diffused samples `z0_hat` decode to under the residual decoding,
+/// `x_c + D(ẑ_s) − D(z_in)`, against the true `x_s` (both `[B, 3, H, W]`
+/// in [−1, 1], as [`rgb_batch_to_tensor`] gives them); `z0_hat` and
+/// `z_in` are scaled latents. The gradient reaches `z0_hat` through the
+/// decoder; the VAE's weights are constants. Cost: two decoder passes.
+pub fn pixel_goal_mse(
+    decoder: PixelDecoder<'_>,
+    target: &DiffusionTarget,
+    z0_hat: &Tensor,
+    z_in: &Tensor,
+    x_c: &Tensor,
+    x_s: &Tensor,
+) -> Result<Tensor, ModelError> {
+    let z_s = (target.to_goal(z0_hat, z_in)? / decoder.latent_scale)?;
+    let first = decoder
+        .vae
+        .decode(&(z_in / decoder.latent_scale)?.detach())?
+        .detach();
+    let goal = ((x_c + decoder.vae.decode(&z_s)?)? - first)?;
+    // [−1, 1] → [0, 1] halves every difference.
+    Ok(((goal - x_s)?.sqr()?.mean_all()? * 0.25)?)
 }
 
 /// `batch` training timesteps in `0..steps`: each with probability

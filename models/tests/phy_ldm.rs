@@ -11,6 +11,7 @@ use phytac_models::phy_ldm::{
     save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm,
     CONFIG_FILE, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
+use phytac_models::train::{pixel_goal_mse, PixelDecoder};
 use phytac_models::unet::{Condition, UNet, UNetConfig, GLOBAL_CONDITION_WEIGHT, LEVER_ARM_VARS};
 use phytac_models::vae::{Vae, VaeConfig};
 use phytac_models::RgbImage;
@@ -670,4 +671,80 @@ fn unusable_condition_configs_are_refused() {
         }
     }
     assert!(build(small_unet_config()).is_ok());
+}
+
+/// The U-Net's pixel loss of a perfect prediction (ẑ0 the true diffused
+/// sample) is the squared error of the VAE's own round trip of the goal
+/// through the residual decoding, as `round_trip` computes it for the
+/// test metrics; and it passes a gradient back to ẑ0. On the shipped
+/// weights: an untrained decoder's change overshoots the 8-bit range,
+/// which the round trip's image clips and the loss does not.
+#[test]
+fn the_pixel_loss_of_a_perfect_prediction_is_the_round_trip_error() -> Result<(), ModelError> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
+    let model = PhyLdm::load(&dir, &Device::Cpu)?;
+    let (w, h) = (model.config.image_width, model.config.image_height);
+    // A shaded gel at first contact, and the same with an imprint.
+    let x_c = RgbImage::new(
+        w as u32,
+        h as u32,
+        (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = (i % w, i / w);
+                [(100 + x) as u8, (110 + y / 2) as u8, 120]
+            })
+            .collect(),
+    )
+    .map_err(|e| ModelError::Input(e.to_string()))?;
+    let mut x_s = x_c.clone();
+    for (i, v) in x_s.data.iter_mut().enumerate() {
+        let (x, y) = ((i / 3) % w, (i / 3) / w);
+        let r2 = (x as f64 - 16.0).powi(2) + (y as f64 - 28.0).powi(2);
+        *v = (f64::from(*v) + 60.0 * (-r2 / 40.0).exp()) as u8;
+    }
+    let expected: f64 = {
+        let goal = model.round_trip(&[&x_s], &[&x_c])?;
+        let n = goal[0].data.len() as f64;
+        goal[0]
+            .data
+            .iter()
+            .zip(&x_s.data)
+            .map(|(&a, &b)| ((f64::from(a) - f64::from(b)) / 255.0).powi(2))
+            .sum::<f64>()
+            / n
+    };
+    let z_in = model.encode_scaled(&[&x_c])?;
+    let z0 = model
+        .config
+        .target
+        .to_diffused(&model.encode_scaled(&[&x_s])?, &z_in)?;
+    let z0 = Var::from_tensor(&z0)?;
+    let images = |img: &RgbImage| {
+        phytac_models::tensors::rgb_batch_to_tensor(&[img.data.as_slice()], w, h, &Device::Cpu)
+    };
+    let decoder = PixelDecoder {
+        vae: &model.vae,
+        latent_scale: model.config.latent_scale,
+    };
+    let mse = pixel_goal_mse(
+        decoder,
+        &model.config.target,
+        z0.as_tensor(),
+        &z_in,
+        &images(&x_c)?,
+        &images(&x_s)?,
+    )?;
+    let got = f64::from(mse.to_scalar::<f32>()?);
+    assert!(expected > 1e-6, "the round trip is exact ({expected})");
+    // 8-bit rounding of the round trip moves each pixel by ≤ 1/510.
+    assert!(
+        (got - expected).abs() < 0.01 * expected + 2e-6,
+        "pixel loss {got:.6e}, round-trip squared error {expected:.6e}"
+    );
+    let grads = mse.backward()?;
+    let g = grads
+        .get(z0.as_tensor())
+        .ok_or_else(|| ModelError::Input("no gradient reaches ẑ0".into()))?;
+    assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+    Ok(())
 }

@@ -38,6 +38,10 @@ pub struct Config {
     /// Largest DDIM step count a request may ask for (at most 1000).
     #[arg(long, env = "PHYTAC_MAX_DDIM_STEPS", default_value_t = 1000)]
     pub max_ddim_steps: u32,
+    /// DDIM steps of a goal when a request leaves `ddim_steps` unset
+    /// (clamped to 1..=--max-ddim-steps).
+    #[arg(long, env = "PHYTAC_GOAL_STEPS", default_value_t = crate::wire::DEFAULT_DDIM_STEPS)]
+    pub goal_steps: u32,
     /// Draws averaged into a goal when a request leaves `samples` unset.
     #[arg(long, env = "PHYTAC_GOAL_SAMPLES", default_value_t = crate::wire::DEFAULT_GOAL_SAMPLES)]
     pub goal_samples: u32,
@@ -84,6 +88,7 @@ impl Config {
     pub fn goal_limits(&self) -> crate::wire::GoalLimits {
         crate::wire::GoalLimits {
             max_steps: self.max_ddim_steps,
+            default_steps: self.goal_steps,
             default_samples: self.goal_samples,
             max_samples: self.max_goal_samples,
         }

@@ -52,12 +52,14 @@ impl PhytacService {
         limits: GoalLimits,
     ) -> Self {
         let max_samples = limits.max_samples.max(1);
+        let max_steps = limits.max_steps.clamp(1, 1000);
         Self {
             goal,
             control,
             sessions,
             limits: GoalLimits {
-                max_steps: limits.max_steps.clamp(1, 1000),
+                max_steps,
+                default_steps: limits.default_steps.clamp(1, max_steps),
                 default_samples: limits.default_samples.clamp(1, max_samples),
                 max_samples,
             },

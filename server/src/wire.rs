@@ -449,6 +449,8 @@ pub const MAX_GOAL_SAMPLES: u32 = 16;
 pub struct GoalLimits {
     /// Largest DDIM step count (1..=1000).
     pub max_steps: u32,
+    /// DDIM steps of a goal when the request leaves them unset.
+    pub default_steps: u32,
     /// Draws averaged into a goal when the request leaves it unset.
     pub default_samples: u32,
     /// Largest number of draws a request may ask for.
@@ -459,6 +461,7 @@ impl Default for GoalLimits {
     fn default() -> Self {
         Self {
             max_steps: 1000,
+            default_steps: DEFAULT_DDIM_STEPS,
             default_samples: DEFAULT_GOAL_SAMPLES,
             max_samples: MAX_GOAL_SAMPLES,
         }
@@ -481,10 +484,11 @@ pub fn goal_request(
             req.mass_g
         )));
     }
-    let steps = req.ddim_steps.unwrap_or(DEFAULT_DDIM_STEPS);
+    let steps = req.ddim_steps.unwrap_or(limits.default_steps);
     if steps == 0 || steps > max_steps {
         return Err(Status::invalid_argument(format!(
-            "ddim_steps: {steps} (must be 1..={max_steps}; unset means {DEFAULT_DDIM_STEPS})"
+            "ddim_steps: {steps} (must be 1..={max_steps}; unset means {})",
+            limits.default_steps
         )));
     }
     let samples = req.samples.unwrap_or(limits.default_samples);
@@ -552,5 +556,61 @@ pub fn raw_image_to_pb(img: &RgbImage) -> pb::RawImage {
         height: img.height,
         channels: 3,
         data: img.data.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pb::image::Data;
+
+    fn grey(width: u32, height: u32) -> Option<pb::Image> {
+        Some(pb::Image {
+            data: Some(Data::Raw(pb::RawImage {
+                width,
+                height,
+                channels: 3,
+                data: vec![100; (width * height * 3) as usize],
+            })),
+        })
+    }
+
+    fn request(ddim_steps: Option<u32>, samples: Option<u32>) -> pb::PredictTactileGoalRequest {
+        pb::PredictTactileGoalRequest {
+            first_contact: grey(40, 70),
+            contact_depth: grey(40, 70),
+            mass_g: 20.0,
+            ddim_steps,
+            samples,
+            ..Default::default()
+        }
+    }
+
+    /// A request that leaves steps and draws unset gets the operator's
+    /// defaults, not the library's; one that sets them keeps its own, and
+    /// the limits bound both.
+    #[test]
+    fn unset_steps_and_draws_take_the_configured_defaults() {
+        let limits = GoalLimits {
+            max_steps: 50,
+            default_steps: 7,
+            default_samples: 3,
+            max_samples: 5,
+        };
+        let unset = goal_request(&request(None, None), 32, 56, limits).expect("valid");
+        assert_eq!((unset.steps, unset.input.samples), (7, 3));
+        let set = goal_request(&request(Some(20), Some(5)), 32, 56, limits).expect("valid");
+        assert_eq!((set.steps, set.input.samples), (20, 5));
+        for (steps, samples, field) in [
+            (Some(51), None, "ddim_steps"),
+            (Some(0), None, "ddim_steps"),
+            (None, Some(6), "samples"),
+        ] {
+            let err = goal_request(&request(steps, samples), 32, 56, limits)
+                .err()
+                .expect("refused");
+            assert_eq!(err.code(), tonic::Code::InvalidArgument);
+            assert!(err.message().starts_with(field), "{}", err.message());
+        }
     }
 }

@@ -1,15 +1,16 @@
 //! PredictTactileGoal over real gRPC on loopback with the shipped weights:
-//! latency of one request at 10, 20 and 50 DDIM steps, and 8 concurrent
+//! latency of one request at 2, 10, 20 and 50 DDIM steps, and 8 concurrent
 //! requests against the same 8 sent one by one (the batcher's gain); then
-//! one request averaging 1, 2, 4, 8 and 16 draws at 10 and 20 steps (the cost
-//! of a steadier goal), and the batcher's gain for 8 requests at the
-//! server's defaults (10 steps, 4 draws). Prints medians in ms.
+//! one request averaging 1, 2, 4, 8 and 16 draws at 2, 10 and 20 steps (the
+//! cost of a steadier goal), and the batcher's gain for 8 requests at the
+//! server's defaults. Prints medians in ms.
 //!
 //! Run: `cargo bench -p phytac-e2e --bench goal_grpc`.
 
 use std::time::Instant;
 
 use phytac_e2e::server_and_client;
+use phytac_models::phy_ldm::{DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES};
 use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient};
 use tonic::transport::Channel;
 
@@ -59,7 +60,7 @@ async fn run() -> anyhow::Result<()> {
     let (server, client) = server_and_client().await?;
     let reps = 9;
     println!("PredictTactileGoal over loopback gRPC (400×700 RGB input), medians of {reps}");
-    for steps in [10u32, 20, 50] {
+    for steps in [2u32, 10, 20, 50] {
         let mut c = client.clone();
         c.predict_tactile_goal(request(steps, 0)).await?;
         let mut one = Vec::new();
@@ -78,7 +79,7 @@ async fn run() -> anyhow::Result<()> {
         );
     }
     println!("one request averaging k draws, medians of {reps}");
-    for steps in [10u32, 20] {
+    for steps in [2u32, 10, 20] {
         let mut c = client.clone();
         let mut line = format!("{steps:>3} steps:");
         for draws in [1u32, 2, 4, 8, 16] {
@@ -102,7 +103,7 @@ async fn run() -> anyhow::Result<()> {
     })
     .await?;
     println!(
-        "server defaults (10 steps, 4 draws): 8 one by one {s:>7.1} ms | 8 concurrent {p:>7.1} ms | throughput ×{:.2}",
+        "server defaults ({DEFAULT_DDIM_STEPS} steps, {DEFAULT_GOAL_SAMPLES} draws): 8 one by one {s:>7.1} ms | 8 concurrent {p:>7.1} ms | throughput ×{:.2}",
         s / p
     );
     server.shutdown().await

@@ -36,7 +36,7 @@ use phytac_models::plot::{LinePlot, Series};
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
     change_scale, encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors,
-    vae_from_tensors, TrainOptions, TrainReport,
+    vae_from_tensors, PixelDecoder, TrainOptions, TrainReport,
 };
 use phytac_models::unet::UNetConfig;
 use phytac_models::vae::VaeConfig;
@@ -211,6 +211,14 @@ enum Command {
         /// (20 holds the 10-step schedule's too).
         #[arg(long, default_value_t = TrainOptions::ldm().sampler_steps)]
         sampler_steps: usize,
+        /// Weight of the pixel loss: the MSE of the goal image the U-Net's
+        /// ẑ0 decodes to (residual decoding, frozen VAE) against x_s,
+        /// added to the latent loss (0: latent loss alone).
+        #[arg(long, default_value_t = TrainOptions::ldm().pixel_weight)]
+        pixel_weight: f64,
+        /// Samples of each batch the pixel loss decodes (0: all).
+        #[arg(long, default_value_t = TrainOptions::ldm().pixel_samples)]
+        pixel_samples: usize,
         /// With --init: add the global condition path (zero-initialised)
         /// to a U-Net trained without it.
         #[arg(long, requires = "init")]
@@ -529,6 +537,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             first_pair_fraction,
             sampler_fraction,
             sampler_steps,
+            pixel_weight,
+            pixel_samples,
             add_global_condition,
             add_lever_arm,
             extra_blocks,
@@ -667,6 +677,14 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             ldm_opts.sampler_fraction = sampler_fraction;
             ldm_opts.sampler_steps = sampler_steps;
+            if !(pixel_weight.is_finite() && pixel_weight >= 0.0) {
+                bail!("--pixel-weight {pixel_weight} is not a finite weight ≥ 0");
+            }
+            if pixel_weight > 0.0 && !matches!(decode, DecodeArg::Residual) {
+                bail!("--pixel-weight trains on the residual decoding; --decode direct has none");
+            }
+            ldm_opts.pixel_weight = pixel_weight;
+            ldm_opts.pixel_samples = pixel_samples;
             ldm_opts.prediction = match (&init_config, prediction) {
                 (Some(c), _) => c.prediction,
                 (None, PredictionArg::V) => phytac_models::ddim::Prediction::V,
@@ -690,6 +708,10 @@ fn dispatch(cli: Cli) -> Result<()> {
                 &ldm_opts,
                 &ckpt,
                 unet_init.as_deref(),
+                Some(PixelDecoder {
+                    vae: &frozen,
+                    latent_scale: scale,
+                }),
                 &pb,
             )?;
             pb.finish();

@@ -96,8 +96,9 @@ pub struct TrainOptions {
     /// How many of each batch's samples the pixel loss decodes (the first
     /// ones; the batch is drawn at random, so they are a random subset);
     /// 0, the default, decodes all. The decoder at full resolution costs
-    /// more than the U-Net on the latent, so a share of the batch keeps
-    /// the step's cost near the latent loss's.
+    /// more than the U-Net on the latent, so a share of the batch bounds
+    /// the step's cost: with 8 of 32 the U-Net trained at about 70
+    /// samples/s on two cores, against about 110 without the pixel loss.
     #[serde(default)]
     pub pixel_samples: usize,
 }

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::ddim::Schedule;
 use crate::optim::{learning_rate, AdamW, Ema};
 use crate::phy_ldm::{normal_vec, DiffusionTarget, ModelError};
-use crate::tensors::{rgb_batch_to_tensor, TensorSet};
+use crate::tensors::TensorSet;
 use crate::unet::{Condition, UNet, UNetConfig};
 use crate::vae::{Vae, VaeConfig};
 
@@ -737,11 +737,8 @@ pub fn train_ldm(
                     k => k.min(opts.batch),
                 };
                 let images = |f: &dyn Fn(usize) -> usize| -> Result<Tensor, ModelError> {
-                    let data: Vec<&[u8]> = pairs[..k]
-                        .iter()
-                        .map(|&p| set.images[f(p)].as_slice())
-                        .collect();
-                    Ok(rgb_batch_to_tensor(&data, set.width, set.height, &device)?)
+                    let idx: Vec<usize> = pairs[..k].iter().map(|&p| f(p)).collect();
+                    Ok(set.batch(&idx, &device)?)
                 };
                 let pixel_mse = pixel_goal_mse(
                     decoder,
@@ -789,7 +786,7 @@ pub struct PixelDecoder<'a> {
 /// Mean squared error, in [0, 1] pixel units, of the goal images that
 /// diffused samples `z0_hat` decode to under the residual decoding,
 /// `x_c + D(ẑ_s) − D(z_in)`, against the true `x_s` (both `[B, 3, H, W]`
-/// in [−1, 1], as [`rgb_batch_to_tensor`] gives them); `z0_hat` and
+/// in [−1, 1], as [`crate::tensors::rgb_batch_to_tensor`] gives them); `z0_hat` and
 /// `z_in` are scaled latents. The gradient reaches `z0_hat` through the
 /// decoder; the VAE's weights are constants. Cost: two decoder passes.
 pub fn pixel_goal_mse(
@@ -803,7 +800,7 @@ pub fn pixel_goal_mse(
     let z_s = (target.to_goal(z0_hat, z_in)? / decoder.latent_scale)?;
     let first = decoder
         .vae
-        .decode(&(z_in / decoder.latent_scale)?.detach())?
+        .decode(&(z_in / decoder.latent_scale)?)?
         .detach();
     let goal = ((x_c + decoder.vae.decode(&z_s)?)? - first)?;
     // [−1, 1] → [0, 1] halves every difference.

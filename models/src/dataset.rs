@@ -139,6 +139,11 @@ impl Trial {
         format!("{}/{}/{}", self.category, self.object, self.trial)
     }
 
+    /// The object's id, `Category/Object`.
+    pub fn object_id(&self) -> String {
+        format!("{}/{}", self.category, self.object)
+    }
+
     /// The command at frame `n` (frames count from 1; row n of the log).
     pub fn command_at(&self, n: u32) -> Option<f64> {
         self.log

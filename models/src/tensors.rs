@@ -28,6 +28,14 @@ pub enum TensorSetError {
         /// Why.
         source: ImageError,
     },
+    /// Two sets to be joined have different resolutions.
+    #[error("cannot join a {}x{} set to a {}x{} one", found.0, found.1, expected.0, expected.1)]
+    Resolution {
+        /// Width and height of the set joined to.
+        expected: (usize, usize),
+        /// Width and height of the set joined.
+        found: (usize, usize),
+    },
     /// An image file could not be read.
     #[error("{path}: {source}")]
     Io {
@@ -163,6 +171,31 @@ impl TensorSet {
         })
     }
 
+    /// Moves `other`'s images and pairs into this set (another data set's
+    /// trials trained beside this one's): its image indices are shifted past
+    /// this set's images and its trial indices by `trial_offset`, which
+    /// must exceed every trial index here so that trajectories stay
+    /// distinct. O(other's pairs); the images move, none is copied.
+    pub fn append(&mut self, other: TensorSet, trial_offset: usize) -> Result<(), TensorSetError> {
+        if (other.width, other.height) != (self.width, self.height) {
+            return Err(TensorSetError::Resolution {
+                expected: (self.width, self.height),
+                found: (other.width, other.height),
+            });
+        }
+        let base = self.images.len();
+        self.images.extend(other.images);
+        self.is_depth.extend(other.is_depth);
+        self.pairs.extend(other.pairs.into_iter().map(|p| PairRef {
+            trial: p.trial + trial_offset,
+            x_c: p.x_c + base,
+            x_s: p.x_s + base,
+            depth: p.depth + base,
+            ..p
+        }));
+        Ok(())
+    }
+
     /// Distinct texture labels of the pairs, sorted.
     pub fn textures(&self) -> Vec<String> {
         let mut t: Vec<String> = self.pairs.iter().map(|p| p.texture.clone()).collect();
@@ -282,5 +315,41 @@ pub(crate) mod tests {
             ],
         };
         assert_eq!(set.first_contact_pairs(), vec![1, 2, 4]);
+    }
+
+    #[test]
+    fn an_appended_set_keeps_its_pairs_images_and_trajectories_apart() {
+        let set = |images: Vec<Vec<u8>>, pairs| TensorSet {
+            width: 1,
+            height: 1,
+            is_depth: vec![false; images.len()],
+            images,
+            pairs,
+        };
+        let mut a = set(
+            vec![vec![1, 1, 1], vec![2, 2, 2]],
+            vec![test_pair(0, 0, 3, 0, 1)],
+        );
+        // Trial 0 of the other data set, the same finger and frame: only the
+        // offset keeps it a trajectory of its own.
+        let b = set(
+            vec![vec![7, 7, 7], vec![8, 8, 8], vec![9, 9, 9]],
+            vec![test_pair(0, 0, 3, 2, 1), test_pair(0, 0, 4, 0, 1)],
+        );
+        a.append(b, 1).unwrap();
+        assert_eq!(a.images.len(), 5);
+        let images = |p: &PairRef| (a.images[p.x_c][0], a.images[p.x_s][0]);
+        assert_eq!(images(&a.pairs[0]), (1, 2));
+        assert_eq!(images(&a.pairs[1]), (9, 8));
+        assert_eq!(images(&a.pairs[2]), (7, 8));
+        assert_eq!(a.first_contact_pairs(), vec![0, 1]);
+        let wide = TensorSet {
+            width: 2,
+            ..set(Vec::new(), Vec::new())
+        };
+        assert!(matches!(
+            a.append(wide, 2),
+            Err(TensorSetError::Resolution { .. })
+        ));
     }
 }

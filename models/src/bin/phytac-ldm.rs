@@ -133,6 +133,12 @@ enum Command {
         /// Data set root (real or simulated layout).
         #[arg(long)]
         data: PathBuf,
+        /// More data sets to train on (repeatable): each is split as
+        /// `--data` is and its training trials join those of `--data`; the
+        /// test sets evaluated are `--data`'s. Objects held out by the split
+        /// stay held out in every set.
+        #[arg(long, conflicts_with = "test_trials")]
+        more_data: Vec<PathBuf>,
         /// Checkpoint folder (resumed when present).
         #[arg(long, default_value = "out/ckpt")]
         ckpt: PathBuf,
@@ -365,6 +371,12 @@ enum Command {
         /// no pixel metrics.
         #[arg(long, conflicts_with = "record")]
         readout_at: Option<f64>,
+        /// Also evaluate this many training trials (evenly spaced over the
+        /// training set) as a test set named `train`: the gap between its
+        /// metrics and the held-out ones tells fitting from generalising.
+        /// Never recorded.
+        #[arg(long, default_value_t = 0)]
+        train_probe: usize,
     },
 }
 
@@ -515,6 +527,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Train {
             stage,
             data,
+            more_data,
             ckpt,
             out,
             resolution,
@@ -564,7 +577,47 @@ fn dispatch(cli: Cli) -> Result<()> {
                     .join(", ")
             );
             let t = Instant::now();
-            let train = TensorSet::load(&ds, &train_idx, w, h)?;
+            let mut train = TensorSet::load(&ds, &train_idx, w, h)?;
+            // Objects no training trial of `--data` shows: the held-out
+            // objects, which must stay unseen in the other sets too.
+            let held_objects: std::collections::HashSet<String> = {
+                let seen: std::collections::HashSet<String> = train_idx
+                    .iter()
+                    .map(|&i| ds.trials[i].object_id())
+                    .collect();
+                ds.trials
+                    .iter()
+                    .map(|t| t.object_id())
+                    .filter(|o| !seen.contains(o))
+                    .collect()
+            };
+            let mut more_record = Vec::new();
+            let mut trial_offset = ds.trials.len();
+            for dir in &more_data {
+                let more =
+                    Dataset::open(dir).with_context(|| format!("opening {}", dir.display()))?;
+                let more_train: Vec<usize> = split(&more, &split_args)?
+                    .train
+                    .into_iter()
+                    .filter(|&i| !held_objects.contains(&more.trials[i].object_id()))
+                    .collect();
+                let set = TensorSet::load(&more, &more_train, w, h)?;
+                println!(
+                    "{}: {} trials, {} train ({} pairs)",
+                    dir.display(),
+                    more.trials.len(),
+                    more_train.len(),
+                    set.pairs.len()
+                );
+                more_record.push(serde_json::json!({
+                    "data": dir.display().to_string(),
+                    "trials": more.trials.len(),
+                    "train_trials": more_train.len(),
+                    "train_pairs": set.pairs.len(),
+                }));
+                train.append(set, trial_offset)?;
+                trial_offset += more.trials.len();
+            }
             println!(
                 "decoded {} images for {} training pairs at {w}x{h} in {:.1} s",
                 train.images.len(),
@@ -730,6 +783,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 target: ldm_opts.target,
                 training: serde_json::json!({
                     "data": data.display().to_string(),
+                    "more_data": more_record,
                     "trials": ds.trials.len(),
                     "train_trials": train_idx.len(),
                     "test_trials": sp.tests.iter().map(|(n, t)| (n.clone(), t.len())).collect::<std::collections::BTreeMap<_, _>>(),
@@ -767,7 +821,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 &out,
                 "eval-",
             )?;
-            for (name, report, readout) in tests {
+            for (name, report, readout) in tests.into_iter().filter(|(n, ..)| n != TRAIN_PROBE) {
                 config.training["test_metrics"][name.as_str()] = serde_json::to_value(&report)?;
                 if let Some(r) = readout {
                     config.training["goal_readout"][name.as_str()] = r;
@@ -886,6 +940,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             decode,
             control,
             readout_at,
+            train_probe,
         } => {
             let mut model = PhyLdm::load(&weights, &Device::Cpu)?;
             if let Some(d) = decode {
@@ -894,7 +949,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             let control = load_control_for_readout(control.as_deref().unwrap_or(&weights))?;
             let (w, h) = (model.config.image_width, model.config.image_height);
             let ds = Dataset::open(&data).with_context(|| format!("opening {}", data.display()))?;
-            let sp = split(&ds, &split_args)?;
+            let mut sp = split(&ds, &split_args)?;
+            if train_probe > 0 && !sp.train.is_empty() {
+                let n = train_probe.min(sp.train.len());
+                let probe = (0..n).map(|k| sp.train[k * sp.train.len() / n]).collect();
+                sp.tests.push((TRAIN_PROBE.into(), probe));
+            }
             if let Some(fraction) = readout_at {
                 let ctl = control
                     .as_ref()
@@ -953,6 +1013,9 @@ fn dispatch(cli: Cli) -> Result<()> {
     }
     Ok(())
 }
+
+/// The name of `eval --train-probe`'s set of training trials.
+const TRAIN_PROBE: &str = "train";
 
 /// How an evaluation sampled its goals, for the weights' metadata.
 fn sampler_description(schedule: &phytac_models::ddim::Schedule, opts: &EvalOptions) -> String {

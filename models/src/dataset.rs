@@ -18,7 +18,7 @@
 //! a caller asks for them.
 
 use std::{
-    collections::BTreeMap,
+    collections::{BTreeMap, BTreeSet},
     path::{Path, PathBuf},
 };
 
@@ -298,6 +298,22 @@ impl Dataset {
         out
     }
 
+    /// The objects (`Category/Object`) that none of `trials` shows: after a
+    /// split, the held-out objects, which another data set joined to the
+    /// training set must not show either. O(trials).
+    pub fn objects_outside(&self, trials: &[usize]) -> BTreeSet<String> {
+        let seen: BTreeSet<String> = trials
+            .iter()
+            .filter_map(|&i| self.trials.get(i))
+            .map(Trial::object_id)
+            .collect();
+        self.trials
+            .iter()
+            .map(Trial::object_id)
+            .filter(|o| !seen.contains(o))
+            .collect()
+    }
+
     /// The paper's protocol: whole grasps (trials) go to train or test, a
     /// `test_fraction` of them (at least one when there are two or more),
     /// chosen by a seeded shuffle. Returns trial indices (train, test).
@@ -473,4 +489,48 @@ pub fn sample_dir(repo_root: &Path) -> Option<PathBuf> {
         .map(PathBuf::from)
         .unwrap_or_else(|| repo_root.join(SAMPLE_DEFAULT));
     p.is_dir().then_some(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trial(category: &str, object: &str, trial: &str) -> Trial {
+        Trial {
+            category: category.into(),
+            object: object.into(),
+            trial: trial.into(),
+            mass_g: 1.0,
+            texture: String::new(),
+            log: Vec::new(),
+            fingers: Vec::new(),
+            truth: None,
+            lever_arm_mm: None,
+        }
+    }
+
+    #[test]
+    fn held_out_objects_are_those_no_training_trial_shows() {
+        let ds = Dataset {
+            root: PathBuf::new(),
+            trials: vec![
+                trial("Fruit", "Lemon", "1"),
+                trial("Fruit", "Apple", "1"),
+                trial("Fruit", "Lemon", "2"),
+                trial("Tool", "Lemon", "1"),
+                trial("Fruit", "Apple", "2"),
+            ],
+        };
+        let ids = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<BTreeSet<_>>();
+        // A grasp of Fruit/Lemon held out while another trains: still seen.
+        assert_eq!(ds.objects_outside(&[0, 1]), ids(&["Tool/Lemon"]));
+        // The same object name in another category is another object.
+        assert_eq!(ds.objects_outside(&[3, 4]), ids(&["Fruit/Lemon"]));
+        assert_eq!(ds.objects_outside(&[]).len(), 3);
+        // Out-of-range indices see nothing rather than panic.
+        assert_eq!(
+            ds.objects_outside(&[1, 9]),
+            ids(&["Fruit/Lemon", "Tool/Lemon"])
+        );
+    }
 }

@@ -578,19 +578,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             );
             let t = Instant::now();
             let mut train = TensorSet::load(&ds, &train_idx, w, h)?;
-            // Objects no training trial of `--data` shows: the held-out
-            // objects, which must stay unseen in the other sets too.
-            let held_objects: std::collections::HashSet<String> = {
-                let seen: std::collections::HashSet<String> = train_idx
-                    .iter()
-                    .map(|&i| ds.trials[i].object_id())
-                    .collect();
-                ds.trials
-                    .iter()
-                    .map(|t| t.object_id())
-                    .filter(|o| !seen.contains(o))
-                    .collect()
-            };
+            let held_objects = ds.objects_outside(&train_idx);
             let mut more_record = Vec::new();
             let mut trial_offset = ds.trials.len();
             for dir in &more_data {

@@ -809,7 +809,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 &out,
                 "eval-",
             )?;
-            for (name, report, readout) in tests.into_iter().filter(|(n, ..)| n != TRAIN_PROBE) {
+            for (name, report, readout) in tests {
                 config.training["test_metrics"][name.as_str()] = serde_json::to_value(&report)?;
                 if let Some(r) = readout {
                     config.training["goal_readout"][name.as_str()] = r;
@@ -981,7 +981,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 grid_rows: 4,
             };
             let tests = evaluate_tests(&model, control.as_ref(), &ds, &sp, &train, opts, &out, "")?;
-            for (name, report, readout) in tests {
+            for (name, report, readout) in tests.into_iter().filter(|(n, ..)| n != TRAIN_PROBE) {
                 config.training["test_metrics"][name.as_str()] = serde_json::to_value(&report)?;
                 if let Some(r) = readout {
                     config.training["goal_readout"][name.as_str()] = r;

@@ -359,7 +359,7 @@ impl Dataset {
         }
         let (mut train, mut test) = (Vec::new(), Vec::new());
         for (i, t) in self.trials.iter().enumerate() {
-            if held.contains(&format!("{}/{}", t.category, t.object)) {
+            if held.contains(&t.object_id()) {
                 test.push(i);
             } else {
                 train.push(i);

@@ -61,6 +61,15 @@ fn run() -> candle_core::Result<()> {
     if let Ok(ch) = std::env::var("PHYTAC_UNET_CHANNELS") {
         unet_cfg.channels = ch.split(',').filter_map(|c| c.parse().ok()).collect();
     }
+    // Depth probes: PHYTAC_UNET_EXTRA_BLOCKS=1 is the shipped U-Net's.
+    if let Some(n) = std::env::var("PHYTAC_UNET_EXTRA_BLOCKS")
+        .ok()
+        .and_then(|n| n.parse().ok())
+    {
+        unet_cfg.extra_blocks = n;
+    }
+    // `-- goal`: only the sampling rows (U-Net steps, goal prediction).
+    let goal_only = std::env::args().any(|a| a == "goal");
     let unet_map = VarMap::new();
     let unet = UNet::new(
         VarBuilder::from_varmap(&unet_map, DType::F32, &dev),
@@ -91,7 +100,7 @@ fn run() -> candle_core::Result<()> {
         "network", "old ms", "new ms", "old/new"
     );
     let mut rows: Vec<(String, f64, f64, Option<usize>)> = Vec::new();
-    for old in [true, false] {
+    for old in [true, false].into_iter().filter(|_| !goal_only) {
         use_candle_reference(old);
         let mut results = Vec::new();
         // VAE train step, batch 16 (forward + backward, L1 + KL).
@@ -218,6 +227,31 @@ fn run() -> candle_core::Result<()> {
         height: h as u32,
         data: vec![109; w * h * 3],
     };
+    // One DDIM step of a batch: the plain forward against the prepared
+    // one, whose conditions' share was computed once per batch.
+    println!(
+        "\n{:<34} {:>10} {:>10} {:>7}",
+        "U-Net step", "plain ms", "prep. ms", "ratio"
+    );
+    for b in [1usize, 16] {
+        let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
+        let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+        let ctx = model.unet.embedder.forward(&cond(b)?)?;
+        let plain = median_ms(
+            || model.unet.forward(&z, &t, &z, &z, &ctx).map(drop),
+            reps * 4,
+        )?;
+        let prepared = model.unet.prepare(&z, &z, &ctx)?;
+        let fast = median_ms(
+            || model.unet.forward_prepared(&z, &t, &prepared).map(drop),
+            reps * 4,
+        )?;
+        println!(
+            "{:<34} {plain:>10.2} {fast:>10.2} {:>7.2}",
+            format!("batch {b}"),
+            plain / fast
+        );
+    }
     println!(
         "\n{:<34} {:>10} {:>10} {:>12}",
         "goal prediction", "batch 1", "batch 8", "b8 per goal"

@@ -390,17 +390,14 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
     }
     // Each sample's output [C_out, N] is written in place, block by block
     // of output rows, the GEMM's destination read column-major (position
-    // fastest); the kernel is read as Wᵀ [K, C_out] from a transposed copy,
-    // so that its packing is contiguous too.
+    // fastest); the kernel is read in place as Wᵀ [K, C_out] (strides
+    // (1, K)). gemm packs that operand either way; a transposed copy made
+    // at every call was scattered stores of every weight, 20 % of a batch-1
+    // U-Net forward (U-Net forward 7.7 → 5.1 ms at batch 1 and 59 → 48 ms
+    // at batch 16 without it, `networks` bench).
     let sample_out = g.c_out * n;
     let mut y = vec![T::zero(); g.batch * sample_out];
-    let mut w_t = vec![T::zero(); k * g.c_out];
-    for (co, row) in w.chunks_exact(k).enumerate() {
-        for (ki, &v) in row.iter().enumerate() {
-            w_t[ki * g.c_out + co] = v;
-        }
-    }
-    let w_t = &w_t[..];
+
     let rows_per_block = forward_rows_per_block(g);
     let one_sample = |b: usize, y_b: &mut [T], parallelism: gemm::Parallelism| {
         let xpp = padded_planar(x, g, b);
@@ -417,8 +414,8 @@ fn forward_typed<T: Float>(x: &[T], w: &[T], g: &Geometry) -> Vec<T> {
                     (1, n as isize),
                     cols,
                     (1, m as isize),
-                    w_t,
-                    (g.c_out as isize, 1),
+                    w,
+                    (1, k as isize),
                 );
             });
         }

@@ -155,12 +155,15 @@ impl ResBlock {
 
     /// `x`: `[B, C_in, H, W]`; `emb`: `[B, emb_dim]` when the block has one.
     pub fn forward(&self, x: &Tensor, emb: Option<&Tensor>) -> Result<Tensor> {
+        self.forward_activated(x, emb.map(silu).transpose()?.as_ref())
+    }
+
+    /// [`Self::forward`] given SiLU(emb), which blocks sharing one
+    /// embedding (the U-Net's timestep) can compute once.
+    pub fn forward_activated(&self, x: &Tensor, silu_emb: Option<&Tensor>) -> Result<Tensor> {
         let h = self.conv1.forward(&self.norm1.forward(x)?)?;
-        let h = match (&self.emb, emb) {
-            (Some(proj), Some(e)) => {
-                let e = proj.forward(&silu(e)?)?;
-                crate::conv::add_channel_bias(&h, &e)?
-            }
+        let h = match (&self.emb, silu_emb) {
+            (Some(proj), Some(e)) => crate::conv::add_channel_bias(&h, &proj.forward(e)?)?,
             _ => h,
         };
         let h = self.conv2.forward(&self.norm2.forward(&h)?)?;
@@ -247,13 +250,20 @@ impl Attention {
     /// Attends `x` to `ctx` (or to itself), through the fused kernel of
     /// [`crate::attention`].
     pub fn forward(&self, x: &Tensor, ctx: Option<&Tensor>) -> Result<Tensor> {
-        let ctx = ctx.unwrap_or(x);
-        let y = crate::attention::attention(
-            &self.q.forward(x)?,
-            &self.k.forward(ctx)?,
-            &self.v.forward(ctx)?,
-            self.heads,
-        )?;
+        let (k, v) = self.keys_values(ctx.unwrap_or(x))?;
+        self.forward_kv(x, &k, &v)
+    }
+
+    /// The keys and values of a context `[B, M, C_ctx]`: `[B, M, dim]`
+    /// each. Two matmuls over the context's tokens.
+    pub fn keys_values(&self, ctx: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((self.k.forward(ctx)?, self.v.forward(ctx)?))
+    }
+
+    /// Attends `x` to keys and values from [`Self::keys_values`], so a
+    /// context that stays the same over many calls is projected once.
+    pub fn forward_kv(&self, x: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+        let y = crate::attention::attention(&self.q.forward(x)?, k, v, self.heads)?;
         self.out.forward(&y)
     }
 }
@@ -295,6 +305,19 @@ impl SpatialTransformer {
 
     /// `x`: `[B, C, H, W]`; `ctx`: `[B, M, ctx_dim]`.
     pub fn forward(&self, x: &Tensor, ctx: &Tensor) -> Result<Tensor> {
+        let (k, v) = self.context_keys_values(ctx)?;
+        self.forward_kv(x, &k, &v)
+    }
+
+    /// The cross-attention's keys and values of `ctx` (see
+    /// [`Attention::keys_values`]).
+    pub fn context_keys_values(&self, ctx: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.cross_attn.keys_values(ctx)
+    }
+
+    /// [`Self::forward`] with the context already projected by
+    /// [`Self::context_keys_values`].
+    pub fn forward_kv(&self, x: &Tensor, ctx_k: &Tensor, ctx_v: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
         let t = self
             .norm
@@ -304,7 +327,10 @@ impl SpatialTransformer {
             .contiguous()?;
         let t = self.proj_in.forward(&t)?;
         let t = (&t + self.self_attn.forward(&self.ln1.forward(&t)?, None)?)?;
-        let t = (&t + self.cross_attn.forward(&self.ln2.forward(&t)?, Some(ctx))?)?;
+        let t = (&t
+            + self
+                .cross_attn
+                .forward_kv(&self.ln2.forward(&t)?, ctx_k, ctx_v)?)?;
         let ff = self.ff2.forward(&crate::act::gelu(
             &self.ff1.forward(&self.ln3.forward(&t)?)?,
         )?)?;

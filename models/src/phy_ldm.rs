@@ -623,10 +623,9 @@ impl PhyLdm {
             }
         }
         let z_t = Tensor::from_vec(noise, (n, c, h, w), &self.device)?;
+        let prepared = self.unet.prepare(&z_in_rows, &z_cdp_rows, &ctx_rows)?;
         let z0 = self.schedule.sample(&z_t, steps, |z, t| {
-            let out = self
-                .unet
-                .forward(z, t, &z_in_rows, &z_cdp_rows, &ctx_rows)?;
+            let out = self.unet.forward_prepared(z, t, &prepared)?;
             match self.config.prediction {
                 crate::ddim::Prediction::Epsilon => Ok(out),
                 crate::ddim::Prediction::V => {

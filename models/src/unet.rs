@@ -431,42 +431,130 @@ impl UNet {
         z_cdp: &Tensor,
         ctx: &Tensor,
     ) -> Result<Tensor> {
-        let device: &Device = z_t.device();
-        let temb = timestep_embedding(t, self.config.time_dim, device)?;
-        let mut temb = self.time2.forward(&silu(&self.time1.forward(&temb)?)?)?;
-        if let Some(proj) = &self.cond_proj {
-            temb = (temb + proj.forward(&ctx.flatten_from(1)?)?)?;
-        }
-        let ctx = &if ctx.dim(1)? > ConditionEmbedder::ATTENTION_TOKENS {
-            ctx.narrow(1, 0, ConditionEmbedder::ATTENTION_TOKENS)?
-                .contiguous()?
-        } else {
-            ctx.clone()
-        };
         let x = Tensor::cat(&[z_t, z_in, z_cdp], 1)?;
-        let mut h = self.conv_in.forward(&x)?;
+        let h = self.conv_in.forward(&x)?;
+        let global = self.global_term(ctx)?;
+        let ctx = self.attention_tokens(ctx)?;
+        self.body(h, t, global.as_ref(), |attn| attn.context_keys_values(&ctx))
+    }
+
+    /// Computes once what [`Self::forward`] computes from the conditions
+    /// alone, for [`Self::forward_prepared`] to reuse at every DDIM step of
+    /// a batch: the share of `[z_in, z_cdp]` in the input convolution, the
+    /// global path's term and every cross-attention's keys and values.
+    /// Cost: about the input convolution plus two small matmuls per
+    /// transformer; it saves those at each later step.
+    pub fn prepare(
+        &self,
+        z_in: &Tensor,
+        z_cdp: &Tensor,
+        ctx: &Tensor,
+    ) -> Result<PreparedCondition> {
+        let c_z = self.config.latent_channels;
+        let weight = self.conv_in.weight();
+        let cond_weight = weight.narrow(1, c_z, 2 * c_z)?.contiguous()?;
+        let mut conv_in_cond =
+            crate::conv::conv2d(&Tensor::cat(&[z_in, z_cdp], 1)?, &cond_weight, SAME)?;
+        if let Some(b) = self.conv_in.bias() {
+            conv_in_cond = crate::conv::add_channel_bias(&conv_in_cond, b)?;
+        }
+        let attention_ctx = self.attention_tokens(ctx)?;
+        Ok(PreparedCondition {
+            z_t_weight: weight.narrow(1, 0, c_z)?.contiguous()?,
+            conv_in_cond,
+            global: self.global_term(ctx)?,
+            cross_kv: self
+                .transformers()
+                .map(|attn| attn.context_keys_values(&attention_ctx))
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// [`Self::forward`] on conditions from [`Self::prepare`]: the same
+    /// prediction (to rounding), at the cost of what depends on `z_t` and
+    /// `t` only.
+    pub fn forward_prepared(
+        &self,
+        z_t: &Tensor,
+        t: &Tensor,
+        prepared: &PreparedCondition,
+    ) -> Result<Tensor> {
+        let h = (crate::conv::conv2d(z_t, &prepared.z_t_weight, SAME)? + &prepared.conv_in_cond)?;
+        let mut kv = prepared.cross_kv.iter();
+        self.body(h, t, prepared.global.as_ref(), |_| {
+            kv.next().cloned().ok_or_else(|| {
+                candle_core::Error::Msg("prepared condition has too few transformers".into())
+            })
+        })
+    }
+
+    /// The global path's addition to the timestep embedding, `[B, 4·time_dim]`.
+    fn global_term(&self, ctx: &Tensor) -> Result<Option<Tensor>> {
+        self.cond_proj
+            .as_ref()
+            .map(|proj| proj.forward(&ctx.flatten_from(1)?))
+            .transpose()
+    }
+
+    /// The tokens cross-attention sees (the lever arm rides the global
+    /// path only).
+    fn attention_tokens(&self, ctx: &Tensor) -> Result<Tensor> {
+        if ctx.dim(1)? > ConditionEmbedder::ATTENTION_TOKENS {
+            ctx.narrow(1, 0, ConditionEmbedder::ATTENTION_TOKENS)?
+                .contiguous()
+        } else {
+            Ok(ctx.clone())
+        }
+    }
+
+    /// Every spatial transformer, in the order [`Self::body`] runs them.
+    fn transformers(&self) -> impl Iterator<Item = &SpatialTransformer> {
+        let down = self.down_blocks.iter().flatten().map(|(_, a)| a);
+        let up = self.up_blocks.iter().flatten().map(|(_, a)| a);
+        down.chain(std::iter::once(&self.mid_attn)).chain(up)
+    }
+
+    /// Everything after the input convolution `h`; `kv_of` gives each
+    /// transformer's context keys and values, in [`Self::transformers`]'
+    /// order.
+    fn body(
+        &self,
+        mut h: Tensor,
+        t: &Tensor,
+        global: Option<&Tensor>,
+        mut kv_of: impl FnMut(&SpatialTransformer) -> Result<(Tensor, Tensor)>,
+    ) -> Result<Tensor> {
+        let temb = timestep_embedding(t, self.config.time_dim, h.device())?;
+        let mut temb = self.time2.forward(&silu(&self.time1.forward(&temb)?)?)?;
+        if let Some(g) = global {
+            temb = (temb + g)?;
+        }
+        // Every residual block applies SiLU to the same embedding.
+        let temb = &silu(&temb)?;
+        let mut block = |h: &Tensor, res: &ResBlock, attn: &SpatialTransformer| -> Result<Tensor> {
+            let h = res.forward_activated(h, Some(temb))?;
+            let (k, v) = kv_of(attn)?;
+            attn.forward_kv(&h, &k, &v)
+        };
         let mut skips = Vec::new();
         for (i, blocks) in self.down_blocks.iter().enumerate() {
             for (res, attn) in blocks {
-                h = res.forward(&h, Some(&temb))?;
-                h = attn.forward(&h, ctx)?;
+                h = block(&h, res, attn)?;
             }
             skips.push(h.clone());
             if let Some(d) = self.downs.get(i) {
                 h = d.forward(&h)?;
             }
         }
-        h = self.mid1.forward(&h, Some(&temb))?;
-        h = self.mid_attn.forward(&h, ctx)?;
-        h = self.mid2.forward(&h, Some(&temb))?;
+        h = block(&h, &self.mid1, &self.mid_attn)?;
+        h = self.mid2.forward_activated(&h, Some(temb))?;
         for (i, blocks) in self.up_blocks.iter().enumerate() {
             let Some(skip) = skips.pop() else {
                 candle_core::bail!("U-Net skip stack underflow");
             };
             h = Tensor::cat(&[&h, &skip], 1)?;
             for (res, attn) in blocks {
-                h = res.forward(&h, Some(&temb))?;
-                h = attn.forward(&h, ctx)?;
+                h = block(&h, res, attn)?;
             }
             if let (Some(u), Some(next)) = (self.ups.get(i), skips.last()) {
                 let (_, _, hh, ww) = next.dims4()?;
@@ -474,5 +562,71 @@ impl UNet {
             }
         }
         self.conv_out.forward(&self.norm_out.forward(&h)?)
+    }
+}
+
+/// A batch's conditions as the U-Net uses them at every DDIM step, from
+/// [`UNet::prepare`]. Holds about one feature map of the input
+/// convolution's width and two `[B, tokens, C]` tensors per transformer.
+#[derive(Debug, Clone)]
+pub struct PreparedCondition {
+    z_t_weight: Tensor,
+    conv_in_cond: Tensor,
+    global: Option<Tensor>,
+    cross_kv: Vec<(Tensor, Tensor)>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    /// The prepared path must predict what the plain forward does: it only
+    /// reorders linear work (the input convolution split by channels, the
+    /// context projected once), so the two agree to float rounding. Every
+    /// variable is redrawn at random first, so the zero-initialised global
+    /// path and block endings take part too.
+    #[test]
+    fn prepared_conditions_predict_what_forward_does() -> Result<()> {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let cfg = UNetConfig {
+            latent_channels: 4,
+            channels: vec![16, 32],
+            context_dim: 16,
+            heads: 2,
+            time_dim: 16,
+            extra_blocks: 1,
+            ..UNetConfig::with_textures(&["PLA".to_string()])
+        };
+        let unet = UNet::new(VarBuilder::from_varmap(&map, DType::F32, &dev), cfg)?;
+        for var in map.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.3, var.shape(), &dev)?)?;
+        }
+        let b = 3;
+        let z = || Tensor::randn(0f32, 1.0, (b, 4, 8, 14), &dev);
+        let (z_in, z_cdp) = (z()?, z()?);
+        let cond = Condition {
+            mass_g: Tensor::new(&[20f32, 150.0, 400.0], &dev)?,
+            texture: Tensor::new(&[0u32, 1, 1], &dev)?,
+            command: Some(Condition::optional(&[None, Some(40.0), Some(12.0)], &dev)?),
+            lever_arm: Some(Condition::optional(&[Some(3.0), None, Some(9.0)], &dev)?),
+        };
+        let ctx = unet.embedder.forward(&cond)?;
+        let prepared = unet.prepare(&z_in, &z_cdp, &ctx)?;
+        for t in [[5f32, 400.0, 990.0], [999.0, 999.0, 999.0]] {
+            let z_t = z()?;
+            let t = Tensor::new(&t, &dev)?;
+            let plain = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+            let fast = unet.forward_prepared(&z_t, &t, &prepared)?;
+            let scale = plain.abs()?.max_all()?.to_scalar::<f32>()?;
+            let diff = (&fast - &plain)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(scale > 0.1, "the prediction is degenerate: max |ε| {scale}");
+            assert!(
+                diff <= 1e-5 * scale,
+                "prepared and plain forward differ by {diff} (max |ε| {scale})"
+            );
+        }
+        Ok(())
     }
 }

@@ -6,10 +6,10 @@
 //! batched matmuls, a softmax, another 64 matmuls and a merge, each
 //! recorded for a backward of twice as many ops: 3 ms forward and 11–18 ms
 //! forward + backward at batch 16, for 26 MFLOP. Here each (sample, head)
-//! is one job that reads its columns of `[B, N, C]` in place and keeps the
-//! 112 × 112 scores in a row buffer; the backward recomputes the
-//! probabilities row by row instead of storing them (as FlashAttention
-//! does), so memory is O(N·C), not O(N·M) per head.
+//! is one job that reads its columns of `[B, N, C]`; the forward keeps the
+//! scores of one tile of queries (M × 128 at most), the backward
+//! recomputes the probabilities row by row instead of storing them (as
+//! FlashAttention does), so memory is O(N·C + M·128), not O(N·M), per head.
 //!
 //! Cost: 4·N·M·d flops per head forward, about 2.5× that backward, split
 //! over the compute threads by (sample, head).
@@ -136,6 +136,52 @@ fn per_head<T: FastFloat, R: Send>(
     }
 }
 
+/// `acc += Σ_r a(r)·x(r)` over `count` rows, four rows a pass, so that
+/// each pass loads and stores `acc` once for four multiply-adds.
+#[inline(always)]
+fn add_combination<'a, T: FastFloat + 'a>(
+    acc: &mut [T],
+    count: usize,
+    a: impl Fn(usize) -> T,
+    x: impl Fn(usize) -> &'a [T],
+) {
+    let len = acc.len();
+    let mut r = 0;
+    while r + 4 <= count {
+        let (a0, a1, a2, a3) = (a(r), a(r + 1), a(r + 2), a(r + 3));
+        let (x0, x1, x2, x3) = (
+            &x(r)[..len],
+            &x(r + 1)[..len],
+            &x(r + 2)[..len],
+            &x(r + 3)[..len],
+        );
+        for i in 0..len {
+            acc[i] += a0 * x0[i] + a1 * x1[i] + a2 * x2[i] + a3 * x3[i];
+        }
+        r += 4;
+    }
+    for r in r..count {
+        let (ar, xr) = (a(r), &x(r)[..len]);
+        for (y, &v) in acc.iter_mut().zip(xr) {
+            *y += ar * v;
+        }
+    }
+}
+
+/// Queries per tile of the forward's score buffer: `M × QUERY_TILE`
+/// scores per (sample, head) at a time, so memory stays O(M) per job
+/// whatever the number of queries.
+const QUERY_TILE: usize = 128;
+
+/// The forward, query-major: Q, K and V of a head are laid out `[d, L]`,
+/// and every inner loop runs over a tile of queries (contiguous) for one
+/// key and one channel — scores `S[j, i] += k_j,dd·q_i,dd`, the softmax
+/// across the key rows, `O[dd, i] += v_j,dd·p_j,i` — so it fills the
+/// vector lanes whether there are 112 keys or the 3 condition tokens. The
+/// row-major form (one query's scores at a time) spent most of its time in
+/// reductions across 3-long rows: cross-attention at batch 1 over 112
+/// queries took 49 µs for 43 kflop. Cost: 4·N·M·d flops and N·M
+/// exponentials per head.
 fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T> {
     let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
     let scale = T::from_const(1.0 / (d as f64).sqrt());
@@ -144,12 +190,56 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
         (k, v),
         #[inline(always)]
         |b, h, kt, vt| {
-            let mut p = vec![T::zero(); m];
-            let mut o = vec![T::zero(); n * d];
-            for i in 0..n {
-                probabilities(&q[(b * n + i) * c + h * d..][..d], kt, scale, &mut p);
-                for (dd, out) in o[i * d..][..d].iter_mut().enumerate() {
-                    *out = sum_lanes(&p, Some(&vt[dd * m..][..m]));
+            let qt = gather_t(q, b, h, n, dims);
+            let mut o = vec![T::zero(); d * n];
+            let tile = QUERY_TILE.min(n.max(1));
+            let mut scores = vec![T::zero(); m * tile];
+            let mut max = vec![T::zero(); tile];
+            let mut inv_sum = vec![T::zero(); tile];
+            for i0 in (0..n).step_by(tile) {
+                let len = tile.min(n - i0);
+                let s = &mut scores[..m * len];
+                s.fill(T::zero());
+                for (j, row) in s.chunks_exact_mut(len).enumerate() {
+                    add_combination(
+                        row,
+                        d,
+                        |dd| kt[dd * m + j] * scale,
+                        |dd| &qt[dd * n + i0..][..len],
+                    );
+                }
+                let (max, inv_sum) = (&mut max[..len], &mut inv_sum[..len]);
+                max.copy_from_slice(&s[..len]);
+                for row in s.chunks_exact(len).skip(1) {
+                    for (a, &x) in max.iter_mut().zip(row) {
+                        if x > *a {
+                            *a = x;
+                        }
+                    }
+                }
+                inv_sum.fill(T::zero());
+                for row in s.chunks_exact_mut(len) {
+                    for ((x, &a), sum) in row.iter_mut().zip(&*max).zip(inv_sum.iter_mut()) {
+                        *x = (*x - a).exp_k();
+                        *sum += *x;
+                    }
+                }
+                for sum in inv_sum.iter_mut() {
+                    *sum = T::one() / *sum;
+                }
+                let s = &*s;
+                for dd in 0..d {
+                    add_combination(
+                        &mut o[dd * n + i0..][..len],
+                        m,
+                        |j| vt[dd * m + j],
+                        |j| &s[j * len..][..len],
+                    );
+                }
+                for dd in 0..d {
+                    for (x, &inv) in o[dd * n + i0..][..len].iter_mut().zip(&*inv_sum) {
+                        *x *= inv;
+                    }
                 }
             }
             o
@@ -158,8 +248,10 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
     let mut out = vec![T::zero(); dims.batch * n * c];
     for (i, o) in heads.iter().enumerate() {
         let (b, h) = (i / dims.heads, i % dims.heads);
-        for r in 0..n {
-            out[(b * n + r) * c + h * d..][..d].copy_from_slice(&o[r * d..][..d]);
+        for (dd, column) in o.chunks_exact(n.max(1)).enumerate() {
+            for (r, &x) in column.iter().enumerate() {
+                out[(b * n + r) * c + h * d + dd] = x;
+            }
         }
     }
     out

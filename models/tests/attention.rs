@@ -39,6 +39,9 @@ fn matches_the_composed_attention_forward_and_gradients() -> Result<()> {
         (3, 28, 3, 64, 4, DType::F64, 1e-10),
         (2, 112, 112, 32, 4, DType::F32, 2e-5),
         (1, 9, 4, 12, 3, DType::F32, 2e-5),
+        // More queries than one tile of the forward's score buffer (128):
+        // two full tiles and a partial one.
+        (1, 300, 5, 16, 2, DType::F64, 1e-10),
     ];
     for (b, n, m, c, heads, dtype, tol) in cases {
         let var = |rows: usize| -> Result<Var> {

@@ -290,5 +290,26 @@ fn run() -> candle_core::Result<()> {
             8.0 * ms[0] / ms[1]
         );
     }
+    // The server's default request: the mean of 16 draws at 2 steps.
+    let default_request = [GoalInput {
+        first_contact: img.clone(),
+        contact_depth: img.clone(),
+        mass_g: 30.0,
+        texture: "PLA".into(),
+        command_mm: None,
+        lever_arm_mm: None,
+        seed: 0,
+        samples: 16,
+    }];
+    let ms = median_ms(
+        || {
+            model
+                .predict(&default_request, 2)
+                .map(drop)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        },
+        reps,
+    )?;
+    println!("{:<34} {ms:>10.1}", "16 draws at 2 steps (default)");
     Ok(())
 }

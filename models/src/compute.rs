@@ -27,10 +27,17 @@
 
 use std::sync::OnceLock;
 
-/// The thread count candle and this crate's kernels use: `RAYON_NUM_THREADS`
+/// The thread count this crate's kernels split their work over: the
+/// configured count ([`configured_threads`]), or 1 inside [`run_serial`].
+/// Cost: a thread-local read.
+pub fn threads() -> usize {
+    configured_threads().min(rayon::current_num_threads().max(1))
+}
+
+/// The thread count candle and the compute pool use: `RAYON_NUM_THREADS`
 /// when set, else candle's default (the physical cores). Read once, then
 /// free.
-pub fn threads() -> usize {
+pub fn configured_threads() -> usize {
     static THREADS: OnceLock<usize> = OnceLock::new();
     *THREADS.get_or_init(|| candle_core::utils::get_num_threads().max(1))
 }
@@ -49,7 +56,7 @@ pub fn init_process() {
         .and_then(|v| v.parse::<usize>().ok())
         .is_some_and(|n| n > 0);
     if !set {
-        std::env::set_var("RAYON_NUM_THREADS", threads().to_string());
+        std::env::set_var("RAYON_NUM_THREADS", configured_threads().to_string());
     }
     keep_freed_memory();
 }
@@ -70,18 +77,39 @@ fn keep_freed_memory() {
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn keep_freed_memory() {}
 
-/// The pool [`run`] uses: [`threads`] workers, built on first use. `None`
-/// when the OS refused the threads; work then runs on the caller.
+/// The pool [`run`] uses: [`configured_threads`] workers, built on first
+/// use. `None` when the OS refused the threads; work then runs on the
+/// caller.
 fn pool() -> Option<&'static rayon::ThreadPool> {
     static POOL: OnceLock<Option<rayon::ThreadPool>> = OnceLock::new();
-    POOL.get_or_init(|| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads())
-            .thread_name(|i| format!("phytac-compute-{i}"))
-            .build()
-            .ok()
+    POOL.get_or_init(|| build_pool(configured_threads(), "phytac-compute"))
+        .as_ref()
+}
+
+/// The lanes: [`configured_threads`] pools of one worker each, built on
+/// first use (fewer when the OS refused threads).
+fn lanes() -> &'static [rayon::ThreadPool] {
+    static LANES: OnceLock<Vec<rayon::ThreadPool>> = OnceLock::new();
+    LANES.get_or_init(|| {
+        (0..configured_threads())
+            .filter_map(|i| build_pool(1, &format!("phytac-lane-{i}")))
+            .collect()
     })
-    .as_ref()
+}
+
+/// How many lanes [`run_in_lanes`] spreads work over (0 only when the OS
+/// refused every thread).
+pub fn lane_count() -> usize {
+    lanes().len()
+}
+
+fn build_pool(threads: usize, name: &str) -> Option<rayon::ThreadPool> {
+    let name = name.to_string();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(move |i| format!("{name}-{i}"))
+        .build()
+        .ok()
 }
 
 /// Runs `f` on a worker of the compute pool and returns its result; the
@@ -93,6 +121,58 @@ pub fn run<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         Some(p) => p.install(f),
         None => f(),
     }
+}
+
+/// Runs `f` on a worker of its own, where every parallel op inside runs
+/// in place, unsplit, and returns its result; the caller blocks
+/// meanwhile. For small work (a goal of one or two draws): the U-Net step
+/// at batch 1 took 4.6 ms on one thread against 5.7–6.0 ms split over
+/// two (extra-blocks-2 U-Net, 2-core machine), its ops being too small to
+/// pay for the hand-offs, and the other core stays free for other
+/// requests. Callers from several threads take turns on the one worker.
+pub fn run_serial<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    match lanes().first() {
+        Some(p) => p.install(f),
+        None => f(),
+    }
+}
+
+/// Runs `f` on every item at once, item i on lane i mod [`lane_count`]
+/// (each lane one thread, where the ops inside run unsplit, as in
+/// [`run_serial`]), and returns the results in order; the caller blocks
+/// until all are done. This is how a batch uses both cores: the same
+/// U-Net step at batch 8 took 32 ms on each of two independent threads at
+/// once, as on one alone, where splitting each op of one batch over two
+/// threads took 31.6 ms against 33.0 on one (the ops are too small to pay
+/// for their hand-offs). Cost: one scoped OS thread per item past the
+/// first.
+pub fn run_in_lanes<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync) -> Vec<R> {
+    let lanes = lanes();
+    if lanes.is_empty() {
+        return items.into_iter().map(f).collect();
+    }
+    let f = &f;
+    std::thread::scope(|scope| {
+        let mut items = items.into_iter().enumerate();
+        let first = items.next();
+        let others: Vec<_> = items
+            .map(|(i, item)| {
+                let lane = &lanes[i % lanes.len()];
+                scope.spawn(move || lane.install(move || f(item)))
+            })
+            .collect();
+        let mut out = Vec::with_capacity(others.len() + 1);
+        if let Some((_, item)) = first {
+            out.push(lanes[0].install(move || f(item)));
+        }
+        for handle in others {
+            match handle.join() {
+                Ok(r) => out.push(r),
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+        out
+    })
 }
 
 #[cfg(test)]
@@ -114,5 +194,31 @@ mod tests {
     fn threads_is_positive_and_stable() {
         assert!(threads() >= 1);
         assert_eq!(threads(), threads());
+    }
+
+    #[test]
+    fn lanes_run_every_item_serially_and_keep_the_order() {
+        let items: Vec<usize> = (0..5).collect();
+        let out = run_in_lanes(items, |i| (i * i, threads(), rayon::current_thread_index()));
+        let squares: Vec<usize> = out.iter().map(|r| r.0).collect();
+        assert_eq!(squares, vec![0, 1, 4, 9, 16]);
+        for (_, count, index) in out {
+            assert_eq!(
+                count, 1,
+                "an item in a lane would split over {count} threads"
+            );
+            assert_eq!(index, Some(0), "an item ran outside its lane's worker");
+        }
+    }
+
+    #[test]
+    fn serial_work_sees_one_thread_and_runs_on_its_own_worker() {
+        let (count, index) = run_serial(|| (threads(), rayon::current_thread_index()));
+        assert_eq!(
+            count, 1,
+            "kernels would split serial work over {count} threads"
+        );
+        assert_eq!(index, Some(0), "run_serial did not move onto its worker");
+        assert_eq!(run(threads), configured_threads());
     }
 }

@@ -560,18 +560,24 @@ impl PhyLdm {
         Ok(tensor_to_rgb_batch(&(x_c + delta)?)?)
     }
 
-    /// Predicts the goals of a batch with `steps` DDIM steps, on the compute
-    /// pool ([`crate::compute::run`]). Cost: one VAE encode of 2B images,
-    /// `steps` U-Net passes at batch Σ draws ([`GoalInput::samples`]), one
-    /// decode at batch B (2B for the residual decoding); one request of
-    /// the default 4 draws at 10 steps takes about 110 ms on two cores for
-    /// the shipped config, one draw at 20 steps about 80–110 ms.
+    /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
+    /// encode of 2B images, `steps` U-Net passes at batch Σ draws
+    /// ([`GoalInput::samples`]), one decode at batch B (2B for the residual
+    /// decoding); on the compute pool ([`crate::compute::run`]), or on one
+    /// thread ([`crate::compute::run_serial`]) when the U-Net's batch is at
+    /// most [`SERIAL_MAX_ROWS`]. Medians of the `networks` bench are in the
+    /// README (Benchmarks).
     pub fn predict(
         &self,
         inputs: &[GoalInput],
         steps: usize,
     ) -> Result<Vec<GoalOutput>, ModelError> {
-        crate::compute::run(|| self.predict_on_this_thread(inputs, steps))
+        let rows: usize = inputs.iter().map(GoalInput::draws).sum();
+        if rows <= SERIAL_MAX_ROWS {
+            crate::compute::run_serial(|| self.predict_on_this_thread(inputs, steps))
+        } else {
+            crate::compute::run(|| self.predict_on_this_thread(inputs, steps))
+        }
     }
 
     /// [`Self::predict`] on the calling thread.
@@ -623,17 +629,21 @@ impl PhyLdm {
             }
         }
         let z_t = Tensor::from_vec(noise, (n, c, h, w), &self.device)?;
-        let prepared = self.unet.prepare(&z_in_rows, &z_cdp_rows, &ctx_rows)?;
-        let z0 = self.schedule.sample(&z_t, steps, |z, t| {
-            let out = self.unet.forward_prepared(z, t, &prepared)?;
-            match self.config.prediction {
-                crate::ddim::Prediction::Epsilon => Ok(out),
-                crate::ddim::Prediction::V => {
-                    let ts: Vec<usize> = t.to_vec1::<f32>()?.iter().map(|&t| t as usize).collect();
-                    self.schedule.eps_from_velocity(z, &out, &ts)
-                }
-            }
-        })?;
+        let rows = [z_t, z_in_rows, z_cdp_rows, ctx_rows];
+        let lanes = crate::compute::lane_count().min(n);
+        let z0 = if n <= SERIAL_MAX_ROWS || lanes < 2 {
+            self.sample(&rows, steps)?
+        } else {
+            // Each lane samples its share of the rows on one thread.
+            let shares: Vec<(usize, usize)> = (0..lanes)
+                .map(|i| (i * n / lanes, (i + 1) * n / lanes - i * n / lanes))
+                .collect();
+            let parts = crate::compute::run_in_lanes(shares, |(start, len)| {
+                let [z_t, z_in, z_cdp, ctx] = rows.each_ref().map(|t| t.narrow(0, start, len));
+                self.sample(&[z_t?, z_in?, z_cdp?, ctx?], steps)
+            });
+            Tensor::cat(&parts.into_iter().collect::<Result<Vec<_>, _>>()?, 0)?
+        };
         let z0 = mean_of_draws(&z0, &draws)?;
         let z_s = self.config.target.to_goal(&z0, &z_in)?;
         let latent = (z_s / self.config.latent_scale)?;
@@ -650,6 +660,23 @@ impl PhyLdm {
             .zip(flat)
             .map(|(image, latent)| GoalOutput { image, latent })
             .collect())
+    }
+
+    /// Deterministic DDIM from `[z_t, z_in, z_cdp, ctx]` (one row per draw)
+    /// to ẑ0, in `steps` U-Net passes at the rows' batch.
+    fn sample(&self, rows: &[Tensor; 4], steps: usize) -> Result<Tensor, ModelError> {
+        let [z_t, z_in, z_cdp, ctx] = rows;
+        let prepared = self.unet.prepare(z_in, z_cdp, ctx)?;
+        Ok(self.schedule.sample(z_t, steps, |z, t| {
+            let out = self.unet.forward_prepared(z, t, &prepared)?;
+            match self.config.prediction {
+                crate::ddim::Prediction::Epsilon => Ok(out),
+                crate::ddim::Prediction::V => {
+                    let ts: Vec<usize> = t.to_vec1::<f32>()?.iter().map(|&t| t as usize).collect();
+                    self.schedule.eps_from_velocity(z, &out, &ts)
+                }
+            }
+        })?)
     }
 
     /// The condition tensors of a batch.
@@ -685,6 +712,11 @@ fn mean_of_draws(rows: &Tensor, draws: &[usize]) -> Result<Tensor, ModelError> {
     }
     Ok(Tensor::cat(&means, 0)?)
 }
+
+/// The largest U-Net batch [`PhyLdm::predict`] runs on one thread: a
+/// U-Net step at batch 1 / 2 / 4 took 4.6 / 8.9 / 16.7 ms on one thread
+/// and 5.8 / 10.1 / 16.7 ms split over two on the 2-core machine.
+pub const SERIAL_MAX_ROWS: usize = 2;
 
 /// Writes a weights folder: the config and two safetensors files.
 pub fn save_weights(

@@ -713,10 +713,12 @@ fn mean_of_draws(rows: &Tensor, draws: &[usize]) -> Result<Tensor, ModelError> {
     Ok(Tensor::cat(&means, 0)?)
 }
 
-/// The largest U-Net batch [`PhyLdm::predict`] runs on one thread: a
-/// U-Net step at batch 1 / 2 / 4 took 4.6 / 8.9 / 16.7 ms on one thread
-/// and 5.8 / 10.1 / 16.7 ms split over two on the 2-core machine.
-pub const SERIAL_MAX_ROWS: usize = 2;
+/// The largest U-Net batch [`PhyLdm::predict`] runs on one thread; larger
+/// ones are split over the lanes. A U-Net step at batch 1 / 2 / 4 took
+/// 4.6 / 8.9 / 16.7 ms on one thread and 5.8 / 10.1 / 16.7 ms with each op
+/// split over two (2-core machine), and two lanes run side by side at the
+/// speed of one, so from two rows on, lanes win.
+pub const SERIAL_MAX_ROWS: usize = 1;
 
 /// Writes a weights folder: the config and two safetensors files.
 pub fn save_weights(

@@ -68,7 +68,8 @@ fn run() -> candle_core::Result<()> {
     {
         unet_cfg.extra_blocks = n;
     }
-    // `-- goal`: only the sampling rows (U-Net steps, goal prediction).
+    // `-- goal`: skip the candle-conv comparison (only the training steps
+    // in lanes, the U-Net steps and goal prediction).
     let goal_only = std::env::args().any(|a| a == "goal");
     let unet_map = VarMap::new();
     let unet = UNet::new(
@@ -227,6 +228,43 @@ fn run() -> candle_core::Result<()> {
         height: h as u32,
         data: vec![109; w * h * 3],
     };
+    // A U-Net training step (forward, backward, no optimiser; the U-Net
+    // of variables, so every weight gets its gradient): the whole
+    // batch with every op split over the threads, against the batch's
+    // rows split over the lanes.
+    println!(
+        "\n{:<34} {:>10} {:>10} {:>7}",
+        "U-Net train step", "whole ms", "lanes ms", "ratio"
+    );
+    for b in [16usize, 32] {
+        let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
+        let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+        let c = cond(b)?;
+        let whole = median_ms(
+            || {
+                let ctx = unet.embedder.forward(&c)?;
+                let p = unet.forward(&z, &t, &z, &z, &ctx)?;
+                (p - &z)?.sqr()?.mean_all()?.backward().map(drop)
+            },
+            reps,
+        )?;
+        let rows = [z.clone(), t.clone(), z.clone(), z.clone(), z.clone()];
+        let lanes = median_ms(
+            || {
+                phytac_models::train::latent_loss_in_lanes(&unet, &rows, &c)
+                    .map(drop)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))
+            },
+            reps,
+        )?;
+        println!(
+            "{:<34} {whole:>10.1} {lanes:>10.1} {:>7.2}   {:.0} → {:.0} samples/s",
+            format!("batch {b}"),
+            whole / lanes,
+            b as f64 * 1e3 / whole,
+            b as f64 * 1e3 / lanes
+        );
+    }
     // One DDIM step of a batch: the plain forward against the prepared
     // one, whose conditions' share was computed once per batch.
     println!(

@@ -6,6 +6,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
 use candle_nn::VarMap;
 
@@ -63,13 +64,31 @@ impl AdamW {
     /// One update at learning rate `lr` from the gradients of `loss`.
     /// Variables without a gradient are left untouched.
     pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<()> {
-        let grads = loss.backward()?;
+        self.step_weighted(&[(1.0, loss.backward()?)], lr)
+    }
+
+    /// One update at learning rate `lr` from the weighted sum of several
+    /// gradient stores (`Σ w_i·g_i`: the losses of a batch's parts, each a
+    /// mean over its rows, weighted by their shares of the rows, give the
+    /// whole batch's gradient). Variables no store has a gradient for are
+    /// left untouched. Cost: one pass over the variables per store.
+    pub fn step_weighted(&mut self, grads: &[(f64, GradStore)], lr: f64) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2 = 1.0 - self.beta2.powi(t);
         for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var) else { continue };
+            let mut sum: Option<Tensor> = None;
+            for (w, store) in grads {
+                if let Some(g) = store.get(var) {
+                    let g = if *w == 1.0 { g.clone() } else { (g * *w)? };
+                    sum = Some(match sum {
+                        Some(s) => (s + g)?,
+                        None => g,
+                    });
+                }
+            }
+            let Some(g) = sum.as_ref() else { continue };
             let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;

@@ -9,6 +9,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use indicatif::ProgressBar;
@@ -706,28 +707,31 @@ pub fn train_ldm(
         let eps = randn(&mut rng, &shape, &device)?;
         let z_t = schedule.add_noise(&z0, &eps, &ts)?;
         let cond = pair_condition(set, &pairs, &unet.config, &mut rng, opts, &device)?;
-        let ctx = unet.embedder.forward(&cond)?;
         let t = Tensor::from_vec(
             ts.iter().map(|&t| t as f32).collect::<Vec<_>>(),
             opts.batch,
             &device,
         )?;
-        let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
         let target = match opts.prediction {
             crate::ddim::Prediction::Epsilon => eps,
             crate::ddim::Prediction::V => schedule.velocity(&z0, &eps, &ts)?,
         };
-        let latent_loss = (&pred - &target)?.sqr()?.mean_all()?;
         let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
-        let lv = latent_loss.to_scalar::<f32>()?;
-        losses.push(f64::from(lv));
         match pixel {
             None => {
-                adam.backward_step(&latent_loss, lr)?;
+                let (lv, grads) =
+                    latent_loss_in_lanes(&unet, &[z_t, t, z_in, z_cdp, target], &cond)?;
+                adam.step_weighted(&grads, lr)?;
+                losses.push(f64::from(lv));
                 append_log(&ckpt.log(), "step,loss,lr", &format!("{step},{lv},{lr}"))?;
                 progress.set_message(format!("MSE {lv:.4}"));
             }
             Some(decoder) => {
+                let ctx = unet.embedder.forward(&cond)?;
+                let pred = unet.forward(&z_t, &t, &z_in, &z_cdp, &ctx)?;
+                let latent_loss = (&pred - &target)?.sqr()?.mean_all()?;
+                let lv = latent_loss.to_scalar::<f32>()?;
+                losses.push(f64::from(lv));
                 let z0_hat = match opts.prediction {
                     crate::ddim::Prediction::Epsilon => schedule.z0_from_eps(&z_t, &pred, &ts)?,
                     crate::ddim::Prediction::V => schedule.z0_from_velocity(&z_t, &pred, &ts)?,
@@ -770,6 +774,45 @@ pub fn train_ldm(
         report.pixel_mse = Some((first.first_loss, first.final_loss));
     }
     Ok((unet, varmap, ema, report))
+}
+
+/// The U-Net's latent loss on a batch (`[z_t, t, z_in, z_cdp, target]`,
+/// the rows of `cond`), the mean squared error of its prediction, with the
+/// batch's rows split over the compute lanes: each part's forward and
+/// backward run on one thread ([`crate::compute::run_in_lanes`]), which
+/// two cores do at about the speed of one each, where splitting every op
+/// of the whole batch gained little. Returns the batch's mean loss and each
+/// part's gradients weighted by its share of the rows, whose sum is the
+/// whole batch's gradient ([`AdamW::step_weighted`]).
+pub fn latent_loss_in_lanes(
+    unet: &UNet,
+    rows: &[Tensor; 5],
+    cond: &Condition,
+) -> Result<(f32, Vec<(f64, GradStore)>), ModelError> {
+    let b = rows[0].dim(0)?;
+    let lanes = crate::compute::lane_count().clamp(1, b.max(1));
+    let shares: Vec<(usize, usize)> = (0..lanes)
+        .map(|i| (i * b / lanes, (i + 1) * b / lanes - i * b / lanes))
+        .collect();
+    let parts = crate::compute::run_in_lanes(
+        shares,
+        |(start, len)| -> Result<(f64, f32, GradStore), ModelError> {
+            let [z_t, t, z_in, z_cdp, target] = rows.each_ref().map(|x| x.narrow(0, start, len));
+            let ctx = unet.embedder.forward(&cond.narrow(start, len)?)?;
+            let pred = unet.forward(&z_t?, &t?, &z_in?, &z_cdp?, &ctx)?;
+            let loss = (&pred - &target?)?.sqr()?.mean_all()?;
+            let share = len as f64 / b as f64;
+            Ok((share, loss.to_scalar::<f32>()?, loss.backward()?))
+        },
+    );
+    let mut mean = 0.0;
+    let mut grads = Vec::with_capacity(parts.len());
+    for part in parts {
+        let (share, loss, g) = part?;
+        mean += share * f64::from(loss);
+        grads.push((share, g));
+    }
+    Ok((mean as f32, grads))
 }
 
 /// The frozen VAE a U-Net's pixel loss decodes through
@@ -940,6 +983,94 @@ mod tests {
             time_dim: 8,
             ..crate::unet::UNetConfig::with_textures(&["PLA".into()])
         }
+    }
+
+    /// Splitting a batch over the lanes must not change the step: the
+    /// shares' weighted gradients sum to the gradient of the whole batch's
+    /// mean loss (linearity of the mean), and their weighted losses to its
+    /// loss. Every variable is drawn at random, so no gradient is zero by
+    /// construction; 5 rows split unevenly over two lanes.
+    #[test]
+    fn lane_gradients_sum_to_the_whole_batch_gradient() -> Result<(), ModelError> {
+        use crate::unet::{Condition, UNet};
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let unet = UNet::new(
+            VarBuilder::from_varmap(&map, DType::F32, &dev),
+            tiny_unet_config(),
+        )?;
+        for var in map.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.3, var.shape(), &dev)?)?;
+        }
+        let b = 5;
+        let z = || Tensor::randn(0f32, 1.0, (b, 4, 8, 14), &dev);
+        let rows = [
+            z()?,
+            Tensor::new(&[5f32, 400.0, 990.0, 120.0, 700.0], &dev)?,
+            z()?,
+            z()?,
+            z()?,
+        ];
+        let cond = Condition {
+            mass_g: Tensor::new(&[20f32, 150.0, 400.0, 60.0, 90.0], &dev)?,
+            texture: Tensor::new(&[0u32, 1, 1, 0, 1], &dev)?,
+            command: Some(Condition::optional(
+                &[None, Some(40.0), Some(12.0), None, Some(3.0)],
+                &dev,
+            )?),
+            lever_arm: Some(Condition::optional(
+                &[Some(3.0), None, Some(9.0), Some(1.0), None],
+                &dev,
+            )?),
+        };
+        let [z_t, t, z_in, z_cdp, target] = &rows;
+        let pred = unet.forward(z_t, t, z_in, z_cdp, &unet.embedder.forward(&cond)?)?;
+        let loss = (&pred - target)?.sqr()?.mean_all()?;
+        let whole = loss.backward()?;
+        let (lane_loss, parts) = latent_loss_in_lanes(&unet, &rows, &cond)?;
+        let expected = loss.to_scalar::<f32>()?;
+        assert!(
+            (lane_loss - expected).abs() <= 1e-5 * expected.abs(),
+            "lane loss {lane_loss} against {expected}"
+        );
+        let weights: f64 = parts.iter().map(|(w, _)| w).sum();
+        assert!((weights - 1.0).abs() < 1e-12, "shares sum to {weights}");
+        let vars: Vec<(String, candle_core::Var)> = map
+            .data()
+            .lock()
+            .map_err(|_| ModelError::Input("variable map lock".into()))?
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        // A gradient that is zero in exact arithmetic (a per-channel offset
+        // right before a group norm of one channel per group) is rounding
+        // noise in both sums: its error is judged against the largest
+        // gradient, every other one against its own size.
+        let mut largest = 0f32;
+        for (_, var) in &vars {
+            if let Some(g) = whole.get(var) {
+                largest = largest.max(g.abs()?.max_all()?.to_scalar::<f32>()?);
+            }
+        }
+        assert!(largest > 0.0, "the whole batch gives no gradient");
+        for (name, var) in vars {
+            let Some(g) = whole.get(&var) else {
+                panic!("{name} got no gradient from the whole batch");
+            };
+            let mut sum = g.zeros_like()?;
+            for (w, store) in &parts {
+                if let Some(gi) = store.get(&var) {
+                    sum = (sum + (gi * *w)?)?;
+                }
+            }
+            let scale = g.abs()?.max_all()?.to_scalar::<f32>()?;
+            let diff = (&sum - g)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(
+                diff <= 1e-4 * scale + 1e-6 * largest,
+                "{name}: the lanes' gradient differs by {diff} (scale {scale})"
+            );
+        }
+        Ok(())
     }
 
     /// Trained weights without the lever arm, loaded into a U-Net that

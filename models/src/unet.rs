@@ -135,6 +135,22 @@ pub struct Condition {
 }
 
 impl Condition {
+    /// Rows `start..start + len` of every field. Cost: views, no copies.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Self> {
+        let rows = |t: &Tensor| t.narrow(0, start, len);
+        let pair = |p: &Option<(Tensor, Tensor)>| -> Result<Option<(Tensor, Tensor)>> {
+            p.as_ref()
+                .map(|(x, present)| Ok((rows(x)?, rows(present)?)))
+                .transpose()
+        };
+        Ok(Self {
+            mass_g: rows(&self.mass_g)?,
+            texture: rows(&self.texture)?,
+            command: pair(&self.command)?,
+            lever_arm: pair(&self.lever_arm)?,
+        })
+    }
+
     /// `[B]` values and `[B]` presence flags of an optional scalar input
     /// (absent values read as 0 and flag 0). O(B).
     pub fn optional(values: &[Option<f32>], device: &Device) -> Result<(Tensor, Tensor)> {

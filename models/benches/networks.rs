@@ -232,13 +232,19 @@ fn run() -> candle_core::Result<()> {
     // of variables, so every weight gets its gradient): the whole
     // batch with every op split over the threads, against the batch's
     // rows split over the lanes.
-    println!(
-        "\n{:<34} {:>10} {:>10} {:>7}",
-        "U-Net train step", "whole ms", "lanes ms", "ratio"
-    );
+    // A batch of random latents at t = 500.
+    let latents_at = |b: usize| -> candle_core::Result<(Tensor, Tensor)> {
+        Ok((
+            Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?,
+            Tensor::from_vec(vec![500f32; b], b, &dev)?,
+        ))
+    };
+    let header = |what: &str, a: &str, b: &str| {
+        println!("\n{what:<34} {a:>10} {b:>10} {:>7}", "ratio");
+    };
+    header("U-Net train step", "whole ms", "lanes ms");
     for b in [16usize, 32] {
-        let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
-        let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+        let (z, t) = latents_at(b)?;
         let c = cond(b)?;
         let whole = median_ms(
             || {
@@ -267,13 +273,9 @@ fn run() -> candle_core::Result<()> {
     }
     // One DDIM step of a batch: the plain forward against the prepared
     // one, whose conditions' share was computed once per batch.
-    println!(
-        "\n{:<34} {:>10} {:>10} {:>7}",
-        "U-Net step", "plain ms", "prep. ms", "ratio"
-    );
+    header("U-Net step", "plain ms", "prep. ms");
     for b in [1usize, 16] {
-        let z = Tensor::randn(0f32, 1.0, (b, zc, h / 4, w / 4), &dev)?;
-        let t = Tensor::from_vec(vec![500f32; b], b, &dev)?;
+        let (z, t) = latents_at(b)?;
         let ctx = model.unet.embedder.forward(&cond(b)?)?;
         let plain = median_ms(
             || model.unet.forward(&z, &t, &z, &z, &ctx).map(drop),

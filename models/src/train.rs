@@ -988,8 +988,9 @@ mod tests {
     /// Splitting a batch over the lanes must not change the step: the
     /// shares' weighted gradients sum to the gradient of the whole batch's
     /// mean loss (linearity of the mean), and their weighted losses to its
-    /// loss. Every variable is drawn at random, so no gradient is zero by
-    /// construction; 5 rows split unevenly over two lanes.
+    /// loss. Every variable is drawn at random, the zero-initialised ones
+    /// too, so that their gradients take part; 5 rows split unevenly over
+    /// two lanes.
     #[test]
     fn lane_gradients_sum_to_the_whole_batch_gradient() -> Result<(), ModelError> {
         use crate::unet::{Condition, UNet};

@@ -563,10 +563,12 @@ impl PhyLdm {
     /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
     /// encode of 2B images, `steps` U-Net passes at batch Σ draws
     /// ([`GoalInput::samples`]), one decode at batch B (2B for the residual
-    /// decoding); on the compute pool ([`crate::compute::run`]), or on one
-    /// thread ([`crate::compute::run_serial`]) when the U-Net's batch is at
-    /// most [`SERIAL_MAX_ROWS`]. Medians of the `networks` bench are in the
-    /// README (Benchmarks).
+    /// decoding). A U-Net batch of at most [`SERIAL_MAX_ROWS`] runs, with
+    /// everything else, on one thread ([`crate::compute::run_serial`]); a
+    /// larger one is split into one share per lane, each sampled on its own
+    /// thread ([`crate::compute::run_in_lanes`]), while encoding and
+    /// decoding use the compute pool. Medians of the `networks` and
+    /// `goal_grpc` benches are in the README (Benchmarks).
     pub fn predict(
         &self,
         inputs: &[GoalInput],

@@ -292,6 +292,16 @@ fn run() -> candle_core::Result<()> {
             plain / fast
         );
     }
+    let goal_input = |seed: u64, samples: usize| GoalInput {
+        first_contact: img.clone(),
+        contact_depth: img.clone(),
+        mass_g: 30.0,
+        texture: "PLA".into(),
+        command_mm: None,
+        lever_arm_mm: None,
+        seed,
+        samples,
+    };
     println!(
         "\n{:<34} {:>10} {:>10} {:>12}",
         "goal prediction", "batch 1", "batch 8", "b8 per goal"
@@ -299,18 +309,7 @@ fn run() -> candle_core::Result<()> {
     for steps in [10usize, 20, 50] {
         let mut ms = Vec::new();
         for b in [1usize, 8] {
-            let inputs: Vec<GoalInput> = (0..b)
-                .map(|i| GoalInput {
-                    first_contact: img.clone(),
-                    contact_depth: img.clone(),
-                    mass_g: 30.0,
-                    texture: "PLA".into(),
-                    command_mm: None,
-                    lever_arm_mm: None,
-                    seed: i as u64,
-                    samples: 1,
-                })
-                .collect();
+            let inputs: Vec<GoalInput> = (0..b).map(|i| goal_input(i as u64, 1)).collect();
             ms.push(median_ms(
                 || {
                     model
@@ -331,16 +330,7 @@ fn run() -> candle_core::Result<()> {
         );
     }
     // The server's default request: the mean of 16 draws at 2 steps.
-    let default_request = [GoalInput {
-        first_contact: img.clone(),
-        contact_depth: img.clone(),
-        mass_g: 30.0,
-        texture: "PLA".into(),
-        command_mm: None,
-        lever_arm_mm: None,
-        seed: 0,
-        samples: 16,
-    }];
+    let default_request = [goal_input(0, 16)];
     let ms = median_ms(
         || {
             model

@@ -17,6 +17,13 @@
 //!   nested parallel ops split in place. U-Net forward at batch 1: 10.4 →
 //!   6–8 ms.
 //!
+//! Even split in place, the ops of one U-Net step are too small to gain
+//! much from a second thread (batch 8: 31.6 ms on two against 33.0 on
+//! one), while two independent threads each run such a step at full
+//! speed side by side. So batches are cut into shares, each run on a
+//! *lane* ([`run_in_lanes`]): a one-worker pool per core, on which every
+//! op runs unsplit.
+//!
 //! And one of memory: every op allocates its output, and glibc serves
 //! blocks over 128 kB (a batch-16 activation) by `mmap`, returning them to
 //! the OS on free, so each op's output is fresh pages the kernel faults in
@@ -28,8 +35,8 @@
 use std::sync::OnceLock;
 
 /// The thread count this crate's kernels split their work over: the
-/// configured count ([`configured_threads`]), or 1 inside [`run_serial`].
-/// Cost: a thread-local read.
+/// configured count ([`configured_threads`]), or 1 on a lane
+/// ([`run_serial`], [`run_in_lanes`]). Cost: a thread-local read.
 pub fn threads() -> usize {
     configured_threads().min(rayon::current_num_threads().max(1))
 }
@@ -125,7 +132,7 @@ pub fn run<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 
 /// Runs `f` on a worker of its own, where every parallel op inside runs
 /// in place, unsplit, and returns its result; the caller blocks
-/// meanwhile. For small work (a goal of one or two draws): the U-Net step
+/// meanwhile. For small work (a goal of one draw): the U-Net step
 /// at batch 1 took 4.6 ms on one thread against 5.7–6.0 ms split over
 /// two (extra-blocks-2 U-Net, 2-core machine), its ops being too small to
 /// pay for the hand-offs, and the other core stays free for other

@@ -144,6 +144,15 @@ pub fn run_serial<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
 }
 
+/// `rows` cut into `parts` contiguous shares as `(start, len)`, their
+/// lengths differing by at most one. O(parts).
+pub fn shares(rows: usize, parts: usize) -> Vec<(usize, usize)> {
+    let parts = parts.max(1);
+    (0..parts)
+        .map(|i| (i * rows / parts, (i + 1) * rows / parts - i * rows / parts))
+        .collect()
+}
+
 /// Runs `f` on every item at once, item i on lane i mod [`lane_count`]
 /// (each lane one thread, where the ops inside run unsplit, as in
 /// [`run_serial`]), and returns the results in order; the caller blocks
@@ -201,6 +210,13 @@ mod tests {
     fn threads_is_positive_and_stable() {
         assert!(threads() >= 1);
         assert_eq!(threads(), threads());
+    }
+
+    #[test]
+    fn shares_cover_the_rows_once_and_evenly() {
+        assert_eq!(shares(5, 2), vec![(0, 2), (2, 3)]);
+        assert_eq!(shares(16, 2), vec![(0, 8), (8, 8)]);
+        assert_eq!(shares(3, 1), vec![(0, 3)]);
     }
 
     #[test]

@@ -637,9 +637,7 @@ impl PhyLdm {
             self.sample(&rows, steps)?
         } else {
             // Each lane samples its share of the rows on one thread.
-            let shares: Vec<(usize, usize)> = (0..lanes)
-                .map(|i| (i * n / lanes, (i + 1) * n / lanes - i * n / lanes))
-                .collect();
+            let shares = crate::compute::shares(n, lanes);
             let parts = crate::compute::run_in_lanes(shares, |(start, len)| {
                 let [z_t, z_in, z_cdp, ctx] = rows.each_ref().map(|t| t.narrow(0, start, len));
                 self.sample(&[z_t?, z_in?, z_cdp?, ctx?], steps)

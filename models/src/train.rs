@@ -791,9 +791,7 @@ pub fn latent_loss_in_lanes(
 ) -> Result<(f32, Vec<(f64, GradStore)>), ModelError> {
     let b = rows[0].dim(0)?;
     let lanes = crate::compute::lane_count().clamp(1, b.max(1));
-    let shares: Vec<(usize, usize)> = (0..lanes)
-        .map(|i| (i * b / lanes, (i + 1) * b / lanes - i * b / lanes))
-        .collect();
+    let shares = crate::compute::shares(b, lanes);
     let parts = crate::compute::run_in_lanes(
         shares,
         |(start, len)| -> Result<(f64, f32, GradStore), ModelError> {

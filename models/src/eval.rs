@@ -188,7 +188,7 @@ fn set_image(set: &TensorSet, i: usize) -> RgbImage {
 
 /// The goal queries of some pairs, seeded by pair index, each averaging
 /// `samples` draws.
-fn goal_inputs(set: &TensorSet, pairs: &[usize], samples: usize) -> Vec<GoalInput> {
+pub(crate) fn goal_inputs(set: &TensorSet, pairs: &[usize], samples: usize) -> Vec<GoalInput> {
     pairs
         .iter()
         .map(|&p| {

@@ -9,6 +9,8 @@
 //! - [`phy_ldm`]: the loadable model (weights folder, config, batched goal
 //!   prediction);
 //! - [`train`], [`optim`]: resumable training with AdamW and EMA;
+//! - [`goal_decoder`]: the VAE's decoder fine-tuned on the U-Net's
+//!   predicted goals;
 //! - [`metrics`]: MAE, RMSE, PSNR and scikit-image-compatible SSIM;
 //! - [`act`], [`attention`], [`norm`], [`fastmath`]: fused CPU kernels with
 //!   their own backward (GELU, softmax, attention, group and layer norm);
@@ -26,6 +28,7 @@ pub mod dataset;
 pub mod ddim;
 pub mod eval;
 pub mod fastmath;
+pub mod goal_decoder;
 pub mod image;
 pub mod metrics;
 pub mod nn;

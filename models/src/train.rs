@@ -102,6 +102,13 @@ pub struct TrainOptions {
     /// samples/s on two cores, against about 110 without the pixel loss.
     #[serde(default)]
     pub pixel_samples: usize,
+    /// Share of a goal-decoder batch ([`crate::goal_decoder`]) decoded
+    /// from the true goal's latent E(x_s) instead of the U-Net's
+    /// prediction, so that the decoder keeps decoding true latents (the
+    /// servo's goals when a caller supplies the image). Goal decoder only;
+    /// absent in older options: 0.
+    #[serde(default)]
+    pub truth_fraction: f64,
 }
 
 /// The server's 20-step schedule, which holds its default 10 steps too.
@@ -133,6 +140,7 @@ impl TrainOptions {
             sampler_steps: default_sampler_steps(),
             pixel_weight: 0.0,
             pixel_samples: 0,
+            truth_fraction: 0.0,
         }
     }
 
@@ -159,6 +167,7 @@ impl TrainOptions {
             sampler_steps: default_sampler_steps(),
             pixel_weight: 0.0,
             pixel_samples: 0,
+            truth_fraction: 0.0,
         }
     }
 }
@@ -185,41 +194,41 @@ pub struct TrainReport {
 }
 
 #[derive(Debug, Serialize, Deserialize)]
-struct CheckpointState {
+pub(crate) struct CheckpointState {
     step: usize,
     options: TrainOptions,
 }
 
 /// Where one model's checkpoint lives.
-struct Checkpoint {
-    dir: PathBuf,
+pub(crate) struct Checkpoint {
+    pub(crate) dir: PathBuf,
 }
 
 impl Checkpoint {
-    fn weights(&self) -> PathBuf {
+    pub(crate) fn weights(&self) -> PathBuf {
         self.dir.join("model.safetensors")
     }
-    fn ema(&self) -> PathBuf {
+    pub(crate) fn ema(&self) -> PathBuf {
         self.dir.join("ema.safetensors")
     }
-    fn adam(&self) -> PathBuf {
+    pub(crate) fn adam(&self) -> PathBuf {
         self.dir.join("adam.safetensors")
     }
-    fn state(&self) -> PathBuf {
+    pub(crate) fn state(&self) -> PathBuf {
         self.dir.join("state.json")
     }
-    fn log(&self) -> PathBuf {
+    pub(crate) fn log(&self) -> PathBuf {
         self.dir.join("losses.csv")
     }
 
-    fn create(&self) -> Result<(), ModelError> {
+    pub(crate) fn create(&self) -> Result<(), ModelError> {
         std::fs::create_dir_all(&self.dir).map_err(|source| ModelError::Missing {
             path: self.dir.clone(),
             source,
         })
     }
 
-    fn save(
+    pub(crate) fn save(
         &self,
         varmap: &VarMap,
         ema: &Ema,
@@ -245,7 +254,7 @@ impl Checkpoint {
 
     /// Saves after `done` steps when a checkpoint is due (every
     /// `checkpoint_every` steps and at the end).
-    fn save_if_due(
+    pub(crate) fn save_if_due(
         &self,
         done: usize,
         opts: &TrainOptions,
@@ -264,7 +273,7 @@ impl Checkpoint {
     }
 
     /// Restores a checkpoint if there is one; returns the step to resume at.
-    fn restore(
+    pub(crate) fn restore(
         &self,
         varmap: &mut VarMap,
         ema: &mut Ema,
@@ -293,7 +302,7 @@ impl Checkpoint {
 /// columns come first and the new ones are zero, so the layer computes what
 /// it did. Any other absent name, or a shape mismatch, is an error naming
 /// the file. Returns the names of the variables the file lacked.
-fn load_init(
+pub(crate) fn load_init(
     varmap: &mut VarMap,
     init: Option<&Path>,
     new_prefixes: &[&str],
@@ -358,7 +367,7 @@ fn start_new_blocks_at_identity(varmap: &VarMap, fresh: &[String]) -> Result<(),
     Ok(())
 }
 
-fn append_log(path: &Path, header: &str, line: &str) -> Result<(), ModelError> {
+pub(crate) fn append_log(path: &Path, header: &str, line: &str) -> Result<(), ModelError> {
     let new = !path.exists();
     let mut f = std::fs::OpenOptions::new()
         .create(true)
@@ -378,7 +387,7 @@ fn append_log(path: &Path, header: &str, line: &str) -> Result<(), ModelError> {
     writeln!(f, "{line}").map_err(io)
 }
 
-fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+pub(crate) fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64)
 }
 
@@ -466,7 +475,7 @@ pub fn train_vae(
     Ok((vae, varmap, ema, report))
 }
 
-fn report(losses: &[f64], opts: &TrainOptions, t0: Instant) -> TrainReport {
+pub(crate) fn report(losses: &[f64], opts: &TrainOptions, t0: Instant) -> TrainReport {
     let seconds = t0.elapsed().as_secs_f64();
     // A fold from +0, not `sum` (which starts at −0): no steps reads 0.
     let mean = |s: &[f64]| s.iter().fold(0.0, |a, b| a + b) / s.len().max(1) as f64;

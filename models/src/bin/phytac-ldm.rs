@@ -332,6 +332,55 @@ enum Command {
         #[arg(long, default_value = "out/friction_blind")]
         out: PathBuf,
     },
+    /// Fine-tune the VAE's decoder on the goals the U-Net of `--weights`
+    /// predicts for the training pairs of `--data` (best a data set the
+    /// U-Net never trained on), against the true goals, and write a
+    /// weights folder with that decoder; the U-Net, the encoder and every
+    /// latent stay as they were.
+    GoalDecoder {
+        /// The weights whose U-Net predicts and whose decoder starts.
+        #[arg(long, default_value = "models/weights")]
+        weights: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        /// Its training trials are used (held-out objects and grasps stay out).
+        #[command(flatten)]
+        split: SplitArgs,
+        /// Training pairs predicted and trained on.
+        #[arg(long, default_value_t = 12_000)]
+        pairs: usize,
+        /// Share of them that are first-contact pairs (the servo's query).
+        #[arg(long, default_value_t = 0.25)]
+        first_pair_fraction: f64,
+        /// Share of each batch decoded from the true goal's latent instead
+        /// of the prediction.
+        #[arg(long, default_value_t = 0.25)]
+        truth_fraction: f64,
+        /// Decoder steps.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = 1e-4)]
+        lr: f64,
+        /// Seed of the pairs picked and of the batches.
+        #[arg(long, default_value_t = 71)]
+        seed: u64,
+        /// DDIM steps of the predictions (the server's default).
+        #[arg(long, default_value_t = DEFAULT_DDIM_STEPS as usize)]
+        goal_steps: usize,
+        /// Draws averaged into each prediction (the server's default).
+        #[arg(long, default_value_t = DEFAULT_GOAL_SAMPLES, value_parser = clap::value_parser!(u32).range(1..=64))]
+        goal_samples: u32,
+        /// Checkpoint folder (resumed when present; the predictions are
+        /// cached in it).
+        #[arg(long, default_value = "out/ckpt_goal_decoder")]
+        ckpt: PathBuf,
+        /// Weights folder to write.
+        #[arg(long, default_value = "out/weights_goal_decoder")]
+        out: PathBuf,
+    },
     /// Metrics of DESIGN §9 on a split, with baselines and an image grid.
     Eval {
         #[arg(long, default_value = "models/weights")]
@@ -916,6 +965,47 @@ fn dispatch(cli: Cli) -> Result<()> {
             )?;
             println!("wrote {}", out.display());
         }
+        Command::GoalDecoder {
+            weights,
+            data,
+            split: split_args,
+            pairs,
+            first_pair_fraction,
+            truth_fraction,
+            steps,
+            batch,
+            lr,
+            seed,
+            goal_steps,
+            goal_samples,
+            ckpt,
+            out,
+        } => goal_decoder(
+            &weights,
+            &data,
+            &split_args,
+            GoalDecoderArgs {
+                pairs,
+                first_pair_fraction,
+                goal_steps,
+                goal_samples: goal_samples as usize,
+            },
+            {
+                let mut o = TrainOptions::vae();
+                o.steps = steps;
+                o.batch = batch.max(1);
+                o.lr = lr;
+                o.seed = seed;
+                o.warmup = o.warmup.min(steps / 5);
+                o.kl_weight = 0.0;
+                o.kl_warmup_epochs = 0.0;
+                o.decoder_only = true;
+                o.truth_fraction = truth_fraction;
+                o
+            },
+            &ckpt,
+            &out,
+        )?,
         Command::Eval {
             weights,
             data,
@@ -999,6 +1089,124 @@ fn dispatch(cli: Cli) -> Result<()> {
             println!("wrote {}", out.display());
         }
     }
+    Ok(())
+}
+
+/// What `goal-decoder` predicts its training goals with.
+struct GoalDecoderArgs {
+    pairs: usize,
+    first_pair_fraction: f64,
+    goal_steps: usize,
+    goal_samples: usize,
+}
+
+/// `goal-decoder`: predicts (or reads from the checkpoint's cache) the
+/// goals of the picked training pairs, trains the decoder on them and
+/// writes `out` with the new decoder and `weights`' U-Net and config, the
+/// run recorded under `training.goal_decoder`.
+fn goal_decoder(
+    weights: &Path,
+    data: &Path,
+    split_args: &SplitArgs,
+    args: GoalDecoderArgs,
+    opts: TrainOptions,
+    ckpt: &Path,
+    out: &Path,
+) -> Result<()> {
+    use phytac_models::goal_decoder::{
+        pick_pairs, predict_goals, train_goal_decoder, PredictedGoals, GOALS_FILE,
+    };
+    if !(0.0..=1.0).contains(&opts.truth_fraction) {
+        bail!("--truth-fraction {} is not in [0, 1]", opts.truth_fraction);
+    }
+    let t_all = Instant::now();
+    let model = PhyLdm::load(weights, &Device::Cpu)?;
+    let (w, h) = (model.config.image_width, model.config.image_height);
+    let ds = Dataset::open(data).with_context(|| format!("opening {}", data.display()))?;
+    let sp = split(&ds, split_args)?;
+    let set = TensorSet::load(&ds, &sp.train, w, h)?;
+    println!(
+        "{}: {} training trials, {} pairs ({})",
+        data.display(),
+        sp.train.len(),
+        set.pairs.len(),
+        sp.description
+    );
+    let picked = pick_pairs(&set, args.pairs, args.first_pair_fraction, opts.seed);
+    std::fs::create_dir_all(ckpt).with_context(|| format!("creating {}", ckpt.display()))?;
+    let cache = ckpt.join(GOALS_FILE);
+    let t = Instant::now();
+    let goals = match PredictedGoals::load_if_matching(&cache, &picked)? {
+        Some(g) => {
+            println!(
+                "read {} predicted goals from {}",
+                picked.len(),
+                cache.display()
+            );
+            g
+        }
+        None => {
+            let pb = bar("predict");
+            let g = predict_goals(
+                &model,
+                &set,
+                &picked,
+                args.goal_steps,
+                args.goal_samples,
+                32,
+                &pb,
+            )?;
+            pb.finish();
+            g.save(&cache)?;
+            println!(
+                "predicted {} goals ({} draws, {} steps) in {:.1} min",
+                picked.len(),
+                args.goal_samples,
+                args.goal_steps,
+                t.elapsed().as_secs_f64() / 60.0
+            );
+            g
+        }
+    };
+    let predict_seconds = t.elapsed().as_secs_f64();
+    let pb = bar("goal decoder");
+    let (_vae, _vm, ema, report) = train_goal_decoder(
+        &set,
+        &goals,
+        model.config.vae.clone(),
+        &weights.join(VAE_FILE),
+        &opts,
+        ckpt,
+        &pb,
+    )?;
+    pb.finish();
+    println!("{}", training_summary("goal decoder", &report));
+    let unet_path = weights.join(UNET_FILE);
+    let unet_tensors = candle_core::safetensors::load(&unet_path, &Device::Cpu)
+        .with_context(|| format!("reading {}", unet_path.display()))?;
+    let mut config = model.config.clone();
+    config.training["goal_decoder"] = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        "from": weights.display().to_string(),
+        "data": data.display().to_string(),
+        "split": sp.description,
+        "pairs": picked.len(),
+        "first_pair_fraction": args.first_pair_fraction,
+        "goal_steps": args.goal_steps,
+        "goal_samples": args.goal_samples,
+        "predict_seconds": predict_seconds,
+        "options": opts,
+        "report": report,
+        "machine": format!("{} threads", rayon::current_num_threads()),
+        "total_seconds": t_all.elapsed().as_secs_f64(),
+    });
+    save_weights(out, &config, &ema.tensors(), &unet_tensors)?;
+    println!(
+        "wrote {} in {:.1} min total (evaluate it with `eval --weights {}`)",
+        out.display(),
+        t_all.elapsed().as_secs_f64() / 60.0,
+        out.display()
+    );
     Ok(())
 }
 

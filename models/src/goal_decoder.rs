@@ -1,0 +1,531 @@
+//! Fine-tuning the VAE's decoder on the goals the U-Net predicts.
+//!
+//! A goal image is `x_c + D(ẑ_s) − D(z_in)` (the residual decoding), where
+//! ẑ_s is the mean of the U-Net's draws. The VAE's decoder was trained on
+//! true latents E(x); the U-Net's mean lands near them but off by a
+//! systematic error the decoder never saw. Training the decoder on the
+//! predicted latents of pairs the U-Net has not trained on (a fresh
+//! simulator data set), against the true goal image, teaches it the
+//! mapping from what the U-Net says to what the goal looks like — at no
+//! cost to inference, and with the U-Net, the encoder and so every latent
+//! (the servo's included) unchanged. A share of each batch
+//! ([`TrainOptions::truth_fraction`]) decodes the true goal's latent
+//! instead, so the decoder stays a decoder of true latents too.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use indicatif::ProgressBar;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::eval::goal_inputs;
+use crate::optim::{learning_rate, AdamW, Ema};
+use crate::phy_ldm::{ModelError, PhyLdm};
+use crate::tensors::TensorSet;
+use crate::train::{
+    append_log, load_init, report, step_rng, Checkpoint, TrainOptions, TrainReport,
+};
+use crate::vae::{Vae, VaeConfig};
+
+/// File in the checkpoint folder caching [`PredictedGoals`], so a resumed
+/// run does not predict them again.
+pub const GOALS_FILE: &str = "predicted_goals.safetensors";
+
+/// The latents a goal-decoder run trains on, one row per pair, all
+/// unscaled (as the decoder takes them), `[N, C_z, h, w]` each.
+#[derive(Debug, Clone)]
+pub struct PredictedGoals {
+    /// Indices into the set's pairs.
+    pub pairs: Vec<usize>,
+    /// The U-Net's goal latents (what [`PhyLdm::predict`] returns).
+    pub predicted: Tensor,
+    /// The true goals' latents, E(x_s).
+    pub truth: Tensor,
+    /// The first-contact frames' latents, E(x_c).
+    pub first_contact: Tensor,
+}
+
+impl PredictedGoals {
+    /// Writes the latents and the pair indices to `path` (safetensors).
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let n = self.pairs.len();
+        let pairs: Vec<u32> = self.pairs.iter().map(|&p| p as u32).collect();
+        let tensors = std::collections::HashMap::from([
+            (
+                "pairs".to_string(),
+                Tensor::from_vec(pairs, n, &Device::Cpu)?,
+            ),
+            ("predicted".to_string(), self.predicted.clone()),
+            ("truth".to_string(), self.truth.clone()),
+            ("first_contact".to_string(), self.first_contact.clone()),
+        ]);
+        Ok(candle_core::safetensors::save(&tensors, path)?)
+    }
+
+    /// Reads what [`Self::save`] wrote; `None` when `path` is absent or
+    /// holds other pairs than `pairs` (another run's cache).
+    pub fn load_if_matching(path: &Path, pairs: &[usize]) -> Result<Option<Self>, ModelError> {
+        if !path.exists() {
+            return Ok(None);
+        }
+        let corrupt = |message: String| ModelError::Corrupt {
+            path: path.to_path_buf(),
+            message,
+        };
+        let mut t = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| corrupt(e.to_string()))?;
+        let mut take = |name: &str| {
+            t.remove(name)
+                .ok_or_else(|| corrupt(format!("no tensor {name:?}")))
+        };
+        let stored: Vec<usize> = take("pairs")?
+            .to_vec1::<u32>()?
+            .into_iter()
+            .map(|p| p as usize)
+            .collect();
+        if stored != pairs {
+            return Ok(None);
+        }
+        let goals = Self {
+            pairs: stored,
+            predicted: take("predicted")?,
+            truth: take("truth")?,
+            first_contact: take("first_contact")?,
+        };
+        for (name, x) in [
+            ("predicted", &goals.predicted),
+            ("truth", &goals.truth),
+            ("first_contact", &goals.first_contact),
+        ] {
+            if x.dims().first() != Some(&pairs.len()) || x.rank() != 4 {
+                return Err(corrupt(format!(
+                    "{name} is {:?}, {} pairs need [{}, C, h, w]",
+                    x.dims(),
+                    pairs.len(),
+                    pairs.len()
+                )));
+            }
+        }
+        Ok(Some(goals))
+    }
+}
+
+/// `n` distinct pairs of `set` drawn with `seed`, a `first_pair_fraction`
+/// of them (as far as there are) first-contact pairs (the servo's query),
+/// the rest from all others; sorted. O(pairs).
+pub fn pick_pairs(set: &TensorSet, n: usize, first_pair_fraction: f64, seed: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut first = set.first_contact_pairs();
+    let is_first: std::collections::HashSet<usize> = first.iter().copied().collect();
+    let mut others: Vec<usize> = (0..set.pairs.len())
+        .filter(|p| !is_first.contains(p))
+        .collect();
+    shuffle(&mut first, &mut rng);
+    shuffle(&mut others, &mut rng);
+    let n = n.min(set.pairs.len());
+    let n_first = ((n as f64 * first_pair_fraction.clamp(0.0, 1.0)).round() as usize)
+        .min(first.len())
+        .max(n.saturating_sub(others.len()));
+    let mut picked: Vec<usize> = first[..n_first]
+        .iter()
+        .chain(&others[..n - n_first])
+        .copied()
+        .collect();
+    picked.sort_unstable();
+    picked
+}
+
+fn shuffle(v: &mut [usize], rng: &mut ChaCha8Rng) {
+    for i in (1..v.len()).rev() {
+        v.swap(i, rng.random_range(0..=i));
+    }
+}
+
+/// The U-Net's goal latents for `pairs` of `set`, as the server predicts
+/// them (`steps` DDIM steps, the mean of `samples` draws, each pair
+/// seeded by its index), beside the true goals' and first contacts'
+/// latents. Cost: one [`PhyLdm::predict`] per pair, in batches of
+/// `batch` U-Net rows; at the defaults (16 draws, 2 steps) about 90 ms a
+/// pair on two cores.
+pub fn predict_goals(
+    model: &PhyLdm,
+    set: &TensorSet,
+    pairs: &[usize],
+    steps: usize,
+    samples: usize,
+    batch: usize,
+    progress: &ProgressBar,
+) -> Result<PredictedGoals, ModelError> {
+    let [c, h, w] = model.config.latent_shape();
+    let scale = model.config.latent_scale;
+    let image = |i: usize| crate::RgbImage {
+        width: set.width as u32,
+        height: set.height as u32,
+        data: set.images[i].clone(),
+    };
+    progress.set_length(pairs.len() as u64);
+    let (mut predicted, mut truth, mut first) = (Vec::new(), Vec::new(), Vec::new());
+    for chunk in pairs.chunks((batch / samples.max(1)).max(1)) {
+        let inputs = goal_inputs(set, chunk, samples);
+        for out in model.predict(&inputs, steps)? {
+            predicted.extend(out.latent);
+        }
+        let goals: Vec<crate::RgbImage> = chunk.iter().map(|&p| image(set.pairs[p].x_s)).collect();
+        let both: Vec<&crate::RgbImage> = goals
+            .iter()
+            .chain(inputs.iter().map(|g| &g.first_contact))
+            .collect();
+        let z = (crate::compute::run(|| model.encode_scaled(&both))? / scale)?;
+        let k = chunk.len();
+        truth.extend(z.narrow(0, 0, k)?.flatten_all()?.to_vec1::<f32>()?);
+        first.extend(z.narrow(0, k, k)?.flatten_all()?.to_vec1::<f32>()?);
+        progress.inc(k as u64);
+    }
+    let shape = (pairs.len(), c, h, w);
+    Ok(PredictedGoals {
+        pairs: pairs.to_vec(),
+        predicted: Tensor::from_vec(predicted, shape, &Device::Cpu)?,
+        truth: Tensor::from_vec(truth, shape, &Device::Cpu)?,
+        first_contact: Tensor::from_vec(first, shape, &Device::Cpu)?,
+    })
+}
+
+/// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
+/// `goals`: each step draws `opts.batch` of them, decodes the predicted
+/// latent (or, with probability `opts.truth_fraction`, the true one) and
+/// the first contact's, and takes the L1 error, in [0, 1] pixel units, of
+/// `x_c + D(z) − D(z_in)` against x_s. The encoder gets no gradient and
+/// stays as it was. The batch's rows are split over the compute lanes
+/// ([`crate::compute::run_in_lanes`]). Checkpoints go to
+/// `ckpt_dir/goal_decoder`; an existing checkpoint there is resumed.
+/// Cost per step: a decoder pass forward and back at batch 2·`batch`.
+pub fn train_goal_decoder(
+    set: &TensorSet,
+    goals: &PredictedGoals,
+    config: VaeConfig,
+    init: &Path,
+    opts: &TrainOptions,
+    ckpt_dir: &Path,
+    progress: &ProgressBar,
+) -> Result<(Vae, VarMap, Ema, TrainReport), ModelError> {
+    let device = Device::Cpu;
+    let n = goals.pairs.len();
+    if n == 0 {
+        return Err(ModelError::Input(
+            "no pairs to train the goal decoder on".into(),
+        ));
+    }
+    let mut varmap = VarMap::new();
+    let vae = Vae::new(
+        VarBuilder::from_varmap(&varmap, DType::F32, &device),
+        config,
+    )?;
+    load_init(&mut varmap, Some(init), &[], &[])?;
+    let mut adam = AdamW::new(&varmap, 0.0)?;
+    let mut ema = Ema::new(&varmap, opts.ema_decay)?;
+    let ckpt = Checkpoint {
+        dir: ckpt_dir.join("goal_decoder"),
+    };
+    ckpt.create()?;
+    let start = ckpt.restore(&mut varmap, &mut ema, &mut adam)?;
+    // Row i < n is pair i's predicted latent, row n + i its true one.
+    let latents = Tensor::cat(&[&goals.predicted, &goals.truth], 0)?;
+    progress.set_length(opts.steps as u64);
+    progress.set_position(start as u64);
+    let t0 = Instant::now();
+    let mut losses = Vec::new();
+    for step in start..opts.steps {
+        let mut rng = step_rng(opts.seed, step);
+        let rows: Vec<usize> = (0..opts.batch).map(|_| rng.random_range(0..n)).collect();
+        let mut truth_rows = 0usize;
+        let pick: Vec<u32> = rows
+            .iter()
+            .map(|&r| {
+                if rng.random::<f64>() < opts.truth_fraction {
+                    truth_rows += 1;
+                    (n + r) as u32
+                } else {
+                    r as u32
+                }
+            })
+            .collect();
+        let pick = Tensor::from_vec(pick, opts.batch, &device)?;
+        let row_idx = Tensor::from_vec(
+            rows.iter().map(|&r| r as u32).collect::<Vec<_>>(),
+            opts.batch,
+            &device,
+        )?;
+        let images = |f: &dyn Fn(usize) -> usize| -> Result<Tensor, ModelError> {
+            let idx: Vec<usize> = rows.iter().map(|&r| f(goals.pairs[r])).collect();
+            Ok(set.batch(&idx, &device)?)
+        };
+        let batch = [
+            latents.index_select(&pick, 0)?,
+            goals.first_contact.index_select(&row_idx, 0)?,
+            images(&|p| set.pairs[p].x_c)?,
+            images(&|p| set.pairs[p].x_s)?,
+        ];
+        let (lv, grads) = goal_l1_in_lanes(&vae, &batch)?;
+        let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
+        adam.step_weighted(&grads, lr)?;
+        ema.update(step)?;
+        losses.push(f64::from(lv));
+        append_log(
+            &ckpt.log(),
+            "step,l1,truth_rows,lr",
+            &format!("{step},{lv},{truth_rows},{lr}"),
+        )?;
+        progress.set_message(format!("L1 {lv:.4}"));
+        progress.inc(1);
+        ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
+    }
+    let report = report(&losses, opts, t0);
+    Ok((vae, varmap, ema, report))
+}
+
+/// L1 error, in [0, 1] pixel units, of the residual decoding of a batch
+/// `[z, z_in, x_c, x_s]` (latents unscaled, images in [−1, 1]) against
+/// x_s, its rows split over the compute lanes. Returns the batch's mean
+/// and each part's gradients weighted by its share of the rows.
+fn goal_l1_in_lanes(
+    vae: &Vae,
+    batch: &[Tensor; 4],
+) -> Result<(f32, Vec<(f64, candle_core::backprop::GradStore)>), ModelError> {
+    let b = batch[0].dim(0)?;
+    let lanes = crate::compute::lane_count().clamp(1, b.max(1));
+    let parts = crate::compute::run_in_lanes(
+        crate::compute::shares(b, lanes),
+        |(start, len)| -> Result<_, ModelError> {
+            let [z, z_in, x_c, x_s] = batch.each_ref().map(|x| x.narrow(0, start, len));
+            let decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
+            let goal = ((x_c? + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
+            // [−1, 1] → [0, 1] halves every difference.
+            let loss = ((goal - x_s?)?.abs()?.mean_all()? * 0.5)?;
+            let share = len as f64 / b as f64;
+            Ok((share, loss.to_scalar::<f32>()?, loss.backward()?))
+        },
+    );
+    let mut mean = 0.0;
+    let mut grads = Vec::with_capacity(parts.len());
+    for part in parts {
+        let (share, loss, g) = part?;
+        mean += share * f64::from(loss);
+        grads.push((share, g));
+    }
+    Ok((mean as f32, grads))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tensors::tests::test_pair;
+
+    /// 8×8 frames with distinct patterns, and `trajectories` trajectories
+    /// of `frames` pairs each, pair (t, k) pairing frame k of trajectory t
+    /// with its last (the goal).
+    fn tiny_set(trajectories: usize, frames: u32) -> TensorSet {
+        let n_images = 4;
+        TensorSet {
+            width: 8,
+            height: 8,
+            images: (0..n_images as u8)
+                .map(|k| {
+                    (0..8 * 8 * 3)
+                        .map(|i| (i as u8).wrapping_mul(37).wrapping_add(40 * k))
+                        .collect()
+                })
+                .collect(),
+            is_depth: vec![false; n_images],
+            pairs: (0..trajectories)
+                .flat_map(|t| (1..=frames).map(move |f| test_pair(t, 0, f, f as usize % 3, 3)))
+                .collect(),
+        }
+    }
+
+    fn tiny_vae() -> VaeConfig {
+        VaeConfig {
+            in_channels: 3,
+            latent_channels: 4,
+            channels: vec![8, 8, 8],
+        }
+    }
+
+    fn randn(shape: &[usize], seed: u64) -> Result<Tensor, ModelError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = shape.iter().product();
+        Ok(Tensor::from_vec(
+            crate::phy_ldm::normal_vec(&mut rng, n),
+            shape,
+            &Device::Cpu,
+        )?)
+    }
+
+    /// Three trajectories of ten pairs: three first-contact pairs, 27
+    /// others. A quarter of 12 is 3 first contacts; asking for more than
+    /// there are takes them all; asking for every pair takes every pair
+    /// whatever the share.
+    #[test]
+    fn picked_pairs_hold_the_asked_share_of_first_contacts() {
+        let set = tiny_set(3, 10);
+        let first: std::collections::HashSet<usize> =
+            set.first_contact_pairs().into_iter().collect();
+        assert_eq!(first.len(), 3);
+        let count_first = |v: &[usize]| v.iter().filter(|p| first.contains(p)).count();
+        let v = pick_pairs(&set, 12, 0.25, 1);
+        assert_eq!(v.len(), 12);
+        assert!(v.windows(2).all(|w| w[0] < w[1]), "sorted, distinct: {v:?}");
+        assert_eq!(count_first(&v), 3);
+        assert_eq!(count_first(&pick_pairs(&set, 12, 1.0, 1)), 3);
+        assert_eq!(count_first(&pick_pairs(&set, 12, 0.0, 1)), 0);
+        assert_eq!(pick_pairs(&set, 100, 0.0, 1), (0..30).collect::<Vec<_>>());
+        assert_ne!(pick_pairs(&set, 12, 0.25, 1), pick_pairs(&set, 12, 0.25, 2));
+    }
+
+    /// Decoding a latent equal to the first contact's, the residual
+    /// decoding returns x_c exactly, whatever the decoder: the loss is then
+    /// the L1 distance of x_c to x_s, |a − b| / 255 per byte, split over the
+    /// lanes or not.
+    #[test]
+    fn no_change_costs_the_distance_of_first_contact_to_the_goal() -> Result<(), ModelError> {
+        let set = tiny_set(1, 5);
+        let vae = Vae::new(
+            VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+            tiny_vae(),
+        )?;
+        let z_in = randn(&[5, 4, 2, 2], 3)?;
+        let (x_c, x_s): (Vec<usize>, Vec<usize>) = set.pairs.iter().map(|p| (p.x_c, p.x_s)).unzip();
+        let batch = [
+            z_in.clone(),
+            z_in,
+            set.batch(&x_c, &Device::Cpu)?,
+            set.batch(&x_s, &Device::Cpu)?,
+        ];
+        let (loss, grads) = goal_l1_in_lanes(&vae, &batch)?;
+        let mut sum = 0.0;
+        for (&c, &s) in x_c.iter().zip(&x_s) {
+            for (a, b) in set.images[c].iter().zip(&set.images[s]) {
+                sum += f64::from(a.abs_diff(*b)) / 255.0;
+            }
+        }
+        let expected = sum / (5 * 8 * 8 * 3) as f64;
+        assert!(
+            (f64::from(loss) - expected).abs() < 1e-5,
+            "{loss} against {expected}"
+        );
+        let shares: f64 = grads.iter().map(|(w, _)| w).sum();
+        assert!((shares - 1.0).abs() < 1e-12);
+        Ok(())
+    }
+
+    /// Training moves every decoder variable, no encoder one, and lowers
+    /// the L1 error of the goals it trains on.
+    #[test]
+    fn training_moves_the_decoder_alone_and_lowers_its_error() -> Result<(), ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-goaldec-{}", std::process::id()));
+        let set = tiny_set(2, 4);
+        let n = set.pairs.len();
+        let init_map = VarMap::new();
+        let _ = Vae::new(
+            VarBuilder::from_varmap(&init_map, DType::F32, &Device::Cpu),
+            tiny_vae(),
+        )?;
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        let init = dir.join("init.safetensors");
+        init_map.save(&init)?;
+        let goals = PredictedGoals {
+            pairs: (0..n).collect(),
+            predicted: randn(&[n, 4, 2, 2], 5)?,
+            truth: randn(&[n, 4, 2, 2], 6)?,
+            first_contact: randn(&[n, 4, 2, 2], 7)?,
+        };
+        let mut opts = TrainOptions::vae();
+        opts.steps = 40;
+        opts.batch = n;
+        opts.lr = 1e-2;
+        opts.warmup = 0;
+        opts.truth_fraction = 0.25;
+        let pb = ProgressBar::hidden();
+        let (_, after, _, report) =
+            train_goal_decoder(&set, &goals, tiny_vae(), &init, &opts, &dir.join("ck"), &pb)?;
+        let old = candle_core::safetensors::load(&init, &Device::Cpu)?;
+        let new = after
+            .data()
+            .lock()
+            .map_err(|e| ModelError::Input(e.to_string()))?;
+        let (mut encoder, mut decoder) = (0, 0);
+        for (name, var) in new.iter() {
+            let moved = (var.as_tensor() - &old[name])?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            if name.starts_with("encoder.") {
+                encoder += 1;
+                assert_eq!(moved, 0.0, "{name} moved by {moved}");
+            } else {
+                decoder += 1;
+                assert!(moved > 0.0, "{name} did not move");
+            }
+        }
+        assert!(encoder > 0 && decoder > 0);
+        let log =
+            std::fs::read_to_string(dir.join("ck/goal_decoder/losses.csv")).map_err(|source| {
+                ModelError::Missing {
+                    path: dir.clone(),
+                    source,
+                }
+            })?;
+        let l1: Vec<f64> = log
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(1)?.parse().ok())
+            .collect();
+        assert_eq!(l1.len(), 40);
+        let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+        assert!(
+            mean(&l1[30..]) < 0.8 * mean(&l1[..10]),
+            "L1 {:.4} → {:.4}",
+            mean(&l1[..10]),
+            mean(&l1[30..])
+        );
+        assert_eq!(report.steps_run, 40);
+        drop(new);
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// The cache returns what was saved for the same pairs and nothing for
+    /// others.
+    #[test]
+    fn cached_goals_are_read_back_for_the_same_pairs_only() -> Result<(), ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-goalcache-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        let path = dir.join(GOALS_FILE);
+        let goals = PredictedGoals {
+            pairs: vec![2, 5, 9],
+            predicted: randn(&[3, 4, 2, 2], 1)?,
+            truth: randn(&[3, 4, 2, 2], 2)?,
+            first_contact: randn(&[3, 4, 2, 2], 3)?,
+        };
+        goals.save(&path)?;
+        let back = PredictedGoals::load_if_matching(&path, &[2, 5, 9])?
+            .ok_or_else(|| ModelError::Input("cache not read back".into()))?;
+        let diff = (back.predicted - &goals.predicted)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0);
+        assert!(PredictedGoals::load_if_matching(&path, &[2, 5, 10])?.is_none());
+        assert!(PredictedGoals::load_if_matching(&dir.join("absent"), &[2])?.is_none());
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+}

@@ -31,8 +31,12 @@ use crate::train::{
 use crate::vae::{Vae, VaeConfig};
 
 /// File in the checkpoint folder caching [`PredictedGoals`], so a resumed
-/// run does not predict them again.
+/// or extended run predicts only the pairs it has not yet.
 pub const GOALS_FILE: &str = "predicted_goals.safetensors";
+
+/// Beside [`GOALS_FILE`]: what predicted them (the U-Net file's SHA-256
+/// and the sampler); a cache made otherwise is not reused.
+pub const GOALS_KEY_FILE: &str = "predicted_goals.json";
 
 /// The latents a goal-decoder run trains on, one row per pair, all
 /// unscaled (as the decoder takes them), `[N, C_z, h, w]` each.
@@ -65,9 +69,8 @@ impl PredictedGoals {
         Ok(candle_core::safetensors::save(&tensors, path)?)
     }
 
-    /// Reads what [`Self::save`] wrote; `None` when `path` is absent or
-    /// holds other pairs than `pairs` (another run's cache).
-    pub fn load_if_matching(path: &Path, pairs: &[usize]) -> Result<Option<Self>, ModelError> {
+    /// Reads what [`Self::save`] wrote; `None` when `path` is absent.
+    pub fn load(path: &Path) -> Result<Option<Self>, ModelError> {
         if !path.exists() {
             return Ok(None);
         }
@@ -81,35 +84,74 @@ impl PredictedGoals {
             t.remove(name)
                 .ok_or_else(|| corrupt(format!("no tensor {name:?}")))
         };
-        let stored: Vec<usize> = take("pairs")?
+        let pairs: Vec<usize> = take("pairs")?
             .to_vec1::<u32>()?
             .into_iter()
             .map(|p| p as usize)
             .collect();
-        if stored != pairs {
-            return Ok(None);
-        }
         let goals = Self {
-            pairs: stored,
             predicted: take("predicted")?,
             truth: take("truth")?,
             first_contact: take("first_contact")?,
+            pairs,
         };
+        let n = goals.pairs.len();
         for (name, x) in [
             ("predicted", &goals.predicted),
             ("truth", &goals.truth),
             ("first_contact", &goals.first_contact),
         ] {
-            if x.dims().first() != Some(&pairs.len()) || x.rank() != 4 {
+            if x.dims().first() != Some(&n) || x.rank() != 4 {
                 return Err(corrupt(format!(
-                    "{name} is {:?}, {} pairs need [{}, C, h, w]",
-                    x.dims(),
-                    pairs.len(),
-                    pairs.len()
+                    "{name} is {:?}, {n} pairs need [{n}, C, h, w]",
+                    x.dims()
                 )));
             }
         }
         Ok(Some(goals))
+    }
+
+    /// The rows of `pairs`, in that order; `None` when one is not here.
+    /// O(rows).
+    pub fn select(&self, pairs: &[usize]) -> Result<Option<Self>, ModelError> {
+        let row: std::collections::HashMap<usize, u32> = self
+            .pairs
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| (p, i as u32))
+            .collect();
+        let Some(rows) = pairs
+            .iter()
+            .map(|p| row.get(p).copied())
+            .collect::<Option<Vec<u32>>>()
+        else {
+            return Ok(None);
+        };
+        let idx = Tensor::from_vec(rows, pairs.len(), self.predicted.device())?;
+        Ok(Some(Self {
+            pairs: pairs.to_vec(),
+            predicted: self.predicted.index_select(&idx, 0)?,
+            truth: self.truth.index_select(&idx, 0)?,
+            first_contact: self.first_contact.index_select(&idx, 0)?,
+        }))
+    }
+
+    /// These rows followed by `other`'s (whose pairs must not be here).
+    pub fn join(self, other: Self) -> Result<Self, ModelError> {
+        if other.pairs.is_empty() {
+            return Ok(self);
+        }
+        if self.pairs.is_empty() {
+            return Ok(other);
+        }
+        let mut pairs = self.pairs;
+        pairs.extend(other.pairs);
+        Ok(Self {
+            pairs,
+            predicted: Tensor::cat(&[self.predicted, other.predicted], 0)?,
+            truth: Tensor::cat(&[self.truth, other.truth], 0)?,
+            first_contact: Tensor::cat(&[self.first_contact, other.first_contact], 0)?,
+        })
     }
 }
 
@@ -499,10 +541,10 @@ mod tests {
         Ok(())
     }
 
-    /// The cache returns what was saved for the same pairs and nothing for
-    /// others.
+    /// The cache returns what was saved, selects rows by pair (none when
+    /// one is missing) and joins new rows after the old.
     #[test]
-    fn cached_goals_are_read_back_for_the_same_pairs_only() -> Result<(), ModelError> {
+    fn cached_goals_are_read_back_selected_and_joined() -> Result<(), ModelError> {
         let dir = std::env::temp_dir().join(format!("phytac-goalcache-{}", std::process::id()));
         std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
             path: dir.clone(),
@@ -516,15 +558,38 @@ mod tests {
             first_contact: randn(&[3, 4, 2, 2], 3)?,
         };
         goals.save(&path)?;
-        let back = PredictedGoals::load_if_matching(&path, &[2, 5, 9])?
+        let back = PredictedGoals::load(&path)?
             .ok_or_else(|| ModelError::Input("cache not read back".into()))?;
-        let diff = (back.predicted - &goals.predicted)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
-        assert_eq!(diff, 0.0);
-        assert!(PredictedGoals::load_if_matching(&path, &[2, 5, 10])?.is_none());
-        assert!(PredictedGoals::load_if_matching(&dir.join("absent"), &[2])?.is_none());
+        assert_eq!(back.pairs, goals.pairs);
+        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32, ModelError> {
+            Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?)
+        };
+        assert_eq!(max_diff(&back.predicted, &goals.predicted)?, 0.0);
+        let picked = back
+            .select(&[9, 2])?
+            .ok_or_else(|| ModelError::Input("rows 9, 2 not selected".into()))?;
+        assert_eq!(picked.pairs, vec![9, 2]);
+        assert_eq!(
+            max_diff(
+                &picked.truth.narrow(0, 0, 1)?,
+                &goals.truth.narrow(0, 2, 1)?
+            )?,
+            0.0
+        );
+        assert!(back.select(&[2, 10])?.is_none());
+        let more = PredictedGoals {
+            pairs: vec![10],
+            predicted: randn(&[1, 4, 2, 2], 4)?,
+            truth: randn(&[1, 4, 2, 2], 5)?,
+            first_contact: randn(&[1, 4, 2, 2], 6)?,
+        };
+        let joined = back.join(more.clone())?;
+        assert_eq!(joined.pairs, vec![2, 5, 9, 10]);
+        let ten = joined
+            .select(&[10])?
+            .ok_or_else(|| ModelError::Input("row 10 not selected".into()))?;
+        assert_eq!(max_diff(&ten.first_contact, &more.first_contact)?, 0.0);
+        assert!(PredictedGoals::load(&dir.join("absent"))?.is_none());
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -364,9 +364,13 @@ enum Command {
         /// Peak learning rate.
         #[arg(long, default_value_t = 1e-4)]
         lr: f64,
-        /// Seed of the pairs picked and of the batches.
+        /// Seed of the batches.
         #[arg(long, default_value_t = 71)]
         seed: u64,
+        /// Seed of the pairs picked: with the same seed, more `--pairs`
+        /// extend the earlier pick (and its cached predictions).
+        #[arg(long, default_value_t = 71)]
+        pairs_seed: u64,
         /// DDIM steps of the predictions (the server's default).
         #[arg(long, default_value_t = DEFAULT_DDIM_STEPS as usize)]
         goal_steps: usize,
@@ -976,6 +980,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             batch,
             lr,
             seed,
+            pairs_seed,
             goal_steps,
             goal_samples,
             ckpt,
@@ -986,6 +991,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             &split_args,
             GoalDecoderArgs {
                 pairs,
+                pairs_seed,
                 first_pair_fraction,
                 goal_steps,
                 goal_samples: goal_samples as usize,
@@ -1095,6 +1101,7 @@ fn dispatch(cli: Cli) -> Result<()> {
 /// What `goal-decoder` predicts its training goals with.
 struct GoalDecoderArgs {
     pairs: usize,
+    pairs_seed: u64,
     first_pair_fraction: f64,
     goal_steps: usize,
     goal_samples: usize,
@@ -1114,7 +1121,7 @@ fn goal_decoder(
     out: &Path,
 ) -> Result<()> {
     use phytac_models::goal_decoder::{
-        pick_pairs, predict_goals, train_goal_decoder, PredictedGoals, GOALS_FILE,
+        pick_pairs, predict_goals, train_goal_decoder, PredictedGoals, GOALS_FILE, GOALS_KEY_FILE,
     };
     if !(0.0..=1.0).contains(&opts.truth_fraction) {
         bail!("--truth-fraction {} is not in [0, 1]", opts.truth_fraction);
@@ -1132,42 +1139,82 @@ fn goal_decoder(
         set.pairs.len(),
         sp.description
     );
-    let picked = pick_pairs(&set, args.pairs, args.first_pair_fraction, opts.seed);
+    let picked = pick_pairs(&set, args.pairs, args.first_pair_fraction, args.pairs_seed);
     std::fs::create_dir_all(ckpt).with_context(|| format!("creating {}", ckpt.display()))?;
     let cache = ckpt.join(GOALS_FILE);
-    let t = Instant::now();
-    let goals = match PredictedGoals::load_if_matching(&cache, &picked)? {
-        Some(g) => {
-            println!(
-                "read {} predicted goals from {}",
-                picked.len(),
-                cache.display()
-            );
-            g
+    let key_path = ckpt.join(GOALS_KEY_FILE);
+    let unet_sha = model
+        .files
+        .iter()
+        .find(|f| f.name == UNET_FILE)
+        .map(|f| f.sha256.clone())
+        .unwrap_or_default();
+    let key = serde_json::json!({
+        "data": data.display().to_string(),
+        "unet_sha256": unet_sha,
+        "goal_steps": args.goal_steps,
+        "goal_samples": args.goal_samples,
+    });
+    let cached = match std::fs::read(&key_path) {
+        Ok(bytes)
+            if serde_json::from_slice::<serde_json::Value>(&bytes).ok() == Some(key.clone()) =>
+        {
+            PredictedGoals::load(&cache)?
         }
-        None => {
-            let pb = bar("predict");
-            let g = predict_goals(
-                &model,
-                &set,
-                &picked,
-                args.goal_steps,
-                args.goal_samples,
-                32,
-                &pb,
-            )?;
-            pb.finish();
-            g.save(&cache)?;
-            println!(
-                "predicted {} goals ({} draws, {} steps) in {:.1} min",
-                picked.len(),
-                args.goal_samples,
-                args.goal_steps,
-                t.elapsed().as_secs_f64() / 60.0
-            );
-            g
-        }
+        _ => None,
     };
+    let t = Instant::now();
+    let (cached_count, missing): (usize, Vec<usize>) = match &cached {
+        Some(c) => {
+            let have: std::collections::HashSet<usize> = c.pairs.iter().copied().collect();
+            let missing: Vec<usize> = picked
+                .iter()
+                .copied()
+                .filter(|p| !have.contains(p))
+                .collect();
+            (picked.len() - missing.len(), missing)
+        }
+        None => (0, picked.clone()),
+    };
+    println!(
+        "{} pairs picked: {cached_count} predicted before (cache {}), {} to predict",
+        picked.len(),
+        cache.display(),
+        missing.len()
+    );
+    let all = if missing.is_empty() {
+        cached.context("no cache and nothing to predict")?
+    } else {
+        let pb = bar("predict");
+        let new = predict_goals(
+            &model,
+            &set,
+            &missing,
+            args.goal_steps,
+            args.goal_samples,
+            32,
+            &pb,
+        )?;
+        pb.finish();
+        println!(
+            "predicted {} goals ({} draws, {} steps) in {:.1} min",
+            missing.len(),
+            args.goal_samples,
+            args.goal_steps,
+            t.elapsed().as_secs_f64() / 60.0
+        );
+        let all = match cached {
+            Some(c) => c.join(new)?,
+            None => new,
+        };
+        all.save(&cache)?;
+        std::fs::write(&key_path, serde_json::to_vec_pretty(&key)?)
+            .with_context(|| format!("writing {}", key_path.display()))?;
+        all
+    };
+    let goals = all
+        .select(&picked)?
+        .context("a picked pair has no prediction")?;
     let predict_seconds = t.elapsed().as_secs_f64();
     let pb = bar("goal decoder");
     let (_vae, _vm, ema, report) = train_goal_decoder(
@@ -1185,12 +1232,22 @@ fn goal_decoder(
     let unet_tensors = candle_core::safetensors::load(&unet_path, &Device::Cpu)
         .with_context(|| format!("reading {}", unet_path.display()))?;
     let mut config = model.config.clone();
+    // A chain of runs keeps every earlier run's record, oldest first.
+    if let Some(earlier) = config.training.get("goal_decoder").cloned() {
+        let mut runs = match config.training.get("goal_decoder_earlier") {
+            Some(serde_json::Value::Array(v)) => v.clone(),
+            _ => Vec::new(),
+        };
+        runs.push(earlier);
+        config.training["goal_decoder_earlier"] = serde_json::Value::Array(runs);
+    }
     config.training["goal_decoder"] = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
         "from": weights.display().to_string(),
         "data": data.display().to_string(),
         "split": sp.description,
         "pairs": picked.len(),
+        "pairs_seed": args.pairs_seed,
         "first_pair_fraction": args.first_pair_fraction,
         "goal_steps": args.goal_steps,
         "goal_samples": args.goal_samples,

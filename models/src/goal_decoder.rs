@@ -495,26 +495,7 @@ mod tests {
         let pb = ProgressBar::hidden();
         let (_, after, _, report) =
             train_goal_decoder(&set, &goals, tiny_vae(), &init, &opts, &dir.join("ck"), &pb)?;
-        let old = candle_core::safetensors::load(&init, &Device::Cpu)?;
-        let new = after
-            .data()
-            .lock()
-            .map_err(|e| ModelError::Input(e.to_string()))?;
-        let (mut encoder, mut decoder) = (0, 0);
-        for (name, var) in new.iter() {
-            let moved = (var.as_tensor() - &old[name])?
-                .abs()?
-                .max_all()?
-                .to_scalar::<f32>()?;
-            if name.starts_with("encoder.") {
-                encoder += 1;
-                assert_eq!(moved, 0.0, "{name} moved by {moved}");
-            } else {
-                decoder += 1;
-                assert!(moved > 0.0, "{name} did not move");
-            }
-        }
-        assert!(encoder > 0 && decoder > 0);
+        crate::train::assert_only_the_decoder_moved(&init, &after)?;
         let log =
             std::fs::read_to_string(dir.join("ck/goal_decoder/losses.csv")).map_err(|source| {
                 ModelError::Missing {
@@ -536,7 +517,6 @@ mod tests {
             mean(&l1[30..])
         );
         assert_eq!(report.steps_run, 40);
-        drop(new);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -898,6 +898,34 @@ pub fn unet_from_tensors(
     )?)
 }
 
+/// Test helper: every decoder variable of `after` differs from the file
+/// `init`, and no encoder variable does (there are some of each).
+#[cfg(test)]
+pub(crate) fn assert_only_the_decoder_moved(init: &Path, after: &VarMap) -> Result<(), ModelError> {
+    let old = candle_core::safetensors::load(init, &Device::Cpu)?;
+    let new = after
+        .data()
+        .lock()
+        .map_err(|e| ModelError::Input(e.to_string()))?;
+    let (mut encoder, mut decoder) = (0, 0);
+    for (name, var) in new.iter() {
+        let moved = (var.as_tensor() - &old[name])?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        if name.starts_with("encoder.") {
+            encoder += 1;
+            assert_eq!(moved, 0.0, "{name} moved by {moved}");
+        } else {
+            decoder += 1;
+            assert!(name.starts_with("decoder."), "{name}");
+            assert!(moved > 0.0, "{name} did not move");
+        }
+    }
+    assert!(encoder > 0 && decoder > 0);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1266,28 +1294,7 @@ mod tests {
         opts.warmup = 0;
         opts.decoder_only = true;
         let (_, after, _, _) = train_vae(&set, config, &opts, &dir.join("b"), Some(&init), &pb)?;
-        let old = candle_core::safetensors::load(&init, &Device::Cpu)?;
-        let new = after
-            .data()
-            .lock()
-            .map_err(|e| ModelError::Input(e.to_string()))?;
-        let (mut encoder, mut decoder) = (0, 0);
-        for (name, var) in new.iter() {
-            let moved = (var.as_tensor() - &old[name])?
-                .abs()?
-                .max_all()?
-                .to_scalar::<f32>()?;
-            if name.starts_with("encoder.") {
-                encoder += 1;
-                assert_eq!(moved, 0.0, "{name} moved by {moved}");
-            } else {
-                decoder += 1;
-                assert!(name.starts_with("decoder."), "{name}");
-                assert!(moved > 0.0, "{name} did not move");
-            }
-        }
-        assert!(encoder > 0 && decoder > 0);
-        drop(new);
+        assert_only_the_decoder_moved(&init, &after)?;
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -26,7 +26,7 @@ use crate::optim::{learning_rate, AdamW, Ema};
 use crate::phy_ldm::{ModelError, PhyLdm};
 use crate::tensors::TensorSet;
 use crate::train::{
-    append_log, load_init, report, step_rng, Checkpoint, TrainOptions, TrainReport,
+    append_log, load_init, loss_in_lanes, report, step_rng, Checkpoint, TrainOptions, TrainReport,
 };
 use crate::vae::{Vae, VaeConfig};
 
@@ -336,28 +336,13 @@ fn goal_l1_in_lanes(
     vae: &Vae,
     batch: &[Tensor; 4],
 ) -> Result<(f32, Vec<(f64, candle_core::backprop::GradStore)>), ModelError> {
-    let b = batch[0].dim(0)?;
-    let lanes = crate::compute::lane_count().clamp(1, b.max(1));
-    let parts = crate::compute::run_in_lanes(
-        crate::compute::shares(b, lanes),
-        |(start, len)| -> Result<_, ModelError> {
-            let [z, z_in, x_c, x_s] = batch.each_ref().map(|x| x.narrow(0, start, len));
-            let decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
-            let goal = ((x_c? + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
-            // [−1, 1] → [0, 1] halves every difference.
-            let loss = ((goal - x_s?)?.abs()?.mean_all()? * 0.5)?;
-            let share = len as f64 / b as f64;
-            Ok((share, loss.to_scalar::<f32>()?, loss.backward()?))
-        },
-    );
-    let mut mean = 0.0;
-    let mut grads = Vec::with_capacity(parts.len());
-    for part in parts {
-        let (share, loss, g) = part?;
-        mean += share * f64::from(loss);
-        grads.push((share, g));
-    }
-    Ok((mean as f32, grads))
+    loss_in_lanes(batch[0].dim(0)?, |start, len| {
+        let [z, z_in, x_c, x_s] = batch.each_ref().map(|x| x.narrow(0, start, len));
+        let decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
+        let goal = ((x_c? + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
+        // [−1, 1] → [0, 1] halves every difference.
+        Ok(((goal - x_s?)?.abs()?.mean_all()? * 0.5)?)
+    })
 }
 
 #[cfg(test)]

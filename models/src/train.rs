@@ -798,17 +798,30 @@ pub fn latent_loss_in_lanes(
     rows: &[Tensor; 5],
     cond: &Condition,
 ) -> Result<(f32, Vec<(f64, GradStore)>), ModelError> {
-    let b = rows[0].dim(0)?;
-    let lanes = crate::compute::lane_count().clamp(1, b.max(1));
-    let shares = crate::compute::shares(b, lanes);
+    loss_in_lanes(rows[0].dim(0)?, |start, len| {
+        let [z_t, t, z_in, z_cdp, target] = rows.each_ref().map(|x| x.narrow(0, start, len));
+        let ctx = unet.embedder.forward(&cond.narrow(start, len)?)?;
+        let pred = unet.forward(&z_t?, &t?, &z_in?, &z_cdp?, &ctx)?;
+        Ok((&pred - &target?)?.sqr()?.mean_all()?)
+    })
+}
+
+/// The mean loss of a batch of `rows` rows, split into one share per
+/// compute lane: `part_loss(start, len)` gives the mean loss of rows
+/// `start..start + len`, and each share's forward and backward run on its
+/// own lane ([`crate::compute::run_in_lanes`]). Returns the batch's mean
+/// loss and each share's gradients weighted by its share of the rows,
+/// whose sum is the whole batch's gradient ([`AdamW::step_weighted`]).
+pub fn loss_in_lanes(
+    rows: usize,
+    part_loss: impl Fn(usize, usize) -> Result<Tensor, ModelError> + Sync,
+) -> Result<(f32, Vec<(f64, GradStore)>), ModelError> {
+    let lanes = crate::compute::lane_count().clamp(1, rows.max(1));
     let parts = crate::compute::run_in_lanes(
-        shares,
+        crate::compute::shares(rows, lanes),
         |(start, len)| -> Result<(f64, f32, GradStore), ModelError> {
-            let [z_t, t, z_in, z_cdp, target] = rows.each_ref().map(|x| x.narrow(0, start, len));
-            let ctx = unet.embedder.forward(&cond.narrow(start, len)?)?;
-            let pred = unet.forward(&z_t?, &t?, &z_in?, &z_cdp?, &ctx)?;
-            let loss = (&pred - &target?)?.sqr()?.mean_all()?;
-            let share = len as f64 / b as f64;
+            let loss = part_loss(start, len)?;
+            let share = len as f64 / rows.max(1) as f64;
             Ok((share, loss.to_scalar::<f32>()?, loss.backward()?))
         },
     );

@@ -235,6 +235,89 @@ pub fn predict_goals(
     })
 }
 
+/// What a cache of predicted goals was made by: the data set, the U-Net
+/// file's SHA-256 and the sampler. A cache with another key is not reused.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GoalsKey {
+    /// The data set the pairs index.
+    pub data: String,
+    /// SHA-256 of the U-Net file that predicted them.
+    pub unet_sha256: String,
+    /// DDIM steps of each prediction.
+    pub goal_steps: usize,
+    /// Draws averaged into each prediction.
+    pub goal_samples: usize,
+}
+
+/// The goals of `picked` (pairs of `set`), from the cache in `dir` where
+/// it holds them under the same `key`, the rest predicted
+/// ([`predict_goals`]) and added to the cache. Returns the goals, in
+/// `picked`'s order, and how many were predicted now. Cost: one
+/// prediction per pair not cached; reading and rewriting the cache.
+pub fn cached_goals(
+    model: &PhyLdm,
+    set: &TensorSet,
+    picked: &[usize],
+    key: &GoalsKey,
+    dir: &Path,
+    progress: &ProgressBar,
+) -> Result<(PredictedGoals, usize), ModelError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ModelError::Missing { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let cache = dir.join(GOALS_FILE);
+    let key_path = dir.join(GOALS_KEY_FILE);
+    let same_key = std::fs::read(&key_path)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<GoalsKey>(&b).ok())
+        .is_some_and(|k| &k == key);
+    let cached = if same_key {
+        PredictedGoals::load(&cache)?
+    } else {
+        None
+    };
+    let have: std::collections::HashSet<usize> = cached
+        .iter()
+        .flat_map(|c| c.pairs.iter().copied())
+        .collect();
+    let missing: Vec<usize> = picked
+        .iter()
+        .copied()
+        .filter(|p| !have.contains(p))
+        .collect();
+    let all = match (cached, missing.is_empty()) {
+        (Some(c), true) => c,
+        (cached, _) => {
+            let new = predict_goals(
+                model,
+                set,
+                &missing,
+                key.goal_steps,
+                key.goal_samples,
+                32,
+                progress,
+            )?;
+            let all = match cached {
+                Some(c) => c.join(new)?,
+                None => new,
+            };
+            all.save(&cache)?;
+            let json = serde_json::to_vec_pretty(key).map_err(|e| ModelError::Corrupt {
+                path: key_path.clone(),
+                message: e.to_string(),
+            })?;
+            std::fs::write(&key_path, json).map_err(io(&key_path))?;
+            all
+        }
+    };
+    let goals = all
+        .select(picked)?
+        .ok_or_else(|| ModelError::Input("a picked pair has no prediction in the cache".into()))?;
+    Ok((goals, missing.len()))
+}
+
 /// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
 /// `goals`: each step draws `opts.batch` of them, decodes the predicted
 /// latent (or, with probability `opts.truth_fraction`, the true one) and

@@ -1120,9 +1120,7 @@ fn goal_decoder(
     ckpt: &Path,
     out: &Path,
 ) -> Result<()> {
-    use phytac_models::goal_decoder::{
-        pick_pairs, predict_goals, train_goal_decoder, PredictedGoals, GOALS_FILE, GOALS_KEY_FILE,
-    };
+    use phytac_models::goal_decoder::{cached_goals, pick_pairs, train_goal_decoder, GoalsKey};
     if !(0.0..=1.0).contains(&opts.truth_fraction) {
         bail!("--truth-fraction {} is not in [0, 1]", opts.truth_fraction);
     }
@@ -1140,81 +1138,30 @@ fn goal_decoder(
         sp.description
     );
     let picked = pick_pairs(&set, args.pairs, args.first_pair_fraction, args.pairs_seed);
-    std::fs::create_dir_all(ckpt).with_context(|| format!("creating {}", ckpt.display()))?;
-    let cache = ckpt.join(GOALS_FILE);
-    let key_path = ckpt.join(GOALS_KEY_FILE);
-    let unet_sha = model
-        .files
-        .iter()
-        .find(|f| f.name == UNET_FILE)
-        .map(|f| f.sha256.clone())
-        .unwrap_or_default();
-    let key = serde_json::json!({
-        "data": data.display().to_string(),
-        "unet_sha256": unet_sha,
-        "goal_steps": args.goal_steps,
-        "goal_samples": args.goal_samples,
-    });
-    let cached = match std::fs::read(&key_path) {
-        Ok(bytes)
-            if serde_json::from_slice::<serde_json::Value>(&bytes).ok() == Some(key.clone()) =>
-        {
-            PredictedGoals::load(&cache)?
-        }
-        _ => None,
+    let key = GoalsKey {
+        data: data.display().to_string(),
+        unet_sha256: model
+            .files
+            .iter()
+            .find(|f| f.name == UNET_FILE)
+            .map(|f| f.sha256.clone())
+            .unwrap_or_default(),
+        goal_steps: args.goal_steps,
+        goal_samples: args.goal_samples,
     };
     let t = Instant::now();
-    let (cached_count, missing): (usize, Vec<usize>) = match &cached {
-        Some(c) => {
-            let have: std::collections::HashSet<usize> = c.pairs.iter().copied().collect();
-            let missing: Vec<usize> = picked
-                .iter()
-                .copied()
-                .filter(|p| !have.contains(p))
-                .collect();
-            (picked.len() - missing.len(), missing)
-        }
-        None => (0, picked.clone()),
-    };
+    let pb = bar("predict");
+    let (goals, predicted) = cached_goals(&model, &set, &picked, &key, ckpt, &pb)?;
+    pb.finish();
     println!(
-        "{} pairs picked: {cached_count} predicted before (cache {}), {} to predict",
+        "{} pairs picked: {} read from the cache in {}, {predicted} predicted ({} draws, {} steps) in {:.1} min",
         picked.len(),
-        cache.display(),
-        missing.len()
+        picked.len() - predicted,
+        ckpt.display(),
+        args.goal_samples,
+        args.goal_steps,
+        t.elapsed().as_secs_f64() / 60.0
     );
-    let all = if missing.is_empty() {
-        cached.context("no cache and nothing to predict")?
-    } else {
-        let pb = bar("predict");
-        let new = predict_goals(
-            &model,
-            &set,
-            &missing,
-            args.goal_steps,
-            args.goal_samples,
-            32,
-            &pb,
-        )?;
-        pb.finish();
-        println!(
-            "predicted {} goals ({} draws, {} steps) in {:.1} min",
-            missing.len(),
-            args.goal_samples,
-            args.goal_steps,
-            t.elapsed().as_secs_f64() / 60.0
-        );
-        let all = match cached {
-            Some(c) => c.join(new)?,
-            None => new,
-        };
-        all.save(&cache)?;
-        std::fs::write(&key_path, serde_json::to_vec_pretty(&key)?)
-            .with_context(|| format!("writing {}", key_path.display()))?;
-        all
-    };
-    let goals = all
-        .select(&picked)?
-        .context("a picked pair has no prediction")?;
     let predict_seconds = t.elapsed().as_secs_f64();
     let pb = bar("goal decoder");
     let (_vae, _vm, ema, report) = train_goal_decoder(

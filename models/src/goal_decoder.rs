@@ -22,6 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::eval::goal_inputs;
+use crate::metrics::ssim_tensor;
 use crate::optim::{learning_rate, AdamW, Ema};
 use crate::phy_ldm::{ModelError, PhyLdm};
 use crate::tensors::TensorSet;
@@ -393,17 +394,17 @@ pub fn train_goal_decoder(
             images(&|p| set.pairs[p].x_c)?,
             images(&|p| set.pairs[p].x_s)?,
         ];
-        let (lv, grads) = goal_l1_in_lanes(&vae, &batch)?;
+        let (lv, grads) = goal_loss_in_lanes(&vae, &batch, opts.ssim_weight)?;
         let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
         adam.step_weighted(&grads, lr)?;
         ema.update(step)?;
-        losses.push(f64::from(lv));
+        losses.push(lv.loss);
         append_log(
             &ckpt.log(),
-            "step,l1,truth_rows,lr",
-            &format!("{step},{lv},{truth_rows},{lr}"),
+            "step,loss,l1,ssim,truth_rows,lr",
+            &format!("{step},{},{},{},{truth_rows},{lr}", lv.loss, lv.l1, lv.ssim),
         )?;
-        progress.set_message(format!("L1 {lv:.4}"));
+        progress.set_message(format!("L1 {:.4} SSIM {:.4}", lv.l1, lv.ssim));
         progress.inc(1);
         ckpt.save_if_due(step + 1, opts, &varmap, &ema, &adam)?;
     }
@@ -411,21 +412,60 @@ pub fn train_goal_decoder(
     Ok((vae, varmap, ema, report))
 }
 
-/// L1 error, in [0, 1] pixel units, of the residual decoding of a batch
-/// `[z, z_in, x_c, x_s]` (latents unscaled, images in [−1, 1]) against
-/// x_s, its rows split over the compute lanes. Returns the batch's mean
-/// and each part's gradients weighted by its share of the rows.
-fn goal_l1_in_lanes(
+/// The goal decoder's loss on a batch `[z, z_in, x_c, x_s]` (latents
+/// unscaled, images in [−1, 1]): the L1 error, in [0, 1] pixel units, of
+/// the residual decoding `x_c + D(z) − D(z_in)` against x_s, plus
+/// `ssim_weight · (1 − SSIM)` of the same images; rows split over the
+/// compute lanes. Returns the batch's mean loss, L1 and SSIM, and each
+/// lane's gradients weighted by its share of the rows.
+fn goal_loss_in_lanes(
     vae: &Vae,
     batch: &[Tensor; 4],
-) -> Result<(f32, Vec<(f64, candle_core::backprop::GradStore)>), ModelError> {
-    loss_in_lanes(batch[0].dim(0)?, |start, len| {
+    ssim_weight: f64,
+) -> Result<(GoalLoss, Vec<(f64, candle_core::backprop::GradStore)>), ModelError> {
+    let rows = batch[0].dim(0)?;
+    let parts = std::sync::Mutex::new(Vec::new());
+    let (loss, grads) = loss_in_lanes(rows, |start, len| {
         let [z, z_in, x_c, x_s] = batch.each_ref().map(|x| x.narrow(0, start, len));
         let decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
         let goal = ((x_c? + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
         // [−1, 1] → [0, 1] halves every difference.
-        Ok(((goal - x_s?)?.abs()?.mean_all()? * 0.5)?)
-    })
+        let (goal, x_s) = (((goal + 1.0)? * 0.5)?, ((x_s? + 1.0)? * 0.5)?);
+        let l1 = (&goal - &x_s)?.abs()?.mean_all()?;
+        let share = len as f64 / rows.max(1) as f64;
+        let mut loss = l1.clone();
+        let mut ssim_value = f64::NAN;
+        if ssim_weight > 0.0 {
+            let ssim = ssim_tensor(&goal, &x_s)?;
+            ssim_value = f64::from(ssim.to_scalar::<f32>()?);
+            loss = (loss + ((1.0 - ssim)? * ssim_weight)?)?;
+        }
+        if let Ok(mut p) = parts.lock() {
+            p.push((share, f64::from(l1.to_scalar::<f32>()?), ssim_value));
+        }
+        Ok(loss)
+    })?;
+    let parts = parts.into_inner().unwrap_or_default();
+    let mean = |f: &dyn Fn(&(f64, f64, f64)) -> f64| parts.iter().map(|p| p.0 * f(p)).sum::<f64>();
+    Ok((
+        GoalLoss {
+            loss: f64::from(loss),
+            l1: mean(&|p| p.1),
+            ssim: mean(&|p| p.2),
+        },
+        grads,
+    ))
+}
+
+/// One goal-decoder step's loss and its parts.
+#[derive(Debug, Clone, Copy)]
+struct GoalLoss {
+    /// What the step minimised.
+    loss: f64,
+    /// L1, [0, 1] pixel units.
+    l1: f64,
+    /// SSIM (NaN when not part of the loss).
+    ssim: f64,
 }
 
 #[cfg(test)]
@@ -437,13 +477,18 @@ mod tests {
     /// of `frames` pairs each, pair (t, k) pairing frame k of trajectory t
     /// with its last (the goal).
     fn tiny_set(trajectories: usize, frames: u32) -> TensorSet {
+        sized_set(trajectories, frames, 8)
+    }
+
+    /// [`tiny_set`] with `side × side` frames.
+    fn sized_set(trajectories: usize, frames: u32, side: usize) -> TensorSet {
         let n_images = 4;
         TensorSet {
-            width: 8,
-            height: 8,
+            width: side,
+            height: side,
             images: (0..n_images as u8)
                 .map(|k| {
-                    (0..8 * 8 * 3)
+                    (0..side * side * 3)
                         .map(|i| (i as u8).wrapping_mul(37).wrapping_add(40 * k))
                         .collect()
                 })
@@ -496,16 +541,18 @@ mod tests {
 
     /// Decoding a latent equal to the first contact's, the residual
     /// decoding returns x_c exactly, whatever the decoder: the loss is then
-    /// the L1 distance of x_c to x_s, |a − b| / 255 per byte, split over the
+    /// the byte L1 of x_c to x_s plus the weighted `1 − SSIM` of the two
+    /// images by the metric's own [`crate::metrics::ssim`], split over
     /// lanes or not.
     #[test]
     fn no_change_costs_the_distance_of_first_contact_to_the_goal() -> Result<(), ModelError> {
-        let set = tiny_set(1, 5);
+        use crate::metrics::{ssim, PlanarImage};
+        let set = sized_set(1, 5, 16);
         let vae = Vae::new(
             VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
             tiny_vae(),
         )?;
-        let z_in = randn(&[5, 4, 2, 2], 3)?;
+        let z_in = randn(&[5, 4, 4, 4], 3)?;
         let (x_c, x_s): (Vec<usize>, Vec<usize>) = set.pairs.iter().map(|p| (p.x_c, p.x_s)).unzip();
         let batch = [
             z_in.clone(),
@@ -513,29 +560,43 @@ mod tests {
             set.batch(&x_c, &Device::Cpu)?,
             set.batch(&x_s, &Device::Cpu)?,
         ];
-        let (loss, grads) = goal_l1_in_lanes(&vae, &batch)?;
-        let mut sum = 0.0;
+        let mut l1_sum = 0.0;
+        let mut ssim_sum = 0.0;
         for (&c, &s) in x_c.iter().zip(&x_s) {
             for (a, b) in set.images[c].iter().zip(&set.images[s]) {
-                sum += f64::from(a.abs_diff(*b)) / 255.0;
+                l1_sum += f64::from(a.abs_diff(*b)) / 255.0;
             }
+            let planar = |i: usize| PlanarImage::from_rgb8(16, 16, &set.images[i]);
+            ssim_sum += ssim(&planar(c), &planar(s));
         }
-        let expected = sum / (5 * 8 * 8 * 3) as f64;
-        assert!(
-            (f64::from(loss) - expected).abs() < 1e-5,
-            "{loss} against {expected}"
-        );
-        let shares: f64 = grads.iter().map(|(w, _)| w).sum();
-        assert!((shares - 1.0).abs() < 1e-12);
+        let l1 = l1_sum / (5 * 16 * 16 * 3) as f64;
+        let mean_ssim = ssim_sum / 5.0;
+        assert!(mean_ssim < 0.99, "the pairs must differ: SSIM {mean_ssim}");
+        for weight in [0.0, 0.5] {
+            let (loss, grads) = goal_loss_in_lanes(&vae, &batch, weight)?;
+            let expected = l1 + weight * (1.0 - mean_ssim);
+            assert!(
+                (loss.loss - expected).abs() < 1e-5 && (loss.l1 - l1).abs() < 1e-5,
+                "weight {weight}: {loss:?} against L1 {l1}, loss {expected}"
+            );
+            if weight > 0.0 {
+                assert!(
+                    (loss.ssim - mean_ssim).abs() < 1e-5,
+                    "{loss:?} vs {mean_ssim}"
+                );
+            }
+            let shares: f64 = grads.iter().map(|(w, _)| w).sum();
+            assert!((shares - 1.0).abs() < 1e-12);
+        }
         Ok(())
     }
 
-    /// Training moves every decoder variable, no encoder one, and lowers
-    /// the L1 error of the goals it trains on.
+    /// Training on L1 + SSIM moves every decoder variable, no encoder one,
+    /// and lowers the loss and the L1 error of the goals it trains on.
     #[test]
     fn training_moves_the_decoder_alone_and_lowers_its_error() -> Result<(), ModelError> {
         let dir = std::env::temp_dir().join(format!("phytac-goaldec-{}", std::process::id()));
-        let set = tiny_set(2, 4);
+        let set = sized_set(2, 4, 16);
         let n = set.pairs.len();
         let init_map = VarMap::new();
         let _ = Vae::new(
@@ -550,11 +611,12 @@ mod tests {
         init_map.save(&init)?;
         let goals = PredictedGoals {
             pairs: (0..n).collect(),
-            predicted: randn(&[n, 4, 2, 2], 5)?,
-            truth: randn(&[n, 4, 2, 2], 6)?,
-            first_contact: randn(&[n, 4, 2, 2], 7)?,
+            predicted: randn(&[n, 4, 4, 4], 5)?,
+            truth: randn(&[n, 4, 4, 4], 6)?,
+            first_contact: randn(&[n, 4, 4, 4], 7)?,
         };
         let mut opts = TrainOptions::vae();
+        opts.ssim_weight = 0.5;
         opts.steps = 40;
         opts.batch = n;
         opts.lr = 1e-2;
@@ -571,19 +633,23 @@ mod tests {
                     source,
                 }
             })?;
-        let l1: Vec<f64> = log
-            .lines()
-            .skip(1)
-            .filter_map(|l| l.split(',').nth(1)?.parse().ok())
-            .collect();
-        assert_eq!(l1.len(), 40);
+        let column = |k: usize| -> Vec<f64> {
+            log.lines()
+                .skip(1)
+                .filter_map(|l| l.split(',').nth(k)?.parse().ok())
+                .collect()
+        };
         let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
-        assert!(
-            mean(&l1[30..]) < 0.8 * mean(&l1[..10]),
-            "L1 {:.4} → {:.4}",
-            mean(&l1[..10]),
-            mean(&l1[30..])
-        );
+        for (name, k) in [("loss", 1), ("L1", 2)] {
+            let v = column(k);
+            assert_eq!(v.len(), 40);
+            assert!(
+                mean(&v[30..]) < 0.8 * mean(&v[..10]),
+                "{name} {:.4} → {:.4}",
+                mean(&v[..10]),
+                mean(&v[30..])
+            );
+        }
         assert_eq!(report.steps_run, 40);
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())

@@ -154,6 +154,63 @@ pub fn ssim(a: &PlanarImage, b: &PlanarImage) -> f64 {
     total / a.channels as f64
 }
 
+/// [`ssim`] on candle tensors, differentiable, for training losses:
+/// `pred` and `truth` are `[B, C, H, W]` in [0, 1]; the result is the mean
+/// over images of each image's [`ssim`]. The Gaussian window is applied
+/// as two matrix products over the cropped region only: a pixel 5 or more
+/// from every border sees no reflected neighbour, so the crop equals
+/// [`ssim`]'s. Needs H and W above 10. Cost: five separable filterings,
+/// each two small matrix products per plane.
+pub fn ssim_tensor(
+    pred: &candle_core::Tensor,
+    truth: &candle_core::Tensor,
+) -> candle_core::Result<candle_core::Tensor> {
+    use candle_core::{bail, Tensor};
+    const PAD: usize = 5;
+    let (_, _, h, w) = pred.dims4()?;
+    if h <= 2 * PAD || w <= 2 * PAD || truth.dims() != pred.dims() {
+        bail!(
+            "ssim_tensor needs equal shapes above 10 × 10, got {:?} and {:?}",
+            pred.dims(),
+            truth.dims()
+        );
+    }
+    let taps = gaussian_taps();
+    // along_w[x + i, x] = k[i]: columns PAD..w − PAD of a row, filtered.
+    let mut along_w = vec![0f32; w * (w - 2 * PAD)];
+    for x in 0..w - 2 * PAD {
+        for (i, k) in taps.iter().enumerate() {
+            along_w[(x + i) * (w - 2 * PAD) + x] = *k as f32;
+        }
+    }
+    let mut along_h = vec![0f32; (h - 2 * PAD) * h];
+    for y in 0..h - 2 * PAD {
+        for (i, k) in taps.iter().enumerate() {
+            along_h[y * h + y + i] = *k as f32;
+        }
+    }
+    let device = pred.device();
+    let along_w = Tensor::from_vec(along_w, (w, w - 2 * PAD), device)?;
+    let along_h = Tensor::from_vec(along_h, (h - 2 * PAD, h), device)?;
+    let filter = |t: &Tensor| -> candle_core::Result<Tensor> {
+        along_h.broadcast_matmul(&t.broadcast_matmul(&along_w)?)
+    };
+    let (c1, c2) = ((0.01f64).powi(2), (0.03f64).powi(2));
+    let ux = filter(pred)?;
+    let uy = filter(truth)?;
+    let uxx = filter(&pred.sqr()?)?;
+    let uyy = filter(&truth.sqr()?)?;
+    let uxy = filter(&(pred * truth)?)?;
+    let ux_uy = (&ux * &uy)?;
+    let (ux2, uy2) = (ux.sqr()?, uy.sqr()?);
+    let var_x = (uxx - &ux2)?;
+    let var_y = (uyy - &uy2)?;
+    let cov = (uxy - &ux_uy)?;
+    let num = ((ux_uy * 2.0)? + c1)?.mul(&((cov * 2.0)? + c2)?)?;
+    let den = ((ux2 + uy2)? + c1)?.mul(&((var_x + var_y)? + c2)?)?;
+    (num / den)?.mean_all()
+}
+
 /// The 11 normalised weights of scipy's `gaussian_filter1d(σ = 1.5,
 /// truncate = 3.5)`.
 fn gaussian_taps() -> [f64; 11] {
@@ -243,6 +300,91 @@ mod tests {
         assert_eq!(reflect(4, 4), 3);
         assert_eq!(reflect(5, 4), 2);
         assert_eq!(reflect(2, 4), 2);
+    }
+
+    /// The tensor SSIM a training loss uses must be the metric's SSIM.
+    #[test]
+    fn tensor_ssim_equals_the_metric_on_random_images() -> candle_core::Result<()> {
+        use candle_core::{Device, Tensor};
+        let (b, c, h, w) = (3usize, 3usize, 23usize, 17usize);
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let a: Vec<f32> = (0..b * c * h * w).map(|_| next()).collect();
+        // A noisy copy: SSIM well inside (0, 1).
+        let t: Vec<f32> = a.iter().map(|v| 0.7 * v + 0.3 * next()).collect();
+        let plane = c * h * w;
+        let expected: f64 = (0..b)
+            .map(|i| {
+                let img = |d: &[f32]| PlanarImage {
+                    channels: c,
+                    height: h,
+                    width: w,
+                    data: d[i * plane..(i + 1) * plane].to_vec(),
+                };
+                ssim(&img(&a), &img(&t))
+            })
+            .sum::<f64>()
+            / b as f64;
+        let got = ssim_tensor(
+            &Tensor::from_vec(a, (b, c, h, w), &Device::Cpu)?,
+            &Tensor::from_vec(t, (b, c, h, w), &Device::Cpu)?,
+        )?
+        .to_scalar::<f32>()?;
+        assert!(expected > 0.2 && expected < 0.95, "SSIM {expected}");
+        assert!(
+            (f64::from(got) - expected).abs() < 1e-5,
+            "{got} vs {expected}"
+        );
+        Ok(())
+    }
+
+    /// Its gradient, by candle's backward, matches central differences of
+    /// the metric itself.
+    #[test]
+    fn tensor_ssim_gradient_matches_finite_differences() -> candle_core::Result<()> {
+        use candle_core::{Device, Tensor, Var};
+        let (h, w) = (13usize, 12usize);
+        let a: Vec<f32> = (0..h * w)
+            .map(|i| ((i * 37 % 101) as f32) / 101.0)
+            .collect();
+        let t: Vec<f32> = (0..h * w).map(|i| ((i * 53 % 97) as f32) / 97.0).collect();
+        let var = Var::from_tensor(&Tensor::from_vec(a.clone(), (1, 1, h, w), &Device::Cpu)?)?;
+        let truth = Tensor::from_vec(t.clone(), (1, 1, h, w), &Device::Cpu)?;
+        let grads = ssim_tensor(var.as_tensor(), &truth)?.backward()?;
+        let g: Vec<f32> = grads
+            .get(var.as_tensor())
+            .map(|g| g.flatten_all()?.to_vec1())
+            .transpose()?
+            .unwrap_or_default();
+        let metric = |d: &[f32]| {
+            let img = |v: &[f32]| PlanarImage {
+                channels: 1,
+                height: h,
+                width: w,
+                data: v.to_vec(),
+            };
+            ssim(&img(d), &img(&t))
+        };
+        let eps = 1e-3f32;
+        // A corner pixel reaches only the corner window's edge; the others more.
+        for i in [0usize, 5 * w + 5, 6 * w + 7, 7 * w + 4] {
+            let (mut up, mut down) = (a.clone(), a.clone());
+            up[i] += eps;
+            down[i] -= eps;
+            let fd = (metric(&up) - metric(&down)) / (2.0 * f64::from(eps));
+            assert!(
+                (f64::from(g[i]) - fd).abs() < 1e-3 * fd.abs().max(1.0),
+                "pixel {i}: backward {} against {fd}",
+                g[i]
+            );
+        }
+        assert!(g[0] != 0.0);
+        Ok(())
     }
 
     #[test]

@@ -109,6 +109,12 @@ pub struct TrainOptions {
     /// absent in older options: 0.
     #[serde(default)]
     pub truth_fraction: f64,
+    /// Weight of `1 − SSIM` ([`crate::metrics::ssim_tensor`], the metric's
+    /// own SSIM) added to a goal decoder's L1 loss, so that the decoder
+    /// learns the local structure the SSIM metric scores and not only the
+    /// mean error. Goal decoder only; absent in older options: 0.
+    #[serde(default)]
+    pub ssim_weight: f64,
 }
 
 /// The server's 20-step schedule, which holds its default 10 steps too.
@@ -141,6 +147,7 @@ impl TrainOptions {
             pixel_weight: 0.0,
             pixel_samples: 0,
             truth_fraction: 0.0,
+            ssim_weight: 0.0,
         }
     }
 
@@ -168,6 +175,7 @@ impl TrainOptions {
             pixel_weight: 0.0,
             pixel_samples: 0,
             truth_fraction: 0.0,
+            ssim_weight: 0.0,
         }
     }
 }

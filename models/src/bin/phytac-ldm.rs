@@ -356,6 +356,9 @@ enum Command {
         /// of the prediction.
         #[arg(long, default_value_t = 0.25)]
         truth_fraction: f64,
+        /// Weight of 1 − SSIM (the metric's SSIM) added to the L1 loss.
+        #[arg(long, default_value_t = 0.0)]
+        ssim_weight: f64,
         /// Decoder steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
@@ -976,6 +979,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             pairs,
             first_pair_fraction,
             truth_fraction,
+            ssim_weight,
             steps,
             batch,
             lr,
@@ -1007,6 +1011,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 o.kl_warmup_epochs = 0.0;
                 o.decoder_only = true;
                 o.truth_fraction = truth_fraction;
+                o.ssim_weight = ssim_weight;
                 o
             },
             &ckpt,
@@ -1123,6 +1128,12 @@ fn goal_decoder(
     use phytac_models::goal_decoder::{cached_goals, pick_pairs, train_goal_decoder, GoalsKey};
     if !(0.0..=1.0).contains(&opts.truth_fraction) {
         bail!("--truth-fraction {} is not in [0, 1]", opts.truth_fraction);
+    }
+    if !(opts.ssim_weight.is_finite() && opts.ssim_weight >= 0.0) {
+        bail!(
+            "--ssim-weight {} is not a finite weight ≥ 0",
+            opts.ssim_weight
+        );
     }
     let t_all = Instant::now();
     let model = PhyLdm::load(weights, &Device::Cpu)?;

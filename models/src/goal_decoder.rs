@@ -440,12 +440,18 @@ fn goal_loss_in_lanes(
             ssim_value = f64::from(ssim.to_scalar::<f32>()?);
             loss = (loss + ((1.0 - ssim)? * ssim_weight)?)?;
         }
-        if let Ok(mut p) = parts.lock() {
-            p.push((share, f64::from(l1.to_scalar::<f32>()?), ssim_value));
-        }
+        let l1_value = f64::from(l1.to_scalar::<f32>()?);
+        // A poisoned lock only means another lane panicked; its rows are
+        // still this lane's to record.
+        parts
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .push((share, l1_value, ssim_value));
         Ok(loss)
     })?;
-    let parts = parts.into_inner().unwrap_or_default();
+    let parts = parts
+        .into_inner()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let mean = |f: &dyn Fn(&(f64, f64, f64)) -> f64| parts.iter().map(|p| p.0 * f(p)).sum::<f64>();
     Ok((
         GoalLoss {

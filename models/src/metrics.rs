@@ -154,6 +154,10 @@ pub fn ssim(a: &PlanarImage, b: &PlanarImage) -> f64 {
     total / a.channels as f64
 }
 
+/// SSIM's stabilising constants C1 = (K1·L)², C2 = (K2·L)² for K1 = 0.01,
+/// K2 = 0.03 and data range L = 1.
+const SSIM_C: (f64, f64) = (0.01 * 0.01, 0.03 * 0.03);
+
 /// [`ssim`] on candle tensors, differentiable, for training losses:
 /// `pred` and `truth` are `[B, C, H, W]` in [0, 1]; the result is the mean
 /// over images of each image's [`ssim`]. The Gaussian window is applied
@@ -195,7 +199,7 @@ pub fn ssim_tensor(
     let filter = |t: &Tensor| -> candle_core::Result<Tensor> {
         along_h.broadcast_matmul(&t.broadcast_matmul(&along_w)?)
     };
-    let (c1, c2) = ((0.01f64).powi(2), (0.03f64).powi(2));
+    let (c1, c2) = SSIM_C;
     let ux = filter(pred)?;
     let uy = filter(truth)?;
     let uxx = filter(&pred.sqr()?)?;
@@ -267,7 +271,7 @@ fn gaussian_filter(src: &[f64], h: usize, w: usize) -> Vec<f64> {
 
 /// The per-pixel SSIM map of two planes (data range 1).
 fn ssim_map(a: &[f32], b: &[f32], h: usize, w: usize) -> Vec<f64> {
-    let (c1, c2) = ((0.01f64).powi(2), (0.03f64).powi(2));
+    let (c1, c2) = SSIM_C;
     let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
     let b: Vec<f64> = b.iter().map(|&v| f64::from(v)).collect();
     let prod = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).collect::<Vec<_>>();

@@ -319,6 +319,25 @@ pub fn cached_goals(
     Ok((goals, missing.len()))
 }
 
+/// Refuses goal-decoder options no run can use: a truth fraction outside
+/// [0, 1], an SSIM weight that is negative or not finite. Callers that
+/// load data first may call it before, to fail fast.
+pub fn check_options(opts: &TrainOptions) -> Result<(), ModelError> {
+    if !(0.0..=1.0).contains(&opts.truth_fraction) {
+        return Err(ModelError::Input(format!(
+            "truth fraction {} is not in [0, 1]",
+            opts.truth_fraction
+        )));
+    }
+    if !(opts.ssim_weight.is_finite() && opts.ssim_weight >= 0.0) {
+        return Err(ModelError::Input(format!(
+            "SSIM weight {} is not a finite weight ≥ 0",
+            opts.ssim_weight
+        )));
+    }
+    Ok(())
+}
+
 /// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
 /// `goals`: each step draws `opts.batch` of them, decodes the predicted
 /// latent (or, with probability `opts.truth_fraction`, the true one) and
@@ -337,6 +356,7 @@ pub fn train_goal_decoder(
     ckpt_dir: &Path,
     progress: &ProgressBar,
 ) -> Result<(Vae, VarMap, Ema, TrainReport), ModelError> {
+    check_options(opts)?;
     let device = Device::Cpu;
     let n = goals.pairs.len();
     if n == 0 {

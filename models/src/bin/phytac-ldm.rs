@@ -1125,16 +1125,10 @@ fn goal_decoder(
     ckpt: &Path,
     out: &Path,
 ) -> Result<()> {
-    use phytac_models::goal_decoder::{cached_goals, pick_pairs, train_goal_decoder, GoalsKey};
-    if !(0.0..=1.0).contains(&opts.truth_fraction) {
-        bail!("--truth-fraction {} is not in [0, 1]", opts.truth_fraction);
-    }
-    if !(opts.ssim_weight.is_finite() && opts.ssim_weight >= 0.0) {
-        bail!(
-            "--ssim-weight {} is not a finite weight ≥ 0",
-            opts.ssim_weight
-        );
-    }
+    use phytac_models::goal_decoder::{
+        cached_goals, check_options, pick_pairs, train_goal_decoder, GoalsKey,
+    };
+    check_options(&opts)?;
     let t_all = Instant::now();
     let model = PhyLdm::load(weights, &Device::Cpu)?;
     let (w, h) = (model.config.image_width, model.config.image_height);

@@ -10,24 +10,52 @@ use tonic_health::pb::{
     health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest,
 };
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+/// The address the server logs on its "listening" line (it binds port 0,
+/// so no other process can hold the port between a pick and the bind).
+/// The rest of its stdout is drained on a thread so that logging never
+/// blocks it.
+fn listening_addr(stdout: std::process::ChildStdout) -> anyhow::Result<String> {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("listening") {
+                if let Some(addr) = line
+                    .split_whitespace()
+                    .find_map(|w| w.strip_prefix("addr="))
+                {
+                    let _ = tx.send(addr.to_string());
+                }
+            }
+        }
+    });
+    Ok(rx.recv_timeout(Duration::from_secs(20))?)
 }
 
 #[tokio::test]
 async fn serves_health_and_exits_zero_on_sigterm() -> anyhow::Result<()> {
-    let port = free_port();
     let mut child = Command::new(env!("CARGO_BIN_EXE_phytac-server"))
-        .env("PHYTAC_LISTEN", format!("127.0.0.1:{port}"))
+        .env("PHYTAC_LISTEN", "127.0.0.1:0")
+        .env("RUST_LOG", "info")
         // An open health watch never ends by itself: it is cut at the grace.
         .env("PHYTAC_SHUTDOWN_GRACE_S", "2")
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()?;
-    let url = format!("http://127.0.0.1:{port}");
+    let Some(stdout) = child.stdout.take() else {
+        anyhow::bail!("no stdout pipe");
+    };
+    let addr = match listening_addr(stdout) {
+        Ok(a) => a,
+        Err(e) => {
+            let _ = child.kill();
+            anyhow::bail!("server did not log its address: {e}");
+        }
+    };
+    let url = format!("http://{addr}");
     let start = Instant::now();
     let channel = loop {
         match tonic::transport::Channel::from_shared(url.clone())?
@@ -95,7 +123,7 @@ fn a_missing_or_corrupt_weights_file_stops_the_start_naming_it() -> anyhow::Resu
     std::fs::create_dir_all(&dir)?;
     let run = |dir: &std::path::Path| -> anyhow::Result<(bool, String)> {
         let out = Command::new(env!("CARGO_BIN_EXE_phytac-server"))
-            .env("PHYTAC_LISTEN", format!("127.0.0.1:{}", free_port()))
+            .env("PHYTAC_LISTEN", "127.0.0.1:0")
             .env("PHYTAC_WEIGHTS_DIR", dir)
             .output()?;
         Ok((

@@ -117,6 +117,11 @@ async fn concurrent_goals_are_all_answered() -> anyhow::Result<()> {
         tasks.push(tokio::spawn(async move {
             let mut req = good_request();
             req.seed = seed;
+            // Two draws, not the default sixteen: this test is about every
+            // concurrent call being answered, and eight calls of sixteen
+            // draws in the debug build can outlast the server's 30 s unary
+            // deadline on a loaded two-core CI machine.
+            req.samples = Some(2);
             c.predict_tactile_goal(req).await.map(|r| r.into_inner())
         }));
     }

@@ -27,9 +27,10 @@ use crate::optim::{learning_rate, AdamW, Ema};
 use crate::phy_ldm::{ModelError, PhyLdm};
 use crate::tensors::TensorSet;
 use crate::train::{
-    append_log, load_init, loss_in_lanes, report, step_rng, Checkpoint, TrainOptions, TrainReport,
+    append_log, load_init, loss_in_lanes, report, start_new_blocks_at_identity, step_rng,
+    Checkpoint, TrainOptions, TrainReport,
 };
-use crate::vae::{Vae, VaeConfig};
+use crate::vae::{Vae, VaeConfig, DECODER_DEPTH_VARS};
 
 /// File in the checkpoint folder caching [`PredictedGoals`], so a resumed
 /// or extended run predicts only the pairs it has not yet.
@@ -339,7 +340,9 @@ pub fn check_options(opts: &TrainOptions) -> Result<(), ModelError> {
 }
 
 /// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
-/// `goals`: each step draws `opts.batch` of them, decodes the predicted
+/// `goals`; `config` may ask more [`VaeConfig::decoder_extra_blocks`] than
+/// `init` holds, and the new blocks then start as the identity, so step 0
+/// decodes as `init` did. Each step draws `opts.batch` of them, decodes the predicted
 /// latent (or, with probability `opts.truth_fraction`, the true one) and
 /// the first contact's, and takes the L1 error, in [0, 1] pixel units, of
 /// `x_c + D(z) − D(z_in)` against x_s. The encoder gets no gradient and
@@ -369,7 +372,9 @@ pub fn train_goal_decoder(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    load_init(&mut varmap, Some(init), &[], &[])?;
+    // A deeper decoder than `init`'s starts its new blocks as the identity.
+    let fresh = load_init(&mut varmap, Some(init), &[DECODER_DEPTH_VARS], &[])?;
+    start_new_blocks_at_identity(&varmap, &fresh, DECODER_DEPTH_VARS)?;
     let mut adam = AdamW::new(&varmap, 0.0)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -531,6 +536,7 @@ mod tests {
             in_channels: 3,
             latent_channels: 4,
             channels: vec![8, 8, 8],
+            decoder_extra_blocks: 0,
         }
     }
 
@@ -677,6 +683,95 @@ mod tests {
             );
         }
         assert_eq!(report.steps_run, 40);
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// A trained decoder deepened by a block per level decodes exactly as
+    /// it did before its first step (each new block's second convolution
+    /// is zero, so the block adds nothing to its skip), while the new
+    /// blocks' first convolutions keep a random start; a few steps then
+    /// move every new block's ending variables off zero.
+    #[test]
+    fn deepening_the_decoder_keeps_its_function_and_trains_the_new_blocks() -> Result<(), ModelError>
+    {
+        let dir = std::env::temp_dir().join(format!("phytac-goaldeep-{}", std::process::id()));
+        let set = sized_set(2, 4, 16);
+        let n = set.pairs.len();
+        let init_map = VarMap::new();
+        let shallow = Vae::new(
+            VarBuilder::from_varmap(&init_map, DType::F32, &Device::Cpu),
+            tiny_vae(),
+        )?;
+        // A decoder whose every variable is non-zero, as a trained one's.
+        for var in init_map.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu)?)?;
+        }
+        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
+            path: dir.clone(),
+            source,
+        })?;
+        let init = dir.join("init.safetensors");
+        init_map.save(&init)?;
+        let goals = PredictedGoals {
+            pairs: (0..n).collect(),
+            predicted: randn(&[n, 4, 4, 4], 5)?,
+            truth: randn(&[n, 4, 4, 4], 6)?,
+            first_contact: randn(&[n, 4, 4, 4], 7)?,
+        };
+        let deep = VaeConfig {
+            decoder_extra_blocks: 1,
+            ..tiny_vae()
+        };
+        let mut opts = TrainOptions::vae();
+        opts.steps = 0;
+        opts.batch = n;
+        opts.lr = 1e-2;
+        opts.warmup = 0;
+        let pb = ProgressBar::hidden();
+        let (grown, grown_map, _, _) = train_goal_decoder(
+            &set,
+            &goals,
+            deep.clone(),
+            &init,
+            &opts,
+            &dir.join("a"),
+            &pb,
+        )?;
+        let z = randn(&[3, 4, 4, 4], 9)?;
+        let diff = (grown.decode(&z)? - shallow.decode(&z)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert_eq!(
+            diff, 0.0,
+            "the deepened decoder changed its output by {diff}"
+        );
+        let size = |map: &VarMap, name: &str| -> Result<f32, ModelError> {
+            let data = map
+                .data()
+                .lock()
+                .map_err(|_| ModelError::Input("variable map lock".into()))?;
+            let Some(var) = data.get(name) else {
+                return Err(ModelError::Input(format!("no variable {name}")));
+            };
+            Ok(var.as_tensor().abs()?.max_all()?.to_scalar::<f32>()?)
+        };
+        // Three levels, one new block each.
+        let blocks: Vec<String> = (0..3)
+            .map(|level| format!("{DECODER_DEPTH_VARS}{level}.0."))
+            .collect();
+        for b in &blocks {
+            assert_eq!(size(&grown_map, &format!("{b}conv2.weight"))?, 0.0);
+            assert!(size(&grown_map, &format!("{b}conv1.weight"))? > 0.0);
+        }
+        opts.steps = 5;
+        let (_, trained, _, _) =
+            train_goal_decoder(&set, &goals, deep, &init, &opts, &dir.join("b"), &pb)?;
+        for b in &blocks {
+            let moved = size(&trained, &format!("{b}conv2.weight"))?;
+            assert!(moved > 0.0, "{b} did not train");
+        }
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())
     }

@@ -34,8 +34,9 @@ pub const UNET_FILE: &str = "unet.safetensors";
 /// latent, so such a reader must refuse the file rather than serve wrong
 /// goals. Version 3 added [`UNetConfig::extra_blocks`]: a version-2 reader
 /// would ignore it and build the shallower U-Net from the file's other
-/// tensors.
-pub const FORMAT_VERSION: u32 = 3;
+/// tensors. Version 4 added [`VaeConfig::decoder_extra_blocks`], for the
+/// same reason on the decoder.
+pub const FORMAT_VERSION: u32 = 4;
 
 /// The oldest config version this code reads (absent fields take their
 /// defaults).

@@ -357,16 +357,20 @@ pub(crate) fn load_init(
 
 /// Zeroes the ending variables ([`crate::unet::BLOCK_OUTPUTS`]) of the
 /// blocks that `fresh` (from [`load_init`]) shows were added under
-/// [`crate::unet::DEPTH_VARS`], so that each starts as the identity and the
-/// deepened U-Net computes what the trained one did. O(new variables).
-fn start_new_blocks_at_identity(varmap: &VarMap, fresh: &[String]) -> Result<(), ModelError> {
+/// `prefix` ([`crate::unet::DEPTH_VARS`], [`crate::vae::DECODER_DEPTH_VARS`]),
+/// so that each starts as the identity and the deepened network computes
+/// what the trained one did. O(new variables).
+pub(crate) fn start_new_blocks_at_identity(
+    varmap: &VarMap,
+    fresh: &[String],
+    prefix: &str,
+) -> Result<(), ModelError> {
     let vars = varmap
         .data()
         .lock()
         .map_err(|_| ModelError::Input("variable map poisoned".into()))?;
     for name in fresh.iter().filter(|n| {
-        n.starts_with(crate::unet::DEPTH_VARS)
-            && crate::unet::BLOCK_OUTPUTS.iter().any(|s| n.ends_with(s))
+        n.starts_with(prefix) && crate::unet::BLOCK_OUTPUTS.iter().any(|s| n.ends_with(s))
     }) {
         if let Some(var) = vars.get(name) {
             var.set(&var.as_tensor().zeros_like()?)?;
@@ -671,7 +675,7 @@ pub fn train_ldm(
         ],
         &[crate::unet::GLOBAL_CONDITION_WEIGHT],
     )?;
-    start_new_blocks_at_identity(&varmap, &fresh)?;
+    start_new_blocks_at_identity(&varmap, &fresh, crate::unet::DEPTH_VARS)?;
     let mut adam = AdamW::new(&varmap, 1e-4)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -1245,7 +1249,7 @@ mod tests {
                 .count(),
             4 * BLOCK_OUTPUTS.len()
         );
-        start_new_blocks_at_identity(&new_map, &fresh)?;
+        start_new_blocks_at_identity(&new_map, &fresh, DEPTH_VARS)?;
         let b = 3;
         let z = || Tensor::randn(0f32, 1.0, (b, 4, 8, 14), &dev);
         let (z_t, z_in, z_cdp) = (z()?, z()?, z()?);
@@ -1290,6 +1294,7 @@ mod tests {
             in_channels: 3,
             latent_channels: 4,
             channels: vec![8, 8, 8],
+            decoder_extra_blocks: 0,
         };
         let set = TensorSet {
             width: 8,

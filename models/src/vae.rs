@@ -2,7 +2,10 @@
 //!
 //! Each level is one residual block and a stride-2 convolution; the latent is
 //! the mean and log-variance of a diagonal Gaussian. With the default config
-//! a 3×56×32 image (H×W) becomes an 8×14×8 latent (downsampling 4).
+//! a 3×56×32 image (H×W) becomes an 8×14×8 latent (downsampling 4). The
+//! decoder may hold more residual blocks per level
+//! ([`VaeConfig::decoder_extra_blocks`]): the encoder, and so every latent,
+//! stays as it was when a trained decoder is deepened.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -22,7 +25,19 @@ pub struct VaeConfig {
     /// Feature channels per level; the image is downsampled by
     /// `2^(levels − 1)`.
     pub channels: Vec<usize>,
+    /// Residual blocks after each decoder level's first, under
+    /// [`DECODER_DEPTH_VARS`]. Each costs that level's block again at
+    /// inference (two 3×3 convolutions at the level's resolution).
+    #[serde(default)]
+    pub decoder_extra_blocks: usize,
 }
+
+/// Variable prefix (from the VAE's root) of the decoder blocks added by
+/// [`VaeConfig::decoder_extra_blocks`]: the variables a shallower decoder
+/// lacks. Like the U-Net's ([`crate::unet::BLOCK_OUTPUTS`]), a block whose
+/// second convolution is zero is the identity, which is where a new one
+/// starts when it deepens a trained decoder.
+pub const DECODER_DEPTH_VARS: &str = "decoder.deep.";
 
 impl Default for VaeConfig {
     fn default() -> Self {
@@ -30,6 +45,7 @@ impl Default for VaeConfig {
             in_channels: 3,
             latent_channels: 8,
             channels: vec![32, 64, 64],
+            decoder_extra_blocks: 0,
         }
     }
 }
@@ -109,7 +125,8 @@ impl Encoder {
 pub struct Decoder {
     conv_in: Conv2d,
     mid: ResBlock,
-    blocks: Vec<ResBlock>,
+    /// Per level: its first block, then the extra ones.
+    blocks: Vec<Vec<ResBlock>>,
     ups: Vec<Upsample>,
     norm_out: GroupNormAct,
     conv_out: Conv2d,
@@ -127,9 +144,21 @@ impl Decoder {
         let mut blocks = Vec::new();
         let mut ups = Vec::new();
         let mut c = first;
+        let deep = vb.pp(DECODER_DEPTH_VARS
+            .trim_start_matches("decoder.")
+            .trim_end_matches('.'));
         for (i, &co) in ch.iter().enumerate() {
-            blocks.push(ResBlock::new(vb.pp(format!("block{i}")), c, co, None)?);
+            let mut level = vec![ResBlock::new(vb.pp(format!("block{i}")), c, co, None)?];
             c = co;
+            for k in 0..cfg.decoder_extra_blocks {
+                level.push(ResBlock::new(
+                    deep.pp(i.to_string()).pp(k.to_string()),
+                    c,
+                    c,
+                    None,
+                )?);
+            }
+            blocks.push(level);
             if i + 1 < ch.len() {
                 ups.push(Upsample::new(vb.pp(format!("up{i}")), c)?);
             }
@@ -148,8 +177,10 @@ impl Decoder {
     pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
         let h = self.conv_in.forward(z)?;
         let mut h = self.mid.forward(&h, None)?;
-        for (i, b) in self.blocks.iter().enumerate() {
-            h = b.forward(&h, None)?;
+        for (i, level) in self.blocks.iter().enumerate() {
+            for b in level {
+                h = b.forward(&h, None)?;
+            }
             if let Some(u) = self.ups.get(i) {
                 let (_, _, hh, ww) = h.dims4()?;
                 h = u.forward_to(&h, 2 * hh, 2 * ww)?;

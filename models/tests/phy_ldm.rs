@@ -144,6 +144,9 @@ fn small_vae_config() -> VaeConfig {
         in_channels: 3,
         latent_channels: 4,
         channels: vec![8, 16, 16],
+        // One extra decoder block per level, so the deeper decoder is
+        // under every test.
+        decoder_extra_blocks: 1,
     }
 }
 

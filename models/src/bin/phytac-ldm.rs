@@ -359,6 +359,11 @@ enum Command {
         /// Weight of 1 − SSIM (the metric's SSIM) added to the L1 loss.
         #[arg(long, default_value_t = 0.0)]
         ssim_weight: f64,
+        /// Residual blocks added after each decoder level's first, each
+        /// started as the identity (the decoder's cost grows with them;
+        /// the encoder and every latent stay as they were).
+        #[arg(long, default_value_t = 0)]
+        deepen_decoder: usize,
         /// Decoder steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
@@ -980,6 +985,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             first_pair_fraction,
             truth_fraction,
             ssim_weight,
+            deepen_decoder,
             steps,
             batch,
             lr,
@@ -999,6 +1005,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 first_pair_fraction,
                 goal_steps,
                 goal_samples: goal_samples as usize,
+                deepen_decoder,
             },
             {
                 let mut o = TrainOptions::vae();
@@ -1110,6 +1117,8 @@ struct GoalDecoderArgs {
     first_pair_fraction: f64,
     goal_steps: usize,
     goal_samples: usize,
+    /// Decoder blocks added per level before training.
+    deepen_decoder: usize,
 }
 
 /// `goal-decoder`: predicts (or reads from the checkpoint's cache) the
@@ -1169,10 +1178,12 @@ fn goal_decoder(
     );
     let predict_seconds = t.elapsed().as_secs_f64();
     let pb = bar("goal decoder");
+    let mut vae_config = model.config.vae.clone();
+    vae_config.decoder_extra_blocks += args.deepen_decoder;
     let (_vae, _vm, ema, report) = train_goal_decoder(
         &set,
         &goals,
-        model.config.vae.clone(),
+        vae_config.clone(),
         &weights.join(VAE_FILE),
         &opts,
         ckpt,
@@ -1184,6 +1195,8 @@ fn goal_decoder(
     let unet_tensors = candle_core::safetensors::load(&unet_path, &Device::Cpu)
         .with_context(|| format!("reading {}", unet_path.display()))?;
     let mut config = model.config.clone();
+    config.vae = vae_config;
+    config.format_version = FORMAT_VERSION;
     // A chain of runs keeps every earlier run's record, oldest first.
     if let Some(earlier) = config.training.get("goal_decoder").cloned() {
         let mut runs = match config.training.get("goal_decoder_earlier") {
@@ -1203,6 +1216,7 @@ fn goal_decoder(
         "first_pair_fraction": args.first_pair_fraction,
         "goal_steps": args.goal_steps,
         "goal_samples": args.goal_samples,
+        "deepen_decoder": args.deepen_decoder,
         "predict_seconds": predict_seconds,
         "options": opts,
         "report": report,

@@ -623,20 +623,28 @@ mod tests {
         Ok(())
     }
 
-    /// Training on L1 + SSIM moves every decoder variable, no encoder one,
-    /// and lowers the loss and the L1 error of the goals it trains on.
-    #[test]
-    fn training_moves_the_decoder_alone_and_lowers_its_error() -> Result<(), ModelError> {
-        let dir = std::env::temp_dir().join(format!("phytac-goaldec-{}", std::process::id()));
+    /// Two trajectories of four pairs of 16×16 frames, a tiny VAE saved
+    /// as `dir/init.safetensors` (every variable redrawn at random when
+    /// `all_random`, so none is zero as in a trained one), and random
+    /// latents for every pair.
+    fn decoder_fixture(
+        dir: &Path,
+        all_random: bool,
+    ) -> Result<(TensorSet, Vae, std::path::PathBuf, PredictedGoals), ModelError> {
         let set = sized_set(2, 4, 16);
         let n = set.pairs.len();
         let init_map = VarMap::new();
-        let _ = Vae::new(
+        let vae = Vae::new(
             VarBuilder::from_varmap(&init_map, DType::F32, &Device::Cpu),
             tiny_vae(),
         )?;
-        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
-            path: dir.clone(),
+        if all_random {
+            for var in init_map.all_vars() {
+                var.set(&Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu)?)?;
+            }
+        }
+        std::fs::create_dir_all(dir).map_err(|source| ModelError::Missing {
+            path: dir.to_path_buf(),
             source,
         })?;
         let init = dir.join("init.safetensors");
@@ -647,6 +655,16 @@ mod tests {
             truth: randn(&[n, 4, 4, 4], 6)?,
             first_contact: randn(&[n, 4, 4, 4], 7)?,
         };
+        Ok((set, vae, init, goals))
+    }
+
+    /// Training on L1 + SSIM moves every decoder variable, no encoder one,
+    /// and lowers the loss and the L1 error of the goals it trains on.
+    #[test]
+    fn training_moves_the_decoder_alone_and_lowers_its_error() -> Result<(), ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-goaldec-{}", std::process::id()));
+        let (set, _, init, goals) = decoder_fixture(&dir, false)?;
+        let n = set.pairs.len();
         let mut opts = TrainOptions::vae();
         opts.ssim_weight = 0.5;
         opts.steps = 40;
@@ -696,29 +714,9 @@ mod tests {
     fn deepening_the_decoder_keeps_its_function_and_trains_the_new_blocks() -> Result<(), ModelError>
     {
         let dir = std::env::temp_dir().join(format!("phytac-goaldeep-{}", std::process::id()));
-        let set = sized_set(2, 4, 16);
-        let n = set.pairs.len();
-        let init_map = VarMap::new();
-        let shallow = Vae::new(
-            VarBuilder::from_varmap(&init_map, DType::F32, &Device::Cpu),
-            tiny_vae(),
-        )?;
         // A decoder whose every variable is non-zero, as a trained one's.
-        for var in init_map.all_vars() {
-            var.set(&Tensor::randn(0f32, 0.2, var.shape(), &Device::Cpu)?)?;
-        }
-        std::fs::create_dir_all(&dir).map_err(|source| ModelError::Missing {
-            path: dir.clone(),
-            source,
-        })?;
-        let init = dir.join("init.safetensors");
-        init_map.save(&init)?;
-        let goals = PredictedGoals {
-            pairs: (0..n).collect(),
-            predicted: randn(&[n, 4, 4, 4], 5)?,
-            truth: randn(&[n, 4, 4, 4], 6)?,
-            first_contact: randn(&[n, 4, 4, 4], 7)?,
-        };
+        let (set, shallow, init, goals) = decoder_fixture(&dir, true)?;
+        let n = set.pairs.len();
         let deep = VaeConfig {
             decoder_extra_blocks: 1,
             ..tiny_vae()

@@ -340,10 +340,10 @@ pub fn check_options(opts: &TrainOptions) -> Result<(), ModelError> {
 }
 
 /// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
-/// `goals`; `config` may ask more [`VaeConfig::decoder_extra_blocks`] than
-/// `init` holds, and the new blocks then start as the identity, so step 0
-/// decodes as `init` did. Each step draws `opts.batch` of them, decodes the predicted
-/// latent (or, with probability `opts.truth_fraction`, the true one) and
+/// `goals`. `config` may ask more [`VaeConfig::decoder_extra_blocks`] than
+/// `init` holds; the new blocks then start as the identity, so step 0
+/// decodes as `init` did. Each step draws `opts.batch` goals, decodes the
+/// predicted latent (or, with probability `opts.truth_fraction`, the true one) and
 /// the first contact's, and takes the L1 error, in [0, 1] pixel units, of
 /// `x_c + D(z) − D(z_in)` against x_s. The encoder gets no gradient and
 /// stays as it was. The batch's rows are split over the compute lanes

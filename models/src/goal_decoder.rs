@@ -30,7 +30,7 @@ use crate::train::{
     append_log, load_init, loss_in_lanes, report, start_new_blocks_at_identity, step_rng,
     Checkpoint, TrainOptions, TrainReport,
 };
-use crate::vae::{Vae, VaeConfig, DECODER_DEPTH_VARS};
+use crate::vae::{Vae, VaeConfig, DECODER_DEPTH_VARS, REFINER_VARS};
 
 /// File in the checkpoint folder caching [`PredictedGoals`], so a resumed
 /// or extended run predicts only the pairs it has not yet.
@@ -342,14 +342,17 @@ pub fn check_options(opts: &TrainOptions) -> Result<(), ModelError> {
 /// Trains the decoder of the VAE in `init` (a `vae.safetensors`) on
 /// `goals`. `config` may ask more [`VaeConfig::decoder_extra_blocks`] than
 /// `init` holds; the new blocks then start as the identity, so step 0
-/// decodes as `init` did. Each step draws `opts.batch` goals, decodes the
-/// predicted latent (or, with probability `opts.truth_fraction`, the true one) and
-/// the first contact's, and takes the L1 error, in [0, 1] pixel units, of
-/// `x_c + D(z) − D(z_in)` against x_s. The encoder gets no gradient and
-/// stays as it was. The batch's rows are split over the compute lanes
+/// decodes as `init` did; so does a [`VaeConfig::refiner`] that `init`
+/// lacks. Each step draws `opts.batch` goals, decodes the predicted latent
+/// (or, with probability `opts.truth_fraction`, the true one) and the
+/// first contact's, and takes the L1 error, in [0, 1] pixel units, of
+/// `x_c + D(z) − D(z_in)`, refined, against x_s. The encoder gets no
+/// gradient and stays as it was; with `opts.freeze_decoder` the decoder
+/// does not either, and only the refiner trains. The batch's rows are split over the compute lanes
 /// ([`crate::compute::run_in_lanes`]). Checkpoints go to
 /// `ckpt_dir/goal_decoder`; an existing checkpoint there is resumed.
-/// Cost per step: a decoder pass forward and back at batch 2·`batch`.
+/// Cost per step: a decoder pass forward (and back, unless frozen) at
+/// batch 2·`batch`, and the refiner's forward and back at `batch`.
 pub fn train_goal_decoder(
     set: &TensorSet,
     goals: &PredictedGoals,
@@ -360,6 +363,11 @@ pub fn train_goal_decoder(
     progress: &ProgressBar,
 ) -> Result<(Vae, VarMap, Ema, TrainReport), ModelError> {
     check_options(opts)?;
+    if opts.freeze_decoder && config.refiner.is_none() {
+        return Err(ModelError::Input(
+            "the decoder is frozen and the VAE has no refiner: nothing would train".into(),
+        ));
+    }
     let device = Device::Cpu;
     let n = goals.pairs.len();
     if n == 0 {
@@ -372,9 +380,16 @@ pub fn train_goal_decoder(
         VarBuilder::from_varmap(&varmap, DType::F32, &device),
         config,
     )?;
-    // A deeper decoder than `init`'s starts its new blocks as the identity.
-    let fresh = load_init(&mut varmap, Some(init), &[DECODER_DEPTH_VARS], &[])?;
+    // A deeper decoder than `init`'s starts its new blocks as the
+    // identity, and so does a refiner `init` lacks.
+    let fresh = load_init(
+        &mut varmap,
+        Some(init),
+        &[DECODER_DEPTH_VARS, REFINER_VARS],
+        &[],
+    )?;
     start_new_blocks_at_identity(&varmap, &fresh, DECODER_DEPTH_VARS)?;
+    start_new_blocks_at_identity(&varmap, &fresh, REFINER_VARS)?;
     let mut adam = AdamW::new(&varmap, 0.0)?;
     let mut ema = Ema::new(&varmap, opts.ema_decay)?;
     let ckpt = Checkpoint {
@@ -419,7 +434,7 @@ pub fn train_goal_decoder(
             images(&|p| set.pairs[p].x_c)?,
             images(&|p| set.pairs[p].x_s)?,
         ];
-        let (lv, grads) = goal_loss_in_lanes(&vae, &batch, opts.ssim_weight)?;
+        let (lv, grads) = goal_loss_in_lanes(&vae, &batch, opts.ssim_weight, opts.freeze_decoder)?;
         let lr = learning_rate(step, opts.steps, opts.warmup, opts.lr, 0.05);
         adam.step_weighted(&grads, lr)?;
         ema.update(step)?;
@@ -439,21 +454,29 @@ pub fn train_goal_decoder(
 
 /// The goal decoder's loss on a batch `[z, z_in, x_c, x_s]` (latents
 /// unscaled, images in [−1, 1]): the L1 error, in [0, 1] pixel units, of
-/// the residual decoding `x_c + D(z) − D(z_in)` against x_s, plus
-/// `ssim_weight · (1 − SSIM)` of the same images; rows split over the
-/// compute lanes. Returns the batch's mean loss, L1 and SSIM, and each
-/// lane's gradients weighted by its share of the rows.
+/// the residual decoding `x_c + D(z) − D(z_in)`, refined when the VAE has
+/// a refiner, against x_s, plus `ssim_weight · (1 − SSIM)` of the same
+/// images; rows split over the compute lanes. With `freeze_decoder` the
+/// decoder's output is detached, so only the refiner gets gradients.
+/// Returns the batch's mean loss, L1 and SSIM, and each lane's gradients
+/// weighted by its share of the rows.
 fn goal_loss_in_lanes(
     vae: &Vae,
     batch: &[Tensor; 4],
     ssim_weight: f64,
+    freeze_decoder: bool,
 ) -> Result<(GoalLoss, Vec<(f64, candle_core::backprop::GradStore)>), ModelError> {
     let rows = batch[0].dim(0)?;
     let parts = std::sync::Mutex::new(Vec::new());
     let (loss, grads) = loss_in_lanes(rows, |start, len| {
         let [z, z_in, x_c, x_s] = batch.each_ref().map(|x| x.narrow(0, start, len));
-        let decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
-        let goal = ((x_c? + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
+        let x_c = x_c?;
+        let mut decoded = vae.decode(&Tensor::cat(&[z?, z_in?], 0)?)?;
+        if freeze_decoder {
+            decoded = decoded.detach();
+        }
+        let goal = ((&x_c + decoded.narrow(0, 0, len)?)? - decoded.narrow(0, len, len)?)?;
+        let goal = vae.refine(&x_c, &goal)?;
         // [−1, 1] → [0, 1] halves every difference.
         let (goal, x_s) = (((goal + 1.0)? * 0.5)?, ((x_s? + 1.0)? * 0.5)?);
         let l1 = (&goal - &x_s)?.abs()?.mean_all()?;
@@ -537,6 +560,7 @@ mod tests {
             latent_channels: 4,
             channels: vec![8, 8, 8],
             decoder_extra_blocks: 0,
+            refiner: None,
         }
     }
 
@@ -605,7 +629,7 @@ mod tests {
         let mean_ssim = ssim_sum / 5.0;
         assert!(mean_ssim < 0.99, "the pairs must differ: SSIM {mean_ssim}");
         for weight in [0.0, 0.5] {
-            let (loss, grads) = goal_loss_in_lanes(&vae, &batch, weight)?;
+            let (loss, grads) = goal_loss_in_lanes(&vae, &batch, weight, false)?;
             let expected = l1 + weight * (1.0 - mean_ssim);
             assert!(
                 (loss.loss - expected).abs() < 1e-5 && (loss.l1 - l1).abs() < 1e-5,
@@ -658,6 +682,33 @@ mod tests {
         Ok((set, vae, init, goals))
     }
 
+    /// Options for the tiny runs: `steps` steps over the whole set (`batch`
+    /// pairs) at learning rate 1e-2, no warm-up.
+    fn tiny_run(steps: usize, batch: usize) -> TrainOptions {
+        let mut opts = TrainOptions::vae();
+        opts.steps = steps;
+        opts.batch = batch;
+        opts.lr = 1e-2;
+        opts.warmup = 0;
+        opts
+    }
+
+    /// Column `k` of a run's `goal_decoder/losses.csv` under `ckpt`.
+    fn logged(ckpt: &Path, k: usize) -> Result<Vec<f64>, ModelError> {
+        let path = ckpt.join("goal_decoder/losses.csv");
+        let log = std::fs::read_to_string(&path)
+            .map_err(|source| ModelError::Missing { path, source })?;
+        Ok(log
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(k)?.parse().ok())
+            .collect())
+    }
+
+    fn mean(s: &[f64]) -> f64 {
+        s.iter().sum::<f64>() / s.len() as f64
+    }
+
     /// Training on L1 + SSIM moves every decoder variable, no encoder one,
     /// and lowers the loss and the L1 error of the goals it trains on.
     #[test]
@@ -665,33 +716,15 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("phytac-goaldec-{}", std::process::id()));
         let (set, _, init, goals) = decoder_fixture(&dir, false)?;
         let n = set.pairs.len();
-        let mut opts = TrainOptions::vae();
+        let mut opts = tiny_run(40, n);
         opts.ssim_weight = 0.5;
-        opts.steps = 40;
-        opts.batch = n;
-        opts.lr = 1e-2;
-        opts.warmup = 0;
         opts.truth_fraction = 0.25;
         let pb = ProgressBar::hidden();
         let (_, after, _, report) =
             train_goal_decoder(&set, &goals, tiny_vae(), &init, &opts, &dir.join("ck"), &pb)?;
         crate::train::assert_only_the_decoder_moved(&init, &after)?;
-        let log =
-            std::fs::read_to_string(dir.join("ck/goal_decoder/losses.csv")).map_err(|source| {
-                ModelError::Missing {
-                    path: dir.clone(),
-                    source,
-                }
-            })?;
-        let column = |k: usize| -> Vec<f64> {
-            log.lines()
-                .skip(1)
-                .filter_map(|l| l.split(',').nth(k)?.parse().ok())
-                .collect()
-        };
-        let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
         for (name, k) in [("loss", 1), ("L1", 2)] {
-            let v = column(k);
+            let v = logged(&dir.join("ck"), k)?;
             assert_eq!(v.len(), 40);
             assert!(
                 mean(&v[30..]) < 0.8 * mean(&v[..10]),
@@ -721,11 +754,7 @@ mod tests {
             decoder_extra_blocks: 1,
             ..tiny_vae()
         };
-        let mut opts = TrainOptions::vae();
-        opts.steps = 0;
-        opts.batch = n;
-        opts.lr = 1e-2;
-        opts.warmup = 0;
+        let mut opts = tiny_run(0, n);
         let pb = ProgressBar::hidden();
         let (grown, grown_map, _, _) = train_goal_decoder(
             &set,
@@ -769,6 +798,93 @@ mod tests {
         for b in &blocks {
             let moved = size(&trained, &format!("{b}conv2.weight"))?;
             assert!(moved > 0.0, "{b} did not train");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    /// A refiner added to a trained VAE starts as the identity (the goals
+    /// decode exactly as before); trained with the decoder frozen, every
+    /// refiner variable moves, no decoder or encoder one does, and the
+    /// loss falls. Freezing the decoder of a VAE without a refiner is
+    /// refused: nothing would train.
+    #[test]
+    fn an_added_refiner_starts_as_the_identity_and_trains_alone() -> Result<(), ModelError> {
+        let dir = std::env::temp_dir().join(format!("phytac-goalref-{}", std::process::id()));
+        let (set, plain, init, goals) = decoder_fixture(&dir, true)?;
+        let n = set.pairs.len();
+        let refined = VaeConfig {
+            refiner: Some(crate::refiner::RefinerConfig {
+                channels: 8,
+                blocks: 1,
+            }),
+            ..tiny_vae()
+        };
+        let mut opts = tiny_run(0, n);
+        opts.freeze_decoder = true;
+        let pb = ProgressBar::hidden();
+        let (grown, _, _, _) = train_goal_decoder(
+            &set,
+            &goals,
+            refined.clone(),
+            &init,
+            &opts,
+            &dir.join("a"),
+            &pb,
+        )?;
+        let x_c = set.batch(&[0, 1, 2], &Device::Cpu)?;
+        let goal = plain.decode(&randn(&[3, 4, 4, 4], 9)?)?;
+        let diff = (grown.refine(&x_c, &goal)? - &goal)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
+        assert_eq!(diff, 0.0, "the new refiner changed the goal by {diff}");
+
+        opts.steps = 30;
+        let (_, trained, _, _) =
+            train_goal_decoder(&set, &goals, refined, &init, &opts, &dir.join("b"), &pb)?;
+        let old = candle_core::safetensors::load(&init, &Device::Cpu)?;
+        let data = trained
+            .data()
+            .lock()
+            .map_err(|_| ModelError::Input("variable map lock".into()))?;
+        let mut refiner_vars = 0;
+        for (name, var) in data.iter() {
+            match old.get(name) {
+                Some(before) => {
+                    let moved = (var.as_tensor() - before)?
+                        .abs()?
+                        .max_all()?
+                        .to_scalar::<f32>()?;
+                    assert_eq!(moved, 0.0, "{name} moved by {moved}");
+                }
+                None => {
+                    assert!(name.starts_with(REFINER_VARS), "{name}");
+                    let size = var.as_tensor().abs()?.max_all()?.to_scalar::<f32>()?;
+                    assert!(size > 0.0, "{name} is still zero");
+                    refiner_vars += 1;
+                }
+            }
+        }
+        // conv_in, one block (two norms, two convolutions), norm_out and
+        // proj_out: weight and bias each.
+        assert_eq!(refiner_vars, 14);
+        drop(data);
+        let loss = logged(&dir.join("b"), 1)?;
+        assert_eq!(loss.len(), 30);
+        assert!(
+            mean(&loss[25..]) < mean(&loss[..5]),
+            "loss {:.4} → {:.4}",
+            mean(&loss[..5]),
+            mean(&loss[25..])
+        );
+
+        let refused =
+            train_goal_decoder(&set, &goals, tiny_vae(), &init, &opts, &dir.join("c"), &pb);
+        match refused {
+            Err(ModelError::Input(m)) => assert!(m.contains("no refiner"), "{m}"),
+            Err(e) => panic!("refused for another reason: {e}"),
+            Ok(_) => panic!("a frozen decoder without a refiner trained"),
         }
         let _ = std::fs::remove_dir_all(&dir);
         Ok(())

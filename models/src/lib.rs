@@ -9,8 +9,8 @@
 //! - [`phy_ldm`]: the loadable model (weights folder, config, batched goal
 //!   prediction);
 //! - [`train`], [`optim`]: resumable training with AdamW and EMA;
-//! - [`goal_decoder`]: the VAE's decoder fine-tuned on the U-Net's
-//!   predicted goals;
+//! - [`goal_decoder`]: the VAE's decoder (and the goal [`refiner`])
+//!   fine-tuned on the U-Net's predicted goals;
 //! - [`metrics`]: MAE, RMSE, PSNR and scikit-image-compatible SSIM;
 //! - [`act`], [`attention`], [`norm`], [`fastmath`]: fused CPU kernels with
 //!   their own backward (GELU, softmax, attention, group and layer norm);
@@ -36,6 +36,7 @@ pub mod norm;
 pub mod optim;
 pub mod phy_ldm;
 pub mod plot;
+pub mod refiner;
 mod storage;
 pub mod tensors;
 pub mod train;

@@ -35,8 +35,10 @@ pub const UNET_FILE: &str = "unet.safetensors";
 /// goals. Version 3 added [`UNetConfig::extra_blocks`]: a version-2 reader
 /// would ignore it and build the shallower U-Net from the file's other
 /// tensors. Version 4 added [`VaeConfig::decoder_extra_blocks`], for the
-/// same reason on the decoder.
-pub const FORMAT_VERSION: u32 = 4;
+/// same reason on the decoder. Version 5 added [`VaeConfig::refiner`]: a
+/// version-4 reader would serve goals without the refiner they were
+/// trained through.
+pub const FORMAT_VERSION: u32 = 5;
 
 /// The oldest config version this code reads (absent fields take their
 /// defaults).
@@ -517,36 +519,34 @@ impl PhyLdm {
 
     /// The true goals x_s put through the goal decoding of this config,
     /// from their encodings: `D(E(x_s))`, or `x_c + D(E(x_s)) − D(E(x_c))`
-    /// for [`GoalDecode::Residual`]. The ceiling of any prediction this
-    /// model decodes. Cost: one encode and one decode per target, two of
-    /// each with the residual decoding.
+    /// for [`GoalDecode::Residual`], refined when the VAE has a refiner.
+    /// The ceiling of any prediction this model decodes. Cost: one encode
+    /// and one decode per target, two of each with the residual decoding.
     pub fn round_trip(
         &self,
         targets: &[&RgbImage],
         first_contact: &[&RgbImage],
     ) -> Result<Vec<RgbImage>, ModelError> {
-        match self.config.decode {
-            GoalDecode::Direct => self.reconstruct(targets),
-            GoalDecode::Residual => {
-                if targets.len() != first_contact.len() {
-                    return Err(ModelError::Input(format!(
-                        "{} targets for {} first-contact images",
-                        targets.len(),
-                        first_contact.len()
-                    )));
-                }
-                let b = targets.len();
-                let both: Vec<&RgbImage> = targets.iter().chain(first_contact).copied().collect();
-                let z = (self.encode_scaled(&both)? / self.config.latent_scale)?;
-                self.decode_residual(&z.narrow(0, 0, b)?, &z.narrow(0, b, b)?, first_contact)
-            }
+        if targets.len() != first_contact.len() {
+            return Err(ModelError::Input(format!(
+                "{} targets for {} first-contact images",
+                targets.len(),
+                first_contact.len()
+            )));
         }
+        let b = targets.len();
+        let both: Vec<&RgbImage> = targets.iter().chain(first_contact).copied().collect();
+        let z = (self.encode_scaled(&both)? / self.config.latent_scale)?;
+        self.decode_goal(&z.narrow(0, 0, b)?, &z.narrow(0, b, b)?, first_contact)
     }
 
-    /// `x_c + D(z) − D(z_in)` ([`GoalDecode::Residual`]) for unscaled
-    /// latents `z`, `z_in` of `[B, C_z, h, w]` and the B first-contact
-    /// images. Cost: one decode at batch 2B.
-    pub fn decode_residual(
+    /// The goal images of unscaled goal latents `z` (`[B, C_z, h, w]`)
+    /// under this config's decoding: `D(z)` ([`GoalDecode::Direct`]) or
+    /// `x_c + D(z) − D(z_in)` ([`GoalDecode::Residual`], `z_in` the first
+    /// contacts' latents), then through the VAE's refiner, if any, given
+    /// the B first-contact images. Cost: one decode at batch B (2B for the
+    /// residual decoding) and one refiner pass at batch B.
+    pub fn decode_goal(
         &self,
         z: &Tensor,
         z_in: &Tensor,
@@ -556,16 +556,22 @@ impl PhyLdm {
         let (w, h) = (self.config.image_width, self.config.image_height);
         let data: Vec<&[u8]> = first_contact.iter().map(|i| i.data.as_slice()).collect();
         let x_c = rgb_batch_to_tensor(&data, w, h, &self.device)?;
-        let both = self.vae.decode(&Tensor::cat(&[z, z_in], 0)?)?;
-        let delta = (both.narrow(0, 0, b)? - both.narrow(0, b, b)?)?;
-        Ok(tensor_to_rgb_batch(&(x_c + delta)?)?)
+        let goal = match self.config.decode {
+            GoalDecode::Direct => self.vae.decode(z)?,
+            GoalDecode::Residual => {
+                let both = self.vae.decode(&Tensor::cat(&[z, z_in], 0)?)?;
+                (&x_c + (both.narrow(0, 0, b)? - both.narrow(0, b, b)?)?)?
+            }
+        };
+        Ok(tensor_to_rgb_batch(&self.vae.refine(&x_c, &goal)?)?)
     }
 
     /// Predicts the goals of a batch with `steps` DDIM steps. Cost: one VAE
     /// encode of 2B images, `steps` U-Net passes at batch Σ draws
     /// ([`GoalInput::samples`]), one decode at batch B (2B for the residual
-    /// decoding). A U-Net batch of at most [`SERIAL_MAX_ROWS`] runs, with
-    /// everything else, on one thread ([`crate::compute::run_serial`]); a
+    /// decoding) and the refiner's pass, if any ([`Self::decode_goal`]).
+    /// A U-Net batch of at most [`SERIAL_MAX_ROWS`] runs, with everything
+    /// else, on one thread ([`crate::compute::run_serial`]); a
     /// larger one is split into one share per lane, each sampled on its own
     /// thread ([`crate::compute::run_in_lanes`]), while encoding and
     /// decoding use the compute pool. Medians of the `networks` and
@@ -648,13 +654,8 @@ impl PhyLdm {
         let z0 = mean_of_draws(&z0, &draws)?;
         let z_s = self.config.target.to_goal(&z0, &z_in)?;
         let latent = (z_s / self.config.latent_scale)?;
-        let images = match self.config.decode {
-            GoalDecode::Direct => tensor_to_rgb_batch(&self.vae.decode(&latent)?)?,
-            GoalDecode::Residual => {
-                let z_in = (z_in / self.config.latent_scale)?;
-                self.decode_residual(&latent, &z_in, &imgs[..b])?
-            }
-        };
+        let z_in = (z_in / self.config.latent_scale)?;
+        let images = self.decode_goal(&latent, &z_in, &imgs[..b])?;
         let flat = latent.flatten_from(1)?.to_vec2::<f32>()?;
         Ok(images
             .into_iter()

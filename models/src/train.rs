@@ -115,6 +115,12 @@ pub struct TrainOptions {
     /// mean error. Goal decoder only; absent in older options: 0.
     #[serde(default)]
     pub ssim_weight: f64,
+    /// Keep the decoder as it is and train only the goal refiner
+    /// ([`crate::vae::VaeConfig::refiner`]): the decoded goals are
+    /// detached, so a step costs the decoder's forward pass alone. Goal
+    /// decoder only; absent in older options: false.
+    #[serde(default)]
+    pub freeze_decoder: bool,
 }
 
 /// The server's 20-step schedule, which holds its default 10 steps too.
@@ -148,6 +154,7 @@ impl TrainOptions {
             pixel_samples: 0,
             truth_fraction: 0.0,
             ssim_weight: 0.0,
+            freeze_decoder: false,
         }
     }
 
@@ -176,6 +183,7 @@ impl TrainOptions {
             pixel_samples: 0,
             truth_fraction: 0.0,
             ssim_weight: 0.0,
+            freeze_decoder: false,
         }
     }
 }
@@ -860,7 +868,7 @@ pub struct PixelDecoder<'a> {
 
 /// Mean squared error, in [0, 1] pixel units, of the goal images that
 /// diffused samples `z0_hat` decode to under the residual decoding,
-/// `x_c + D(ẑ_s) − D(z_in)`, against the true `x_s` (both `[B, 3, H, W]`
+/// `x_c + D(ẑ_s) − D(z_in)` (refined, when the VAE has a refiner), against the true `x_s` (both `[B, 3, H, W]`
 /// in [−1, 1], as [`crate::tensors::rgb_batch_to_tensor`] gives them); `z0_hat` and
 /// `z_in` are scaled latents. The gradient reaches `z0_hat` through the
 /// decoder; the VAE's weights are constants. Cost: two decoder passes.
@@ -878,6 +886,7 @@ pub fn pixel_goal_mse(
         .decode(&(z_in / decoder.latent_scale)?)?
         .detach();
     let goal = ((x_c + decoder.vae.decode(&z_s)?)? - first)?;
+    let goal = decoder.vae.refine(x_c, &goal)?;
     // [−1, 1] → [0, 1] halves every difference.
     Ok(((goal - x_s)?.sqr()?.mean_all()? * 0.25)?)
 }
@@ -1295,6 +1304,7 @@ mod tests {
             latent_channels: 4,
             channels: vec![8, 8, 8],
             decoder_extra_blocks: 0,
+            refiner: None,
         };
         let set = TensorSet {
             width: 8,

@@ -5,7 +5,10 @@
 //! a 3×56×32 image (H×W) becomes an 8×14×8 latent (downsampling 4). The
 //! decoder may hold more residual blocks per level
 //! ([`VaeConfig::decoder_extra_blocks`]): the encoder, and so every latent,
-//! stays as it was when a trained decoder is deepened.
+//! stays as it was when a trained decoder is deepened. An optional goal
+//! refiner ([`VaeConfig::refiner`], [`crate::refiner`]) corrects decoded
+//! goals given their first-contact frame; it lives in the VAE's file
+//! because it is part of how a latent becomes a goal image.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -14,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::conv::{Conv2d, ConvConfig};
 use crate::nn::{group_norm_silu, Downsample, ResBlock, Upsample};
 use crate::norm::GroupNormAct;
+use crate::refiner::{GoalRefiner, RefinerConfig};
 
 /// Architecture of the VAE, saved beside its weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -30,7 +34,18 @@ pub struct VaeConfig {
     /// inference (two 3×3 convolutions at the level's resolution).
     #[serde(default)]
     pub decoder_extra_blocks: usize,
+    /// The goal refiner under [`REFINER_VARS`], when there is one. Costs
+    /// its convolutions at image resolution per goal (see
+    /// [`GoalRefiner`]); [`Vae::refine`] is the identity without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refiner: Option<RefinerConfig>,
 }
+
+/// Variable prefix (from the VAE's root) of the goal refiner: the
+/// variables a VAE without one lacks. Its output projection is one of
+/// [`crate::unet::BLOCK_OUTPUTS`], so a new refiner starts as the identity
+/// the same way a new block does.
+pub const REFINER_VARS: &str = "refiner.";
 
 /// Variable prefix (from the VAE's root) of the decoder blocks added by
 /// [`VaeConfig::decoder_extra_blocks`]: the variables a shallower decoder
@@ -46,6 +61,7 @@ impl Default for VaeConfig {
             latent_channels: 8,
             channels: vec![32, 64, 64],
             decoder_extra_blocks: 0,
+            refiner: None,
         }
     }
 }
@@ -197,6 +213,8 @@ pub struct Vae {
     pub encoder: Encoder,
     /// D.
     pub decoder: Decoder,
+    /// R, when the config has one.
+    pub refiner: Option<GoalRefiner>,
     /// The architecture.
     pub config: VaeConfig,
 }
@@ -211,13 +229,35 @@ pub struct VaeOutput {
 }
 
 impl Vae {
-    /// Variables `encoder.*` and `decoder.*` under `vb`.
+    /// Variables `encoder.*`, `decoder.*` and, with a refiner,
+    /// `refiner.*` under `vb`.
     pub fn new(vb: VarBuilder, config: VaeConfig) -> Result<Self> {
+        let refiner = config
+            .refiner
+            .map(|r| {
+                GoalRefiner::new(
+                    vb.pp(REFINER_VARS.trim_end_matches('.')),
+                    config.in_channels,
+                    r,
+                )
+            })
+            .transpose()?;
         Ok(Self {
             encoder: Encoder::new(vb.pp("encoder"), &config)?,
             decoder: Decoder::new(vb.pp("decoder"), &config)?,
+            refiner,
             config,
         })
+    }
+
+    /// A decoded goal refined given its first-contact frame (both
+    /// `[B, C, H, W]` in [−1, 1]); the goal itself when there is no
+    /// refiner.
+    pub fn refine(&self, first_contact: &Tensor, goal: &Tensor) -> Result<Tensor> {
+        match &self.refiner {
+            Some(r) => r.forward(first_contact, goal),
+            None => Ok(goal.clone()),
+        }
     }
 
     /// The latent mean: the deterministic code used for conditions, goals

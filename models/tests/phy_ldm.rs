@@ -11,6 +11,7 @@ use phytac_models::phy_ldm::{
     save_weights, DiffusionTarget, GoalDecode, GoalInput, ModelConfig, ModelError, PhyLdm,
     CONFIG_FILE, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
+use phytac_models::refiner::RefinerConfig;
 use phytac_models::train::{pixel_goal_mse, PixelDecoder};
 use phytac_models::unet::{Condition, UNet, UNetConfig, GLOBAL_CONDITION_WEIGHT, LEVER_ARM_VARS};
 use phytac_models::vae::{Vae, VaeConfig};
@@ -147,6 +148,11 @@ fn small_vae_config() -> VaeConfig {
         // One extra decoder block per level, so the deeper decoder is
         // under every test.
         decoder_extra_blocks: 1,
+        // And a goal refiner.
+        refiner: Some(RefinerConfig {
+            channels: 8,
+            blocks: 1,
+        }),
     }
 }
 
@@ -198,7 +204,11 @@ fn every_vae_variable_gets_a_gradient() -> candle_core::Result<()> {
     let x = Tensor::randn(0f32, 0.5, (2, 3, 16, 8), &dev)?;
     let eps = Tensor::randn(0f32, 1.0, (2, 4, 4, 2), &dev)?;
     let out = vae.forward_train(&x, &eps)?;
-    let loss = ((out.reconstruction - &x)?.abs()?.mean_all()? + (out.kl * 0.1)?)?;
+    // The refiner corrects a decoded goal given a first contact; any image
+    // of the shape serves as one here.
+    let first_contact = Tensor::randn(0f32, 0.5, (2, 3, 16, 8), &dev)?;
+    let refined = vae.refine(&first_contact, &out.reconstruction)?;
+    let loss = ((refined - &x)?.abs()?.mean_all()? + (out.kl * 0.1)?)?;
     assert_all_grads(&varmap, &loss.backward()?, "VAE");
     Ok(())
 }
@@ -497,7 +507,13 @@ fn residual_decoding_returns_x_c_when_nothing_changes() {
     tiny_model_dir(&dir);
     let mut model = PhyLdm::load(&dir, &Device::Cpu).expect("load");
     let card = test_card();
-    // The untrained VAE's own round trip is far from the card...
+    // An untrained refiner moves even an unchanged goal off x_c; it is
+    // applied after the residual decoding, so without it...
+    model.config.decode = GoalDecode::Residual;
+    let refined = model.round_trip(&[&card], &[&card]).expect("refined");
+    assert!(max_abs_diff(&refined[0], &card) > 1);
+    model.vae.refiner = None;
+    // ...the untrained VAE's own round trip is far from the card...
     model.config.decode = GoalDecode::Direct;
     let direct = model.round_trip(&[&card], &[&card]).expect("direct");
     assert!(max_abs_diff(&direct[0], &card) > 50);

@@ -33,6 +33,7 @@ use phytac_models::phy_ldm::{
     DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES, FORMAT_VERSION, UNET_FILE, VAE_FILE,
 };
 use phytac_models::plot::{LinePlot, Series};
+use phytac_models::refiner::RefinerConfig;
 use phytac_models::tensors::{load_resized, TensorSet};
 use phytac_models::train::{
     change_scale, encode_set, latent_scale, train_ldm, train_vae, unet_from_tensors,
@@ -364,6 +365,17 @@ enum Command {
         /// the encoder and every latent stay as they were).
         #[arg(long, default_value_t = 0)]
         deepen_decoder: usize,
+        /// Add a goal refiner of this many channels (0: none), started as
+        /// the identity: a residual network at image resolution that
+        /// corrects each decoded goal given its first-contact frame.
+        #[arg(long, default_value_t = 0)]
+        add_refiner: usize,
+        /// Residual blocks of an added refiner.
+        #[arg(long, default_value_t = 4)]
+        refiner_blocks: usize,
+        /// Train only the refiner; the decoder stays as it is.
+        #[arg(long)]
+        freeze_decoder: bool,
         /// Decoder steps.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
@@ -986,6 +998,9 @@ fn dispatch(cli: Cli) -> Result<()> {
             truth_fraction,
             ssim_weight,
             deepen_decoder,
+            add_refiner,
+            refiner_blocks,
+            freeze_decoder,
             steps,
             batch,
             lr,
@@ -1006,6 +1021,10 @@ fn dispatch(cli: Cli) -> Result<()> {
                 goal_steps,
                 goal_samples: goal_samples as usize,
                 deepen_decoder,
+                refiner: (add_refiner > 0).then_some(RefinerConfig {
+                    channels: add_refiner,
+                    blocks: refiner_blocks,
+                }),
             },
             {
                 let mut o = TrainOptions::vae();
@@ -1019,6 +1038,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 o.decoder_only = true;
                 o.truth_fraction = truth_fraction;
                 o.ssim_weight = ssim_weight;
+                o.freeze_decoder = freeze_decoder;
                 o
             },
             &ckpt,
@@ -1119,6 +1139,8 @@ struct GoalDecoderArgs {
     goal_samples: usize,
     /// Decoder blocks added per level before training.
     deepen_decoder: usize,
+    /// A goal refiner added before training.
+    refiner: Option<RefinerConfig>,
 }
 
 /// `goal-decoder`: predicts (or reads from the checkpoint's cache) the
@@ -1180,6 +1202,17 @@ fn goal_decoder(
     let pb = bar("goal decoder");
     let mut vae_config = model.config.vae.clone();
     vae_config.decoder_extra_blocks += args.deepen_decoder;
+    if let Some(r) = args.refiner {
+        if let Some(have) = vae_config.refiner {
+            bail!(
+                "{} already has a refiner ({} channels, {} blocks); train it without --add-refiner",
+                weights.display(),
+                have.channels,
+                have.blocks
+            );
+        }
+        vae_config.refiner = Some(r);
+    }
     let (_vae, _vm, ema, report) = train_goal_decoder(
         &set,
         &goals,
@@ -1217,6 +1250,7 @@ fn goal_decoder(
         "goal_steps": args.goal_steps,
         "goal_samples": args.goal_samples,
         "deepen_decoder": args.deepen_decoder,
+        "add_refiner": args.refiner,
         "predict_seconds": predict_seconds,
         "options": opts,
         "report": report,

@@ -804,10 +804,11 @@ mod tests {
     }
 
     /// A refiner added to a trained VAE starts as the identity (the goals
-    /// decode exactly as before); trained with the decoder frozen, every
-    /// refiner variable moves, no decoder or encoder one does, and the
-    /// loss falls. Freezing the decoder of a VAE without a refiner is
-    /// refused: nothing would train.
+    /// decode exactly as before); trained with the decoder frozen, no
+    /// decoder or encoder variable moves, every refiner variable is off
+    /// zero (its output projection and its blocks' second convolutions
+    /// started there), and the loss falls. Freezing the decoder of a VAE
+    /// without a refiner is refused: nothing would train.
     #[test]
     fn an_added_refiner_starts_as_the_identity_and_trains_alone() -> Result<(), ModelError> {
         let dir = std::env::temp_dir().join(format!("phytac-goalref-{}", std::process::id()));
@@ -861,7 +862,7 @@ mod tests {
                 None => {
                     assert!(name.starts_with(REFINER_VARS), "{name}");
                     let size = var.as_tensor().abs()?.max_all()?.to_scalar::<f32>()?;
-                    assert!(size > 0.0, "{name} is still zero");
+                    assert!(size > 0.0, "{name} is zero after training");
                     refiner_vars += 1;
                 }
             }

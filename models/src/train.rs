@@ -868,10 +868,12 @@ pub struct PixelDecoder<'a> {
 
 /// Mean squared error, in [0, 1] pixel units, of the goal images that
 /// diffused samples `z0_hat` decode to under the residual decoding,
-/// `x_c + D(ẑ_s) − D(z_in)` (refined, when the VAE has a refiner), against the true `x_s` (both `[B, 3, H, W]`
-/// in [−1, 1], as [`crate::tensors::rgb_batch_to_tensor`] gives them); `z0_hat` and
+/// `x_c + D(ẑ_s) − D(z_in)` (refined, when the VAE has a refiner),
+/// against the true `x_s` (both `[B, 3, H, W]` in [−1, 1], as
+/// [`crate::tensors::rgb_batch_to_tensor`] gives them); `z0_hat` and
 /// `z_in` are scaled latents. The gradient reaches `z0_hat` through the
-/// decoder; the VAE's weights are constants. Cost: two decoder passes.
+/// decoder (and the refiner); the VAE's weights are constants. Cost: two
+/// decoder passes and one refiner pass.
 pub fn pixel_goal_mse(
     decoder: PixelDecoder<'_>,
     target: &DiffusionTarget,

@@ -370,8 +370,9 @@ enum Command {
         /// corrects each decoded goal given its first-contact frame.
         #[arg(long, default_value_t = 0)]
         add_refiner: usize,
-        /// Residual blocks of an added refiner.
-        #[arg(long, default_value_t = 4)]
+        /// Residual blocks of an added refiner (two generalised to unseen
+        /// objects where four did not; models/weights/README.md, stage 24).
+        #[arg(long, default_value_t = 2)]
         refiner_blocks: usize,
         /// Train only the refiner; the decoder stays as it is.
         #[arg(long)]

@@ -136,85 +136,153 @@ fn per_head<T: FastFloat, R: Send>(
     }
 }
 
-/// `acc += Σ_r a(r)·x(r)` over `count` rows, four rows a pass, so that
-/// each pass loads and stores `acc` once for four multiply-adds.
-#[inline(always)]
-fn add_combination<'a, T: FastFloat + 'a>(
-    acc: &mut [T],
-    count: usize,
-    a: impl Fn(usize) -> T,
-    x: impl Fn(usize) -> &'a [T],
-) {
-    let len = acc.len();
-    let mut r = 0;
-    while r + 4 <= count {
-        let (a0, a1, a2, a3) = (a(r), a(r + 1), a(r + 2), a(r + 3));
-        let (x0, x1, x2, x3) = (
-            &x(r)[..len],
-            &x(r + 1)[..len],
-            &x(r + 2)[..len],
-            &x(r + 3)[..len],
-        );
-        for i in 0..len {
-            acc[i] += a0 * x0[i] + a1 * x1[i] + a2 * x2[i] + a3 * x3[i];
-        }
-        r += 4;
-    }
-    for r in r..count {
-        let (ar, xr) = (a(r), &x(r)[..len]);
-        for (y, &v) in acc.iter_mut().zip(xr) {
-            *y += ar * v;
-        }
+/// [`per_head`] for the forward: each head's keys and values as
+/// [`gather_padded`] lays them out, `[rows, cols]`.
+fn per_head_padded<T: FastFloat, R: Send>(
+    dims: &Dims,
+    (k, v): (&[T], &[T]),
+    (rows, cols): (usize, usize),
+    job: impl Fn(usize, usize, &[T], &[T]) -> R + Sync,
+) -> Vec<R> {
+    let jobs = dims.batch * dims.heads;
+    let run = |i: usize| {
+        vectorized(
+            #[inline(always)]
+            || {
+                let (b, h) = (i / dims.heads, i % dims.heads);
+                let kt = gather_padded(k, (b, h, dims.m), (rows, cols), dims);
+                let vt = gather_padded(v, (b, h, dims.m), (rows, cols), dims);
+                job(b, h, &kt, &vt)
+            },
+        )
+    };
+    if jobs > 1 {
+        (0..jobs).into_par_iter().map(run).collect()
+    } else {
+        (0..jobs).map(run).collect()
     }
 }
 
 /// Queries per tile of the forward's score buffer: `M × QUERY_TILE`
 /// scores per (sample, head) at a time, so memory stays O(M) per job
-/// whatever the number of queries.
+/// whatever the number of queries. A multiple of [`QUERY_BLOCK`].
 const QUERY_TILE: usize = 128;
 
-/// The forward, query-major: Q, K and V of a head are laid out `[d, L]`,
-/// and every inner loop runs over a tile of queries (contiguous) for one
-/// key and one channel — scores `S[j, i] += k_j,dd·q_i,dd`, the softmax
-/// across the key rows, `O[dd, i] += v_j,dd·p_j,i` — so it fills the
-/// vector lanes whether there are 112 keys or the 3 condition tokens. The
-/// row-major form (one query's scores at a time) spent most of its time in
-/// reductions across 3-long rows: cross-attention at batch 1 over 112
-/// queries took 49 µs for 43 kflop. Cost: 4·N·M·d flops and N·M
-/// exponentials per head.
+/// Queries per register block of the forward: two 8-lane vectors on AVX2,
+/// one 16-lane vector on AVX-512.
+const QUERY_BLOCK: usize = 16;
+
+/// Keys (in the scores) or channels (in the output) per register block:
+/// with [`QUERY_BLOCK`], a 4 × 16 block of accumulators, 8 AVX2
+/// registers, that each step updates from one load of 16 values and 4
+/// broadcasts.
+const ROW_BLOCK: usize = 4;
+
+/// One head's slice of a `[B, L, C]` tensor, transposed to `[rows, cols]`
+/// (`rows ≥ d`, `cols ≥ len`), zero beyond `[d, len]`: the forward's
+/// operands, padded to whole register blocks so its loops need no
+/// remainders.
+#[inline(always)]
+fn gather_padded<T: FastFloat>(
+    x: &[T],
+    (b, h, len): (usize, usize, usize),
+    (rows, cols): (usize, usize),
+    dims: &Dims,
+) -> Vec<T> {
+    let d = dims.d();
+    let mut out = vec![T::zero(); rows * cols];
+    for j in 0..len {
+        let row = &x[(b * len + j) * dims.c + h * d..][..d];
+        for (dd, &v) in row.iter().enumerate() {
+            out[dd * cols + j] = v;
+        }
+    }
+    out
+}
+
+/// `acc[r][i] += a[r][t]·x[t][i]` over `steps` t, a [`ROW_BLOCK`] ×
+/// [`QUERY_BLOCK`] block the compiler keeps in vector registers: `a(t)`
+/// gives the block's four row coefficients of step t, `x(t)` its 16
+/// query values. Cost: 64 multiply-adds per step.
+#[inline(always)]
+fn register_block<'a, T: FastFloat + 'a>(
+    steps: usize,
+    a: impl Fn(usize) -> [T; ROW_BLOCK],
+    x: impl Fn(usize) -> &'a [T],
+) -> [[T; QUERY_BLOCK]; ROW_BLOCK] {
+    // Four named rows and a fixed-length inner loop: the shape the
+    // compiler turns into vector multiply-adds on registers (an array of
+    // rows indexed in a loop stayed in memory, one scalar at a time).
+    let (mut r0, mut r1, mut r2, mut r3) = (
+        [T::zero(); QUERY_BLOCK],
+        [T::zero(); QUERY_BLOCK],
+        [T::zero(); QUERY_BLOCK],
+        [T::zero(); QUERY_BLOCK],
+    );
+    for t in 0..steps {
+        let [c0, c1, c2, c3] = a(t);
+        let x = &x(t)[..QUERY_BLOCK];
+        for i in 0..QUERY_BLOCK {
+            r0[i] += c0 * x[i];
+            r1[i] += c1 * x[i];
+            r2[i] += c2 * x[i];
+            r3[i] += c3 * x[i];
+        }
+    }
+    [r0, r1, r2, r3]
+}
+
+/// The forward, query-major: Q, K and V of a head are laid out `[d, L]`
+/// (padded to whole blocks), and the two products run as register blocks
+/// of 4 rows × 16 queries — scores `S[j, i] = Σ_dd k_j,dd·q_i,dd` four
+/// keys at a time, the softmax across the key rows, `O[dd, i] = Σ_j
+/// v_j,dd·p_j,i` four channels at a time — so the lanes fill whether
+/// there are 112 keys or the 3 condition tokens. The previous form, one
+/// pass over a whole score row per multiply-add of four, loaded and
+/// stored its accumulators at every step: 6.6 GFLOP/s on the U-Net's
+/// self-attention (112 positions, 8-wide heads, AVX2). Cost: 4·N·M·d
+/// flops and N·M exponentials per head.
 fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T> {
     let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
     let scale = T::from_const(1.0 / (d as f64).sqrt());
-    let heads = per_head(
+    let round_up = |x: usize, to: usize| x.div_ceil(to) * to;
+    let (mp, dp, np) = (
+        round_up(m, ROW_BLOCK),
+        round_up(d, ROW_BLOCK),
+        round_up(n.max(1), QUERY_BLOCK),
+    );
+    let heads = per_head_padded(
         dims,
         (k, v),
+        (dp, mp),
         #[inline(always)]
         |b, h, kt, vt| {
-            let qt = gather_t(q, b, h, n, dims);
-            let mut o = vec![T::zero(); d * n];
-            let tile = QUERY_TILE.min(n.max(1));
+            let qt = gather_padded(q, (b, h, n), (d, np), dims);
+            let mut o = vec![T::zero(); d * np];
+            let tile = QUERY_TILE.min(np);
             let mut scores = vec![T::zero(); m * tile];
             let mut max = vec![T::zero(); tile];
             let mut inv_sum = vec![T::zero(); tile];
-            for i0 in (0..n).step_by(tile) {
-                let len = tile.min(n - i0);
+            for i0 in (0..np).step_by(tile) {
+                let len = tile.min(np - i0);
                 let s = &mut scores[..m * len];
-                s.fill(T::zero());
-                for (j, row) in s.chunks_exact_mut(len).enumerate() {
-                    add_combination(
-                        row,
-                        d,
-                        |dd| kt[dd * m + j] * scale,
-                        |dd| &qt[dd * n + i0..][..len],
-                    );
+                for j0 in (0..m).step_by(ROW_BLOCK) {
+                    for ib in (0..len).step_by(QUERY_BLOCK) {
+                        let acc = register_block(
+                            d,
+                            |dd| std::array::from_fn(|r| kt[dd * mp + j0 + r] * scale),
+                            |dd| &qt[dd * np + i0 + ib..],
+                        );
+                        for (r, row) in acc.iter().enumerate().take(m - j0) {
+                            s[(j0 + r) * len + ib..][..QUERY_BLOCK].copy_from_slice(row);
+                        }
+                    }
                 }
                 let (max, inv_sum) = (&mut max[..len], &mut inv_sum[..len]);
                 max.copy_from_slice(&s[..len]);
                 for row in s.chunks_exact(len).skip(1) {
                     for (a, &x) in max.iter_mut().zip(row) {
-                        if x > *a {
-                            *a = x;
-                        }
+                        *a = a.max_k(x);
                     }
                 }
                 inv_sum.fill(T::zero());
@@ -228,17 +296,20 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
                     *sum = T::one() / *sum;
                 }
                 let s = &*s;
-                for dd in 0..d {
-                    add_combination(
-                        &mut o[dd * n + i0..][..len],
-                        m,
-                        |j| vt[dd * m + j],
-                        |j| &s[j * len..][..len],
-                    );
-                }
-                for dd in 0..d {
-                    for (x, &inv) in o[dd * n + i0..][..len].iter_mut().zip(&*inv_sum) {
-                        *x *= inv;
+                for d0 in (0..d).step_by(ROW_BLOCK) {
+                    for ib in (0..len).step_by(QUERY_BLOCK) {
+                        let acc = register_block(
+                            m,
+                            |j| std::array::from_fn(|r| vt[(d0 + r) * mp + j]),
+                            |j| &s[j * len + ib..],
+                        );
+                        let inv = &inv_sum[ib..][..QUERY_BLOCK];
+                        for (r, row) in acc.iter().enumerate().take(d - d0) {
+                            let dst = &mut o[(d0 + r) * np + i0 + ib..][..QUERY_BLOCK];
+                            for ((y, &x), &w) in dst.iter_mut().zip(row).zip(inv) {
+                                *y = x * w;
+                            }
+                        }
                     }
                 }
             }
@@ -248,8 +319,8 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
     let mut out = vec![T::zero(); dims.batch * n * c];
     for (i, o) in heads.iter().enumerate() {
         let (b, h) = (i / dims.heads, i % dims.heads);
-        for (dd, column) in o.chunks_exact(n.max(1)).enumerate() {
-            for (r, &x) in column.iter().enumerate() {
+        for (dd, column) in o.chunks_exact(np).enumerate() {
+            for (r, &x) in column[..n].iter().enumerate() {
                 out[(b * n + r) * c + h * d + dd] = x;
             }
         }

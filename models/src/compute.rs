@@ -132,7 +132,7 @@ pub fn run<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 
 /// Runs `f` on a worker of its own, where every parallel op inside runs
 /// in place, unsplit, and returns its result; the caller blocks
-/// meanwhile. For small work (a goal of one draw): the U-Net step
+/// meanwhile. For small work (what a lane does): the U-Net step
 /// at batch 1 took 4.6 ms on one thread against 5.7–6.0 ms split over
 /// two (extra-blocks-2 U-Net, 2-core machine), its ops being too small to
 /// pay for the hand-offs, and the other core stays free for other

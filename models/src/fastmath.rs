@@ -64,6 +64,10 @@ pub(crate) trait FastFloat: candle_core::WithDType + Send + Sync {
     fn tanh_k(self) -> Self;
     /// A constant of the type.
     fn from_const(v: f64) -> Self;
+    /// The larger of two (either, when one is NaN). Vectorised as a max
+    /// instruction; `if x > a { a = x }` became a masked store, microcoded
+    /// and slow on AMD cores.
+    fn max_k(self, other: Self) -> Self;
 }
 
 impl FastFloat for f32 {
@@ -79,6 +83,10 @@ impl FastFloat for f32 {
     fn from_const(v: f64) -> Self {
         v as f32
     }
+    #[inline(always)]
+    fn max_k(self, other: Self) -> Self {
+        self.max(other)
+    }
 }
 
 impl FastFloat for f64 {
@@ -93,6 +101,10 @@ impl FastFloat for f64 {
     #[inline(always)]
     fn from_const(v: f64) -> Self {
         v
+    }
+    #[inline(always)]
+    fn max_k(self, other: Self) -> Self {
+        self.max(other)
     }
 }
 

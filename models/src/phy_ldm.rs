@@ -553,15 +553,44 @@ impl PhyLdm {
         first_contact: &[&RgbImage],
     ) -> Result<Vec<RgbImage>, ModelError> {
         let b = first_contact.len();
+        let decoded = match self.config.decode {
+            GoalDecode::Direct => DecodedGoal {
+                goal: self.vae.decode(z)?,
+                input: None,
+            },
+            GoalDecode::Residual => {
+                let both = self.vae.decode(&Tensor::cat(&[z, z_in], 0)?)?;
+                DecodedGoal {
+                    goal: both.narrow(0, 0, b)?,
+                    input: Some(both.narrow(0, b, b)?),
+                }
+            }
+        };
+        self.finish_goal(decoded, first_contact)
+    }
+
+    /// `D(z_in)`, what the residual decoding subtracts, or `None` under
+    /// the direct decoding. Cost: one decode at batch B, or nothing.
+    fn decode_inputs(&self, z_in: &Tensor) -> Result<Option<Tensor>, ModelError> {
+        Ok(match self.config.decode {
+            GoalDecode::Direct => None,
+            GoalDecode::Residual => Some(self.vae.decode(z_in)?),
+        })
+    }
+
+    /// The goal images from decoded latents: `x_c + D(z) − D(z_in)` (or
+    /// `D(z)`), refined. Cost: one refiner pass at batch B.
+    fn finish_goal(
+        &self,
+        decoded: DecodedGoal,
+        first_contact: &[&RgbImage],
+    ) -> Result<Vec<RgbImage>, ModelError> {
         let (w, h) = (self.config.image_width, self.config.image_height);
         let data: Vec<&[u8]> = first_contact.iter().map(|i| i.data.as_slice()).collect();
         let x_c = rgb_batch_to_tensor(&data, w, h, &self.device)?;
-        let goal = match self.config.decode {
-            GoalDecode::Direct => self.vae.decode(z)?,
-            GoalDecode::Residual => {
-                let both = self.vae.decode(&Tensor::cat(&[z, z_in], 0)?)?;
-                (&x_c + (both.narrow(0, 0, b)? - both.narrow(0, b, b)?)?)?
-            }
+        let goal = match decoded.input {
+            None => decoded.goal,
+            Some(input) => (&x_c + (decoded.goal - input)?)?,
         };
         Ok(tensor_to_rgb_batch(&self.vae.refine(&x_c, &goal)?)?)
     }
@@ -570,23 +599,19 @@ impl PhyLdm {
     /// encode of 2B images, `steps` U-Net passes at batch Σ draws
     /// ([`GoalInput::samples`]), one decode at batch B (2B for the residual
     /// decoding) and the refiner's pass, if any ([`Self::decode_goal`]).
-    /// A U-Net batch of at most [`SERIAL_MAX_ROWS`] runs, with everything
-    /// else, on one thread ([`crate::compute::run_serial`]); a
-    /// larger one is split into one share per lane, each sampled on its own
-    /// thread ([`crate::compute::run_in_lanes`]), while encoding and
-    /// decoding use the compute pool. Medians of the `networks` and
-    /// `goal_grpc` benches are in the README (Benchmarks).
+    /// Encoding and decoding use the compute pool. The U-Net's rows run
+    /// on the lanes ([`crate::compute::run_in_lanes`]): a batch of at most
+    /// [`SERIAL_MAX_ROWS`] on one lane, while another decodes the first
+    /// contacts for the residual decoding (the one part of the decode that
+    /// does not wait for the sampler); a larger one split into one share
+    /// per lane, each sampled on its own thread. Medians of the `networks`
+    /// and `goal_grpc` benches are in the README (Benchmarks).
     pub fn predict(
         &self,
         inputs: &[GoalInput],
         steps: usize,
     ) -> Result<Vec<GoalOutput>, ModelError> {
-        let rows: usize = inputs.iter().map(GoalInput::draws).sum();
-        if rows <= SERIAL_MAX_ROWS {
-            crate::compute::run_serial(|| self.predict_on_this_thread(inputs, steps))
-        } else {
-            crate::compute::run(|| self.predict_on_this_thread(inputs, steps))
-        }
+        crate::compute::run(|| self.predict_on_this_thread(inputs, steps))
     }
 
     /// [`Self::predict`] on the calling thread.
@@ -640,8 +665,22 @@ impl PhyLdm {
         let z_t = Tensor::from_vec(noise, (n, c, h, w), &self.device)?;
         let rows = [z_t, z_in_rows, z_cdp_rows, ctx_rows];
         let lanes = crate::compute::lane_count().min(n);
-        let z0 = if n <= SERIAL_MAX_ROWS || lanes < 2 {
-            self.sample(&rows, steps)?
+        let z_in_unscaled = (&z_in / self.config.latent_scale)?;
+        let (z0, decoded_inputs) = if n <= SERIAL_MAX_ROWS {
+            // One lane samples; another, idle otherwise, decodes the first
+            // contacts meanwhile.
+            let jobs = [LaneJob::Sample, LaneJob::DecodeInputs];
+            let mut done = crate::compute::run_in_lanes(jobs.to_vec(), |job| match job {
+                LaneJob::Sample => self.sample(&rows, steps).map(Some),
+                LaneJob::DecodeInputs => self.decode_inputs(&z_in_unscaled),
+            })
+            .into_iter();
+            let z0 = done.next().transpose()?.flatten();
+            let inputs = done.next().transpose()?.flatten();
+            let z0 = z0.ok_or_else(|| ModelError::Input("the sampler returned nothing".into()))?;
+            (z0, Some(inputs))
+        } else if lanes < 2 {
+            (self.sample(&rows, steps)?, None)
         } else {
             // Each lane samples its share of the rows on one thread.
             let shares = crate::compute::shares(n, lanes);
@@ -649,13 +688,22 @@ impl PhyLdm {
                 let [z_t, z_in, z_cdp, ctx] = rows.each_ref().map(|t| t.narrow(0, start, len));
                 self.sample(&[z_t?, z_in?, z_cdp?, ctx?], steps)
             });
-            Tensor::cat(&parts.into_iter().collect::<Result<Vec<_>, _>>()?, 0)?
+            let z0 = Tensor::cat(&parts.into_iter().collect::<Result<Vec<_>, _>>()?, 0)?;
+            (z0, None)
         };
         let z0 = mean_of_draws(&z0, &draws)?;
         let z_s = self.config.target.to_goal(&z0, &z_in)?;
         let latent = (z_s / self.config.latent_scale)?;
-        let z_in = (z_in / self.config.latent_scale)?;
-        let images = self.decode_goal(&latent, &z_in, &imgs[..b])?;
+        let images = match decoded_inputs {
+            Some(input) => self.finish_goal(
+                DecodedGoal {
+                    goal: self.vae.decode(&latent)?,
+                    input,
+                },
+                &imgs[..b],
+            )?,
+            None => self.decode_goal(&latent, &z_in_unscaled, &imgs[..b])?,
+        };
         let flat = latent.flatten_from(1)?.to_vec2::<f32>()?;
         Ok(images
             .into_iter()
@@ -700,6 +748,22 @@ impl PhyLdm {
     }
 }
 
+/// Decoded goal latents, with the first contacts' decodings when the
+/// goal is decoded as a residual.
+struct DecodedGoal {
+    goal: Tensor,
+    input: Option<Tensor>,
+}
+
+/// What a lane does for a prediction of one U-Net row.
+#[derive(Debug, Clone, Copy)]
+enum LaneJob {
+    /// DDIM over the row.
+    Sample,
+    /// `D(z_in)` for the residual decoding.
+    DecodeInputs,
+}
+
 /// The mean over each input's consecutive rows of `rows` (`draws[i]` rows
 /// for input i). Cost: one pass over the rows when any input has several.
 fn mean_of_draws(rows: &Tensor, draws: &[usize]) -> Result<Tensor, ModelError> {
@@ -715,11 +779,12 @@ fn mean_of_draws(rows: &Tensor, draws: &[usize]) -> Result<Tensor, ModelError> {
     Ok(Tensor::cat(&means, 0)?)
 }
 
-/// The largest U-Net batch [`PhyLdm::predict`] runs on one thread; larger
-/// ones are split over the lanes. A U-Net step at batch 1 / 2 / 4 took
-/// 4.6 / 8.9 / 16.7 ms on one thread and 5.8 / 10.1 / 16.7 ms with each op
-/// split over two (2-core machine), and two lanes run side by side at the
-/// speed of one, so from two rows on, lanes win.
+/// The largest U-Net batch [`PhyLdm::predict`] samples on one lane, with
+/// the first contacts decoded on another meanwhile; larger ones are split
+/// over the lanes. A U-Net step at batch 1 / 2 / 4 took 4.6 / 8.9 / 16.7
+/// ms on one thread and 5.8 / 10.1 / 16.7 ms with each op split over two
+/// (2-core machine), and two lanes run side by side at the speed of one,
+/// so from two rows on, lanes win.
 pub const SERIAL_MAX_ROWS: usize = 1;
 
 /// Writes a weights folder: the config and two safetensors files.

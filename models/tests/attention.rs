@@ -42,6 +42,11 @@ fn matches_the_composed_attention_forward_and_gradients() -> Result<()> {
         // More queries than one tile of the forward's score buffer (128):
         // two full tiles and a partial one.
         (1, 300, 5, 16, 2, DType::F64, 1e-10),
+        // The same odd sizes in f32: queries and keys that fill no whole
+        // register block (16 queries, 4 keys or channels).
+        (2, 7, 7, 8, 2, DType::F32, 2e-5),
+        (3, 28, 3, 64, 4, DType::F32, 2e-5),
+        (1, 300, 5, 16, 2, DType::F32, 2e-5),
     ];
     for (b, n, m, c, heads, dtype, tol) in cases {
         let var = |rows: usize| -> Result<Var> {

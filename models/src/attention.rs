@@ -72,21 +72,6 @@ impl Dims {
     }
 }
 
-/// One head's slice of a `[B, L, C]` tensor, transposed to `[d, L]` (so the
-/// loops over positions run on contiguous memory).
-#[inline(always)]
-fn gather_t<T: FastFloat>(x: &[T], b: usize, h: usize, len: usize, dims: &Dims) -> Vec<T> {
-    let d = dims.d();
-    let mut out = vec![T::zero(); d * len];
-    for j in 0..len {
-        let row = &x[(b * len + j) * dims.c + h * d..][..d];
-        for (dd, &v) in row.iter().enumerate() {
-            out[dd * len + j] = v;
-        }
-    }
-    out
-}
-
 /// The softmax-normalised scores of query row `qi` (d values) against the
 /// keys `kt` `[d, M]`, into `p`.
 #[inline(always)]
@@ -110,35 +95,10 @@ fn probabilities<T: FastFloat>(qi: &[T], kt: &[T], scale: T, p: &mut [T]) {
 }
 
 /// Runs `job(b, h, kt, vt)` for every (sample, head), with that head's
-/// keys and values as [`gather_t`] lays them out, in parallel when there is
-/// more than one, and returns the results in (b, h) order.
+/// keys and values as [`gather_padded`] lays them out (`[rows, cols]`,
+/// `[d, M]` unpadded), in parallel when there is more than one, and
+/// returns the results in (b, h) order.
 fn per_head<T: FastFloat, R: Send>(
-    dims: &Dims,
-    (k, v): (&[T], &[T]),
-    job: impl Fn(usize, usize, &[T], &[T]) -> R + Sync,
-) -> Vec<R> {
-    let jobs = dims.batch * dims.heads;
-    let run = |i: usize| {
-        vectorized(
-            #[inline(always)]
-            || {
-                let (b, h) = (i / dims.heads, i % dims.heads);
-                let kt = gather_t(k, b, h, dims.m, dims);
-                let vt = gather_t(v, b, h, dims.m, dims);
-                job(b, h, &kt, &vt)
-            },
-        )
-    };
-    if jobs > 1 {
-        (0..jobs).into_par_iter().map(run).collect()
-    } else {
-        (0..jobs).map(run).collect()
-    }
-}
-
-/// [`per_head`] for the forward: each head's keys and values as
-/// [`gather_padded`] lays them out, `[rows, cols]`.
-fn per_head_padded<T: FastFloat, R: Send>(
     dims: &Dims,
     (k, v): (&[T], &[T]),
     (rows, cols): (usize, usize),
@@ -179,9 +139,9 @@ const QUERY_BLOCK: usize = 16;
 const ROW_BLOCK: usize = 4;
 
 /// One head's slice of a `[B, L, C]` tensor, transposed to `[rows, cols]`
-/// (`rows ≥ d`, `cols ≥ len`), zero beyond `[d, len]`: the forward's
-/// operands, padded to whole register blocks so its loops need no
-/// remainders.
+/// (`rows ≥ d`, `cols ≥ len`; zero beyond `[d, len]`), so the loops over
+/// positions run on contiguous memory: the forward pads its operands to
+/// whole register blocks so that its loops need no remainders.
 #[inline(always)]
 fn gather_padded<T: FastFloat>(
     x: &[T],
@@ -251,7 +211,7 @@ fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T>
         round_up(d, ROW_BLOCK),
         round_up(n.max(1), QUERY_BLOCK),
     );
-    let heads = per_head_padded(
+    let heads = per_head(
         dims,
         (k, v),
         (dp, mp),
@@ -343,6 +303,7 @@ fn backward_typed<T: FastFloat>(
     let heads = per_head(
         dims,
         (k, v),
+        (d, m),
         #[inline(always)]
         |b, h, kt, vt| {
             let mut p = vec![T::zero(); m];

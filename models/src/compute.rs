@@ -191,6 +191,29 @@ pub fn run_in_lanes<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync) 
     })
 }
 
+/// Runs `a` on the first lane and `b` on the second at once, and returns
+/// both results; the caller blocks until both are done. For two different
+/// pieces of work that do not wait for each other (a goal's sampling and
+/// the decoding of its first contact). With one lane both run on it, one
+/// after the other; with none, on the caller. Cost: one scoped OS thread.
+pub fn join_in_lanes<RA: Send, RB: Send>(
+    a: impl FnOnce() -> RA + Send,
+    b: impl FnOnce() -> RB + Send,
+) -> (RA, RB) {
+    match lanes() {
+        [] => (a(), b()),
+        [only] => (only.install(a), only.install(b)),
+        [first, second, ..] => std::thread::scope(|scope| {
+            let other = scope.spawn(move || second.install(b));
+            let ra = first.install(a);
+            match other.join() {
+                Ok(rb) => (ra, rb),
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,6 +254,20 @@ mod tests {
                 "an item in a lane would split over {count} threads"
             );
             assert_eq!(index, Some(0), "an item ran outside its lane's worker");
+        }
+    }
+
+    #[test]
+    fn joined_work_runs_at_once_on_two_lanes() {
+        let (a, b) = join_in_lanes(|| (threads(), 2), || (threads(), 3));
+        assert_eq!((a.1, b.1), (2, 3), "results came back swapped");
+        assert_eq!((a.0, b.0), (1, 1), "joined work would split its ops");
+        if lane_count() >= 2 {
+            // Each side waits for the other: this returns only if both
+            // run at the same time.
+            let met = std::sync::Barrier::new(2);
+            let (x, y) = join_in_lanes(|| met.wait().is_leader(), || met.wait().is_leader());
+            assert!(x != y, "one leader per barrier");
         }
     }
 

@@ -600,7 +600,7 @@ impl PhyLdm {
     /// ([`GoalInput::samples`]), one decode at batch B (2B for the residual
     /// decoding) and the refiner's pass, if any ([`Self::decode_goal`]).
     /// Encoding and decoding use the compute pool. The U-Net's rows run
-    /// on the lanes ([`crate::compute::run_in_lanes`]): a batch of at most
+    /// on the lanes ([`crate::compute::join_in_lanes`], [`crate::compute::run_in_lanes`]): a batch of at most
     /// [`SERIAL_MAX_ROWS`] on one lane, while another decodes the first
     /// contacts for the residual decoding (the one part of the decode that
     /// does not wait for the sampler); a larger one split into one share
@@ -666,19 +666,16 @@ impl PhyLdm {
         let rows = [z_t, z_in_rows, z_cdp_rows, ctx_rows];
         let lanes = crate::compute::lane_count().min(n);
         let z_in_unscaled = (&z_in / self.config.latent_scale)?;
+        // `Some` when the first contacts are decoded already (the inner
+        // `None` under the direct decoding, which needs no such decode).
         let (z0, decoded_inputs) = if n <= SERIAL_MAX_ROWS {
             // One lane samples; another, idle otherwise, decodes the first
             // contacts meanwhile.
-            let jobs = [LaneJob::Sample, LaneJob::DecodeInputs];
-            let mut done = crate::compute::run_in_lanes(jobs.to_vec(), |job| match job {
-                LaneJob::Sample => self.sample(&rows, steps).map(Some),
-                LaneJob::DecodeInputs => self.decode_inputs(&z_in_unscaled),
-            })
-            .into_iter();
-            let z0 = done.next().transpose()?.flatten();
-            let inputs = done.next().transpose()?.flatten();
-            let z0 = z0.ok_or_else(|| ModelError::Input("the sampler returned nothing".into()))?;
-            (z0, Some(inputs))
+            let (z0, inputs) = crate::compute::join_in_lanes(
+                || self.sample(&rows, steps),
+                || self.decode_inputs(&z_in_unscaled),
+            );
+            (z0?, Some(inputs?))
         } else if lanes < 2 {
             (self.sample(&rows, steps)?, None)
         } else {
@@ -753,15 +750,6 @@ impl PhyLdm {
 struct DecodedGoal {
     goal: Tensor,
     input: Option<Tensor>,
-}
-
-/// What a lane does for a prediction of one U-Net row.
-#[derive(Debug, Clone, Copy)]
-enum LaneJob {
-    /// DDIM over the row.
-    Sample,
-    /// `D(z_in)` for the residual decoding.
-    DecodeInputs,
 }
 
 /// The mean over each input's consecutive rows of `rows` (`draws[i]` rows

@@ -199,9 +199,11 @@ fn register_block<'a, T: FastFloat + 'a>(
 /// v_j,dd·p_j,i` four channels at a time — so the lanes fill whether
 /// there are 112 keys or the 3 condition tokens. The previous form, one
 /// pass over a whole score row per multiply-add of four, loaded and
-/// stored its accumulators at every step: 6.6 GFLOP/s on the U-Net's
-/// self-attention (112 positions, 8-wide heads, AVX2). Cost: 4·N·M·d
-/// flops and N·M exponentials per head.
+/// stored its accumulators at every step: on the U-Net's self-attention
+/// (112 positions, 8-wide heads, batch 4, AVX2) 6.4 GFLOP/s against 7.4
+/// now, where the softmax's exponentials take about a third of the time
+/// (`--example attention_cost`). Cost: 4·N·M·d flops and N·M
+/// exponentials per head.
 fn forward_typed<T: FastFloat>(q: &[T], k: &[T], v: &[T], dims: &Dims) -> Vec<T> {
     let (n, m, d, c) = (dims.n, dims.m, dims.d(), dims.c);
     let scale = T::from_const(1.0 / (d as f64).sqrt());

@@ -64,7 +64,7 @@ pub(crate) trait FastFloat: candle_core::WithDType + Send + Sync {
     fn tanh_k(self) -> Self;
     /// A constant of the type.
     fn from_const(v: f64) -> Self;
-    /// The larger of two (either, when one is NaN). Vectorised as a max
+    /// The larger of two (the other, when one is NaN). Vectorised as a max
     /// instruction; `if x > a { a = x }` became a masked store, microcoded
     /// and slow on AMD cores.
     fn max_k(self, other: Self) -> Self;

@@ -13,7 +13,7 @@ use crate::sim::{
     sensor::{render, SensorNoise, SensorParams},
     trial::{GripperParams, Scene},
 };
-use phytac_models::RgbImage;
+use phytac_image::RgbImage;
 
 /// Resolves `--objects`: library names, or object files.
 pub fn resolve_objects(names: &[String]) -> anyhow::Result<Vec<ObjectSpec>> {

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use phytac_models::plot::{LinePlot, Series};
+use phytac_image::plot::{LinePlot, Series};
 use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

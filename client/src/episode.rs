@@ -12,7 +12,8 @@
 use std::sync::Arc;
 
 use anyhow::{bail, Context};
-use phytac_models::{phy_ldm::PhyLdm, RgbImage};
+use phytac_image::RgbImage;
+use phytac_models::phy_ldm::PhyLdm;
 use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -275,14 +276,14 @@ pub async fn run_episode(
             }),
             candidates: plans
                 .iter()
-                .map(|p| phytac_server::wire::grasp_to_pb(&p.planned))
+                .map(|p| phytac_geometry::wire::grasp_to_pb(&p.planned))
                 .collect(),
             pad: Some(pb::PadGeometry {
                 width_mm: cfg.sensor.pad_width,
                 height_mm: cfg.sensor.pad_height,
             }),
             patch: Some(pb::PatchOptions {
-                depth_band_mm: 3.0,
+                depth_band_mm: phytac_geometry::DEFAULT_DEPTH_BAND_MM,
                 image_width: cfg.sensor.width,
                 image_height: cfg.sensor.height,
                 ..Default::default()
@@ -553,7 +554,6 @@ impl GoalQuery<'_> {
             .predict_tactile_goal(pb::PredictTactileGoalRequest {
                 first_contact: raw(frame),
                 contact_depth_map: Some(self.depth.clone()),
-                depth_band_mm: 3.0,
                 mass_g: self.scene.spec.mass_g,
                 texture: self.scene.spec.material.clone(),
                 command_mm: Some(command_mm),

@@ -370,7 +370,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
             let Some(goal) = resp.goal else {
                 bail!("the server returned no goal image");
             };
-            let img = phytac_models::RgbImage::new(goal.width, goal.height, goal.data)?;
+            let img = phytac_image::RgbImage::new(goal.width, goal.height, goal.data)?;
             if let Some(dir) = args.out.parent() {
                 std::fs::create_dir_all(dir)?;
             }

@@ -1,4 +1,4 @@
-//! A tiny simulated data set, written and read back by the models crate's
+//! A tiny simulated data set, written and read back by the data-set crate's
 //! reader — the same reader the real sample goes through.
 
 use phytac_client::sim::{
@@ -7,10 +7,8 @@ use phytac_client::sim::{
     sensor::SensorParams,
     trial::GripperParams,
 };
-use phytac_models::{
-    dataset::{Dataset, LEVER_ARM_FILE},
-    RgbImage,
-};
+use phytac_dataset::{Dataset, Truth, LEVER_ARM_FILE, TRUTH_FILE};
+use phytac_image::RgbImage;
 
 fn tiny(out: &std::path::Path, seed: u64) -> phytac_client::sim::dataset::DatasetSummary {
     let objects: Vec<_> = library()
@@ -74,6 +72,14 @@ fn tiny_dataset_round_trips_through_the_reader() {
         .expect("json");
         let best = t.fingers[0].best as usize;
         assert_eq!(truth["best"].as_u64(), Some(best as u64));
+        // The one truth type every reader uses reads the writer's file.
+        let path = t.truth.as_ref().expect("truth");
+        assert!(path.ends_with(TRUTH_FILE));
+        let typed = Truth::read(path).expect("the shared truth type reads it");
+        assert_eq!(typed.best as usize, best);
+        assert_eq!(typed.frames.force_n.len(), t.log.len());
+        assert_eq!(typed.frames.phase.len(), t.log.len());
+        assert!((typed.lever_arm_mm - lever).abs() < 1e-3, "{}", t.id());
         let forces: Vec<f64> = truth["frames"]["force_n"]
             .as_array()
             .expect("forces")

@@ -32,7 +32,7 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let (w, h) = (model.config.image_width, model.config.image_height);
     let pixels = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
-    let img = phytac_models::RgbImage::new(w as u32, h as u32, pixels)?;
+    let img = phytac_image::RgbImage::new(w as u32, h as u32, pixels)?;
     let [c, lh, lw] = model.config.latent_shape();
     println!(
         "{} compute threads, {} lanes",

@@ -17,10 +17,10 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::ddim::Schedule;
-use crate::image::RgbImage;
-use crate::tensors::{rgb_batch_to_tensor, tensor_to_rgb_batch};
+use crate::pixels::{rgb_batch_to_tensor, tensor_to_rgb_batch};
 use crate::unet::{Condition, UNet, UNetConfig};
 use crate::vae::{Vae, VaeConfig};
+use phytac_image::RgbImage;
 
 /// The config file's name in a weights folder.
 pub const CONFIG_FILE: &str = "phy_ldm.json";
@@ -28,6 +28,11 @@ pub const CONFIG_FILE: &str = "phy_ldm.json";
 pub const VAE_FILE: &str = "vae.safetensors";
 /// The U-Net's weight file.
 pub const UNET_FILE: &str = "unet.safetensors";
+/// The training record beside the config (data, settings, losses, measured
+/// metrics, times): written by `phytac-train`, never read to serve. Configs
+/// of format version 5 and earlier carried it inline as `training`, which
+/// [`read_config`] skips.
+pub const TRAINING_RECORD_FILE: &str = "phy_ldm.training.json";
 /// The version of the folder layout and config this code writes. Version
 /// 2 added [`ModelConfig::target`]: a version-1 reader would ignore the
 /// field and sample the change from first contact as if it were the goal
@@ -74,9 +79,6 @@ pub struct ModelConfig {
     /// latent itself).
     #[serde(default)]
     pub target: DiffusionTarget,
-    /// Training data, settings, losses, measured metrics, times.
-    #[serde(default)]
-    pub training: serde_json::Value,
 }
 
 /// How a sampled goal latent becomes the goal image.

@@ -83,7 +83,7 @@ fn bench(c: &mut Criterion) {
             ..Default::default()
         };
         group.bench_function(format!("{count}_candidates"), |b| {
-            b.iter(|| phytac_server::service::rank_grasps(&req).map(|r| r.ranked.len()))
+            b.iter(|| phytac_server::rank::rank_grasps(&req).map(|r| r.ranked.len()))
         });
         grpc.push((count, req));
     }

@@ -10,12 +10,10 @@
 
 pub mod config;
 pub mod goal;
-pub mod ranking;
+pub mod images;
+pub mod rank;
 pub mod service;
 pub mod servo;
-pub mod sessions;
-pub mod streaming;
-pub mod wire;
 
 use std::{future::Future, time::Duration};
 
@@ -81,11 +79,11 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
         })?;
         tracing::info!(latent = control.config.latent_dim, "control encoder loaded");
         (
-            Some(goal::GoalModel::start(model, config.batch())),
+            Some(goal::GoalBatcher::start(model, config.batch())),
             Some(std::sync::Arc::new(control)),
         )
     };
-    let sessions = std::sync::Arc::new(sessions::SessionStore::new(
+    let sessions = std::sync::Arc::new(servo::sessions::SessionStore::new(
         config.max_sessions,
         config.session_ttl(),
     ));
@@ -102,12 +100,29 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             }
         }
     });
-    Ok(PhytacService::new(
-        goal,
-        control,
-        sessions,
-        config.goal_limits(),
-    ))
+    let record = if config.no_model {
+        String::new()
+    } else {
+        read_training_record(&config.weights_dir)
+    };
+    Ok(
+        PhytacService::new(goal, control, sessions, config.goal_limits())
+            .with_training_record(record),
+    )
+}
+
+/// The goal model's training record as text, for GetModelInfo: read, not
+/// parsed (serving needs none of it). Empty, with a warning, when the file
+/// is absent or unreadable: the record informs, it never gates serving.
+fn read_training_record(dir: &std::path::Path) -> String {
+    let path = dir.join(phytac_models::phy_ldm::TRAINING_RECORD_FILE);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "no training record");
+            String::new()
+        }
+    }
 }
 
 /// Serves phytac on `listener` until `shutdown` completes, then reports

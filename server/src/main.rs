@@ -1,8 +1,9 @@
 //! `phytac-server`: parses the configuration and runs the service.
 
+mod cli;
+
 use anyhow::Context;
 use clap::Parser;
-use phytac_server::Config;
 use tracing_subscriber::EnvFilter;
 
 fn main() -> anyhow::Result<()> {
@@ -16,8 +17,9 @@ fn main() -> anyhow::Result<()> {
 }
 
 async fn run() -> anyhow::Result<()> {
-    let config = Config::parse();
-    let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&config.log))?;
+    let args = cli::Args::parse();
+    let config = args.config();
+    let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&args.log))?;
     // Colour only on a terminal: log collectors in containers get plain text.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stdout());
     tracing_subscriber::fmt()

@@ -13,21 +13,21 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{
-    goal::{GoalError, GoalModel},
-    ranking::{self, sampler, RankError},
-    sessions::{Goal, SessionError, SessionStore},
-    streaming::{self, ServoContext},
-    wire::{self, GoalLimits},
+    goal::{self, GoalBatcher, GoalError, GoalLimits},
+    images, rank,
+    servo::sessions::{Goal, SessionError, SessionStore},
+    servo::stream::{self, ServoContext},
 };
 
 /// Shared state of the service (cheap to clone: everything is behind `Arc`s
 /// or is plain configuration).
 #[derive(Clone)]
 pub struct PhytacService {
-    goal: Option<GoalModel>,
+    goal: Option<GoalBatcher>,
     control: Option<Arc<ControlModel>>,
     sessions: Arc<SessionStore>,
     limits: GoalLimits,
+    training_record: Arc<str>,
 }
 
 impl Default for PhytacService {
@@ -46,7 +46,7 @@ impl PhytacService {
     /// RankGrasps only), a session table and what goal requests may ask
     /// for (steps clamped to 1..=1000, at least one draw).
     pub fn new(
-        goal: Option<GoalModel>,
+        goal: Option<GoalBatcher>,
         control: Option<Arc<ControlModel>>,
         sessions: Arc<SessionStore>,
         limits: GoalLimits,
@@ -63,7 +63,15 @@ impl PhytacService {
                 default_samples: limits.default_samples.clamp(1, max_samples),
                 max_samples,
             },
+            training_record: Arc::from(""),
         }
+    }
+
+    /// The goal model's training record, served verbatim (never parsed) as
+    /// `ModelInfo.training_metadata_json`.
+    pub fn with_training_record(mut self, record: String) -> Self {
+        self.training_record = Arc::from(record);
+        self
     }
 
     /// The session table.
@@ -93,7 +101,11 @@ impl From<GoalError> for Status {
 }
 
 /// GetModelInfo's answer for loaded models.
-pub fn model_info(model: &PhyLdm, control: Option<&ControlModel>) -> pb::ModelInfo {
+pub fn model_info(
+    model: &PhyLdm,
+    control: Option<&ControlModel>,
+    training_record: &str,
+) -> pb::ModelInfo {
     let c = &model.config;
     pb::ModelInfo {
         loaded: true,
@@ -110,7 +122,7 @@ pub fn model_info(model: &PhyLdm, control: Option<&ControlModel>) -> pb::ModelIn
                 bytes: f.bytes,
             })
             .collect(),
-        training_metadata_json: c.training.to_string(),
+        training_metadata_json: training_record.to_string(),
         server_version: env!("CARGO_PKG_VERSION").to_string(),
         control_latent: control
             .map(|_| LATENT_NAMES.iter().map(|n| n.to_string()).collect())
@@ -118,47 +130,6 @@ pub fn model_info(model: &PhyLdm, control: Option<&ControlModel>) -> pb::ModelIn
         takes_lever_arm: c.unet.lever_arm_scale_mm.is_some(),
         ..Default::default()
     }
-}
-
-impl From<RankError> for Status {
-    fn from(e: RankError) -> Self {
-        Status::invalid_argument(e.to_string())
-    }
-}
-
-/// RankGrasps in plain Rust: validation, sampling when asked, ranking and
-/// response building. CPU-bound; call it off the async runtime.
-pub fn rank_grasps(req: &pb::RankGraspsRequest) -> Result<pb::RankGraspsResponse, Status> {
-    let mut input = wire::rank_input(req)?;
-    let mut normals_estimated = false;
-    let mut sampled = Vec::new();
-    let candidates = if input.candidates.is_empty() {
-        normals_estimated = input.cloud.ensure_normals(input.params.patch.k_neighbors);
-        let normals = input.cloud.normals().unwrap_or_default();
-        sampled = sampler::sample_antipodal(input.cloud.points(), normals, &input.sampler);
-        if sampled.is_empty() {
-            return Err(Status::failed_precondition(
-                "object: no force-closed antipodal grasp fits the gripper \
-                 (try a larger sampler.max_width_mm or sampler.friction)",
-            ));
-        }
-        &sampled
-    } else {
-        normals_estimated = normals_estimated || input.cloud.normals().is_none();
-        &input.candidates
-    };
-    let mut params = input.params;
-    if params.top_n.is_some_and(|n| n > candidates.len()) {
-        // The sampler found fewer than asked for: rank what exists.
-        params.top_n = Some(candidates.len());
-    }
-    let ranked = ranking::rank(&input.cloud, candidates, &params)?;
-    Ok(pb::RankGraspsResponse {
-        ranked: ranked.iter().map(wire::ranked_to_pb).collect(),
-        sampled: sampled.iter().map(wire::grasp_to_pb).collect(),
-        normals_estimated,
-        num_points: input.cloud.len() as u32,
-    })
 }
 
 type ServoStream = Pin<Box<dyn Stream<Item = Result<pb::ServoCommand, Status>> + Send>>;
@@ -171,7 +142,7 @@ impl Phytac for PhytacService {
         request: Request<pb::RankGraspsRequest>,
     ) -> Result<Response<pb::RankGraspsResponse>, Status> {
         let req = request.into_inner();
-        let result = tokio::task::spawn_blocking(move || rank_grasps(&req))
+        let result = tokio::task::spawn_blocking(move || rank::rank_grasps(&req))
             .await
             .map_err(|e| Status::internal(format!("ranking task failed: {e}")))?;
         match &result {
@@ -198,7 +169,7 @@ impl Phytac for PhytacService {
             (c.image_width as u32, c.image_height as u32)
         };
         let limits = self.limits;
-        let checked = tokio::task::spawn_blocking(move || wire::goal_request(&req, w, h, limits))
+        let checked = tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits))
             .await
             .map_err(|e| Status::internal(format!("decoding task failed: {e}")))?
             .inspect_err(|s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"))?;
@@ -208,14 +179,13 @@ impl Phytac for PhytacService {
             Some(options) => self.sessions.open(
                 Goal {
                     image: out.image.clone(),
-                    latent: out.latent.clone(),
                 },
                 options,
             )?,
             None => String::new(),
         };
         Ok(Response::new(pb::PredictTactileGoalResponse {
-            goal: Some(wire::raw_image_to_pb(&out.image)),
+            goal: Some(images::raw_image_to_pb(&out.image)),
             goal_latent: Some(pb::Latent {
                 shape: shape.iter().map(|&d| d as u32).collect(),
                 values: out.latent,
@@ -240,11 +210,9 @@ impl Phytac for PhytacService {
             control,
             sessions: self.sessions.clone(),
         };
-        let stream = streaming::start(ctx, request.into_inner())
-            .await
-            .inspect_err(
-                |s| tracing::info!(code = ?s.code(), message = s.message(), "servo start rejected"),
-            )?;
+        let stream = stream::start(ctx, request.into_inner()).await.inspect_err(
+            |s| tracing::info!(code = ?s.code(), message = s.message(), "servo start rejected"),
+        )?;
         Ok(Response::new(Box::pin(stream) as ServoStream))
     }
 
@@ -253,7 +221,7 @@ impl Phytac for PhytacService {
         _request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
         let mut info = match &self.goal {
-            Some(g) => model_info(g.model(), self.control.as_deref()),
+            Some(g) => model_info(g.model(), self.control.as_deref(), &self.training_record),
             None => pb::ModelInfo {
                 loaded: false,
                 server_version: env!("CARGO_PKG_VERSION").to_string(),

@@ -13,10 +13,10 @@ use std::{
     time::Instant,
 };
 
+use phytac_dataset::{Truth, TruthFrames, TruthGrasp, TruthOutcome, TRUTH_FILE};
 use rand::SeedableRng;
-use serde_json::json;
 
-use phytac_server::ranking::{
+use phytac_geometry::{
     grasp::{Grasp, Pad},
     patch::{grasp_patches, PatchParams},
 };
@@ -274,7 +274,7 @@ fn write_trial(
         .planned
         .gravity_lever_arm(&scene.cloud.centroid());
     write(
-        &dir.join(phytac_models::dataset::LEVER_ARM_FILE),
+        &dir.join(phytac_dataset::LEVER_ARM_FILE),
         format!("{lever:.3}\n").as_bytes(),
     )?;
 
@@ -334,25 +334,21 @@ fn write_trial(
         )?;
     }
     write(
-        &dir.join("truth.json"),
-        truth_json(scene, contact, result).to_string().as_bytes(),
+        &dir.join(TRUTH_FILE),
+        &truth(scene, contact, result).to_json(),
     )
 }
 
-fn grasp_json(g: &Grasp) -> serde_json::Value {
-    json!({
-        "center_mm": [g.center.x, g.center.y, g.center.z],
-        "closing_axis": [g.closing.x, g.closing.y, g.closing.z],
-        "approach_axis": [g.approach.x, g.approach.y, g.approach.z],
-        "opening_mm": g.width,
-    })
+fn truth_grasp(g: &Grasp) -> TruthGrasp {
+    TruthGrasp {
+        center_mm: [g.center.x, g.center.y, g.center.z],
+        closing_axis: [g.closing.x, g.closing.y, g.closing.z],
+        approach_axis: [g.approach.x, g.approach.y, g.approach.z],
+        opening_mm: g.width,
+    }
 }
 
-fn truth_json(
-    scene: &Scene,
-    contact: &super::contact::GraspContact,
-    r: &TrialResult,
-) -> serde_json::Value {
+fn truth(scene: &Scene, contact: &super::contact::GraspContact, r: &TrialResult) -> Truth {
     let s = &scene.spec;
     let per_pad = |f: &dyn Fn(&super::contact::PadContact, f64) -> f64, left: bool| {
         r.frames
@@ -368,38 +364,52 @@ fn truth_json(
     };
     let area = |p: &super::contact::PadContact, d: f64| p.contact_area(d);
     let peak = |p: &super::contact::PadContact, d: f64| p.peak_gel_indentation(d);
-    json!({
-        "object": s.name,
-        "category": s.category.folder(),
-        "mass_g": s.mass_g,
-        "material": s.material,
-        "friction": r.plan.friction,
-        "object_stiffness_n_per_mm3": s.stiffness,
-        "damage_force_n": s.damage_force,
-        "center_of_mass_mm": [s.center_of_mass.x, s.center_of_mass.y, s.center_of_mass.z],
-        "lever_arm_mm": r.lever_arm,
-        "grasp_planned": grasp_json(&r.plan.planned),
-        "grasp_actual": grasp_json(&r.plan.actual),
-        "lift_accel_m_s2": r.plan.lift_accel,
-        "slip_force_n": r.slip_force,
-        "slip_force_rest_n": r.slip_force_rest,
-        "squeeze_force_n": r.squeeze_force,
-        "start": r.start, "end": r.end, "best": r.best,
-        "outcome": {"success": r.outcome.success, "stable": r.outcome.stable, "force_optimal": r.outcome.force_optimal},
-        "frames": {
-            "force_n": r.frames.iter().map(|f| f.balance.force).collect::<Vec<_>>(),
-            "closure_mm": r.frames.iter().map(|f| f.balance.closure).collect::<Vec<_>>(),
-            "advance_left_mm": r.frames.iter().map(|f| f.balance.delta_left).collect::<Vec<_>>(),
-            "advance_right_mm": r.frames.iter().map(|f| f.balance.delta_right).collect::<Vec<_>>(),
-            "contact_area_left_mm2": per_pad(&area, true),
-            "contact_area_right_mm2": per_pad(&area, false),
-            "peak_gel_indentation_left_mm": per_pad(&peak, true),
-            "peak_gel_indentation_right_mm": per_pad(&peak, false),
-            "accel_m_s2": r.frames.iter().map(|f| f.accel).collect::<Vec<_>>(),
-            "phase": r.frames.iter().map(|f| f.phase.name()).collect::<Vec<_>>(),
-            "translational_ok": r.frames.iter().map(|f| f.verdict.translational).collect::<Vec<_>>(),
-            "rotational_ok": r.frames.iter().map(|f| f.verdict.rotational).collect::<Vec<_>>(),
-            "damaged": r.frames.iter().map(|f| f.verdict.damaged).collect::<Vec<_>>(),
-        }
-    })
+    let per_frame =
+        |f: &dyn Fn(&super::trial::FrameRecord) -> f64| r.frames.iter().map(f).collect();
+    let per_frame_flag =
+        |f: &dyn Fn(&super::trial::FrameRecord) -> bool| r.frames.iter().map(f).collect();
+    Truth {
+        object: s.name.clone(),
+        category: s.category.folder().to_string(),
+        mass_g: s.mass_g,
+        material: s.material.clone(),
+        friction: r.plan.friction,
+        object_stiffness_n_per_mm3: s.stiffness,
+        damage_force_n: s.damage_force,
+        center_of_mass_mm: [s.center_of_mass.x, s.center_of_mass.y, s.center_of_mass.z],
+        lever_arm_mm: r.lever_arm,
+        grasp_planned: truth_grasp(&r.plan.planned),
+        grasp_actual: truth_grasp(&r.plan.actual),
+        lift_accel_m_s2: r.plan.lift_accel,
+        slip_force_n: r.slip_force,
+        slip_force_rest_n: r.slip_force_rest,
+        squeeze_force_n: r.squeeze_force,
+        start: r.start,
+        end: r.end,
+        best: r.best,
+        outcome: TruthOutcome {
+            success: r.outcome.success,
+            stable: r.outcome.stable,
+            force_optimal: r.outcome.force_optimal,
+        },
+        frames: TruthFrames {
+            force_n: per_frame(&|f| f.balance.force),
+            closure_mm: per_frame(&|f| f.balance.closure),
+            advance_left_mm: per_frame(&|f| f.balance.delta_left),
+            advance_right_mm: per_frame(&|f| f.balance.delta_right),
+            contact_area_left_mm2: per_pad(&area, true),
+            contact_area_right_mm2: per_pad(&area, false),
+            peak_gel_indentation_left_mm: per_pad(&peak, true),
+            peak_gel_indentation_right_mm: per_pad(&peak, false),
+            accel_m_s2: per_frame(&|f| f.accel),
+            phase: r
+                .frames
+                .iter()
+                .map(|f| f.phase.name().to_string())
+                .collect(),
+            translational_ok: per_frame_flag(&|f| f.verdict.translational),
+            rotational_ok: per_frame_flag(&|f| f.verdict.rotational),
+            damaged: per_frame_flag(&|f| f.verdict.damaged),
+        },
+    }
 }

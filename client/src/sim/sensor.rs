@@ -16,8 +16,8 @@ use parry3d_f64::{
     shape::TriMesh,
 };
 
-use phytac_models::RgbImage;
-use phytac_server::ranking::grasp::FingerFrame;
+use phytac_geometry::grasp::FingerFrame;
+use phytac_image::RgbImage;
 
 /// Sensor constants. Every default is stated with its source.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -6,7 +6,7 @@ use nalgebra::{Point3, Vector3};
 use parry3d_f64::shape::TriMesh;
 use rand::Rng;
 
-use phytac_server::ranking::{
+use phytac_geometry::{
     grasp::{Finger, Grasp},
     surface::SurfaceCloud,
 };

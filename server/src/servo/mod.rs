@@ -1,9 +1,22 @@
-//! Numerics of the latent-space LQR servo (DESIGN §8): the Riccati solver
-//! and gain ([`lqr`]), and online identification of the error dynamics by
-//! recursive least squares ([`rls`]), the per-session law ([`controller`])
-//! and the state a session keeps between frames ([`state`]).
+//! ServoStep: the latent-space LQR servo and the sessions it runs in.
+//!
+//! - [`stream`]: the bidirectional stream, frame by frame (decode, E_p,
+//!   control, answer), attached to a session;
+//! - [`sessions`]: the session table (goal, options, servo state) with a cap
+//!   and an idle TTL;
+//! - [`state`]: one session's servo state between frames;
+//! - [`controller`], [`lqr`], [`rls`]: the numerics: the per-session law,
+//!   the Riccati solver and gain, and online identification of the error
+//!   dynamics by recursive least squares;
+//! - [`wire`]: servo options from the wire.
 
 pub mod controller;
 pub mod lqr;
+mod options;
 pub mod rls;
+pub mod sessions;
 pub mod state;
+pub mod stream;
+pub mod wire;
+
+pub use options::SessionOptions;

@@ -7,7 +7,7 @@ use phytac_models::control::ControlModel;
 
 use super::controller::{Command, Controller, ControllerConfig, ControllerError};
 use super::rls::RlsConfig;
-use crate::sessions::SessionOptions;
+use super::SessionOptions;
 
 /// Why a frame was refused. A refused frame changes no state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -1,0 +1,99 @@
+//! The command line of `phytac-server`: every flag has an environment
+//! variable, and every default is [`Config::default`]'s.
+
+use std::{net::SocketAddr, path::PathBuf};
+
+use phytac_server::Config;
+
+/// The phytac gRPC service (Phy-Tac grasping).
+#[derive(Debug, Clone, clap::Parser)]
+#[command(name = "phytac-server", version)]
+pub struct Args {
+    /// Address to listen on.
+    #[arg(long, env = "PHYTAC_LISTEN", default_value_t = Config::default().listen)]
+    pub listen: SocketAddr,
+    /// Directory of the Phy-LDM weights (`phy_ldm.json`, `vae.safetensors`,
+    /// `unet.safetensors`). Defaults to the weights shipped in this source
+    /// tree. A missing, corrupt or mismatched file stops the start.
+    #[arg(long, env = "PHYTAC_WEIGHTS_DIR", default_value_os_t = Config::default().weights_dir)]
+    pub weights_dir: PathBuf,
+    /// Serve without the goal model (RankGrasps only; PredictTactileGoal
+    /// answers FAILED_PRECONDITION).
+    #[arg(long, env = "PHYTAC_NO_MODEL")]
+    pub no_model: bool,
+    /// Most PredictTactileGoal requests run as one batch.
+    #[arg(long, env = "PHYTAC_MAX_BATCH", default_value_t = Config::default().max_batch)]
+    pub max_batch: usize,
+    /// Longest a goal batch waits for more requests after its first, ms.
+    #[arg(long, env = "PHYTAC_MAX_BATCH_WAIT_MS", default_value_t = Config::default().max_batch_wait_ms)]
+    pub max_batch_wait_ms: f64,
+    /// Longest a goal batch waits, from its first request, for requests
+    /// still being received and decoded, ms.
+    #[arg(long, env = "PHYTAC_MAX_BATCH_GATHER_MS", default_value_t = Config::default().max_batch_gather_ms)]
+    pub max_batch_gather_ms: f64,
+    /// Goal requests that may wait for a batch; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_GOAL_QUEUE", default_value_t = Config::default().goal_queue)]
+    pub goal_queue: usize,
+    /// Largest DDIM step count a request may ask for (at most 1000).
+    #[arg(long, env = "PHYTAC_MAX_DDIM_STEPS", default_value_t = Config::default().max_ddim_steps)]
+    pub max_ddim_steps: u32,
+    /// DDIM steps of a goal when a request leaves `ddim_steps` unset
+    /// (clamped to 1..=--max-ddim-steps).
+    #[arg(long, env = "PHYTAC_GOAL_STEPS", default_value_t = Config::default().goal_steps)]
+    pub goal_steps: u32,
+    /// Draws averaged into a goal when a request leaves `samples` unset.
+    #[arg(long, env = "PHYTAC_GOAL_SAMPLES", default_value_t = Config::default().goal_samples)]
+    pub goal_samples: u32,
+    /// Most draws a request may ask for averaged into its goal.
+    #[arg(long, env = "PHYTAC_MAX_GOAL_SAMPLES", default_value_t = Config::default().max_goal_samples)]
+    pub max_goal_samples: u32,
+    /// Most live servo sessions; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_MAX_SESSIONS", default_value_t = Config::default().max_sessions)]
+    pub max_sessions: usize,
+    /// A session idle (no frame, no call) this long is evicted, seconds.
+    #[arg(long, env = "PHYTAC_SESSION_TTL_S", default_value_t = Config::default().session_ttl_s)]
+    pub session_ttl_s: f64,
+    /// Largest request or response message, bytes. Larger ones are refused
+    /// with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_MAX_MESSAGE_BYTES", default_value_t = Config::default().max_message_bytes)]
+    pub max_message_bytes: usize,
+    /// Calls served at once across all connections; more are shed with
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PHYTAC_MAX_CONCURRENT_CALLS", default_value_t = Config::default().max_concurrent_calls)]
+    pub max_concurrent_calls: usize,
+    /// Deadline of a unary call, seconds (a client's shorter grpc-timeout wins).
+    #[arg(long, env = "PHYTAC_REQUEST_TIMEOUT_S", default_value_t = Config::default().request_timeout_s)]
+    pub request_timeout_s: f64,
+    /// On SIGTERM or Ctrl-C: how long streams may drain before exit, seconds.
+    #[arg(long, env = "PHYTAC_SHUTDOWN_GRACE_S", default_value_t = Config::default().shutdown_grace_s)]
+    pub shutdown_grace_s: f64,
+    /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
+    #[arg(long, env = "PHYTAC_LOG", default_value = "info")]
+    pub log: String,
+}
+
+impl Args {
+    /// The service's configuration (all but the log filter, which is the
+    /// binary's own).
+    pub fn config(&self) -> Config {
+        Config {
+            listen: self.listen,
+            weights_dir: self.weights_dir.clone(),
+            no_model: self.no_model,
+            max_batch: self.max_batch,
+            max_batch_wait_ms: self.max_batch_wait_ms,
+            max_batch_gather_ms: self.max_batch_gather_ms,
+            goal_queue: self.goal_queue,
+            max_ddim_steps: self.max_ddim_steps,
+            goal_steps: self.goal_steps,
+            goal_samples: self.goal_samples,
+            max_goal_samples: self.max_goal_samples,
+            max_sessions: self.max_sessions,
+            session_ttl_s: self.session_ttl_s,
+            max_message_bytes: self.max_message_bytes,
+            max_concurrent_calls: self.max_concurrent_calls,
+            request_timeout_s: self.request_timeout_s,
+            shutdown_grace_s: self.shutdown_grace_s,
+        }
+    }
+}

@@ -1,0 +1,235 @@
+//! ServoStep's stream: attach a session (or open one from the start's goal
+//! image), then for each frame decode the image, encode it with E_p and step
+//! the session's controller, all on the blocking pool; detach on any end so
+//! the session survives a dropped stream.
+//!
+//! A bad message ends the stream with its status (gRPC has no per-message
+//! errors); the session keeps the state of the last good frame, so the
+//! client reconnects with the same id and continues.
+
+use std::sync::Arc;
+
+use phytac_models::control::ControlModel;
+use phytac_proto::v1::{self as pb, servo_request::Msg};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Status, Streaming};
+
+use super::controller::Mode;
+use super::sessions::{Goal, SessionStore};
+use super::state::{FrameError, ServoState};
+use crate::images;
+
+/// What a stream needs: the control encoder and the session table.
+#[derive(Clone)]
+pub struct ServoContext {
+    /// E_p, S_scale, A0, B0.
+    pub control: Arc<ControlModel>,
+    /// The sessions.
+    pub sessions: Arc<SessionStore>,
+}
+
+/// Answers of one stream.
+pub type CommandStream = ReceiverStream<Result<pb::ServoCommand, Status>>;
+
+/// Keeps a session attached to this stream; detaches it, with the latest
+/// servo state, however the stream ends (end of input, client gone, error,
+/// server shutdown, task cancelled).
+struct Attached {
+    sessions: Arc<SessionStore>,
+    id: String,
+    servo: Option<ServoState>,
+}
+
+impl Drop for Attached {
+    fn drop(&mut self) {
+        self.sessions.detach(&self.id, self.servo.take());
+        tracing::debug!(session = %self.id, "stream detached");
+    }
+}
+
+impl From<FrameError> for Status {
+    fn from(e: FrameError) -> Self {
+        match e {
+            FrameError::Latent { .. } => Status::internal(e.to_string()),
+            _ => Status::invalid_argument(e.to_string()),
+        }
+    }
+}
+
+fn blocking_failed(e: tokio::task::JoinError) -> Status {
+    Status::internal(format!("servo task failed: {e}"))
+}
+
+/// Reads the stream's ServoStart, attaches or opens its session, and spawns
+/// the task that answers its frames.
+pub async fn start(
+    ctx: ServoContext,
+    mut inbound: Streaming<pb::ServoRequest>,
+) -> Result<CommandStream, Status> {
+    let first = inbound
+        .message()
+        .await?
+        .ok_or_else(|| Status::invalid_argument("the stream ended before its ServoStart"))?;
+    let start = match first.msg {
+        Some(Msg::Start(s)) => s,
+        Some(Msg::Frame(_)) => {
+            return Err(Status::invalid_argument(
+                "the first message must be a ServoStart, not a frame",
+            ))
+        }
+        None => return Err(Status::invalid_argument("msg: required (start or frame)")),
+    };
+    let (w, h) = (
+        ctx.control.config.image_width as u32,
+        ctx.control.config.image_height as u32,
+    );
+    let (id, session) = if start.session_id.is_empty() {
+        let options = super::wire::session_options(start.options.as_ref(), "start.options")?;
+        let goal = start.goal;
+        let image = tokio::task::spawn_blocking(move || {
+            images::image_from_pb(goal.as_ref(), "start.goal", w, h)
+        })
+        .await
+        .map_err(blocking_failed)??;
+        ctx.sessions.open_attached(Goal { image }, options)?
+    } else {
+        if start.goal.is_some() {
+            return Err(Status::invalid_argument(
+                "start.goal: must be empty with start.session_id (the session has its goal)",
+            ));
+        }
+        if start.options.is_some() {
+            return Err(Status::invalid_argument(
+                "start.options: must be empty with start.session_id (set them in PredictTactileGoal's session_options)",
+            ));
+        }
+        let id = start.session_id;
+        let session = ctx.sessions.attach(&id)?;
+        (id, session)
+    };
+    let mut attached = Attached {
+        sessions: ctx.sessions.clone(),
+        id: id.clone(),
+        servo: None,
+    };
+    let servo = match session.servo {
+        Some(s) => s,
+        None => {
+            let control = ctx.control.clone();
+            let goal = session.goal.image;
+            let options = session.options;
+            tokio::task::spawn_blocking(move || -> Result<ServoState, Status> {
+                let goal = goal
+                    .resize(w, h)
+                    .map_err(|e| Status::internal(format!("goal image: {e}")))?;
+                let z = control
+                    .encode(&[&goal])
+                    .map_err(|e| Status::internal(format!("encoding the goal: {e}")))?;
+                let z = z.into_iter().next().unwrap_or_default();
+                ServoState::new(&control, z, &options)
+                    .map_err(|e| Status::failed_precondition(e.to_string()))
+            })
+            .await
+            .map_err(blocking_failed)??
+        }
+    };
+    attached.servo = Some(servo);
+    tracing::info!(session = %id, "servo stream attached");
+    let (tx, rx) = mpsc::channel(8);
+    tokio::spawn(run(ctx, inbound, attached, tx));
+    Ok(ReceiverStream::new(rx))
+}
+
+async fn run(
+    ctx: ServoContext,
+    mut inbound: Streaming<pb::ServoRequest>,
+    mut attached: Attached,
+    tx: mpsc::Sender<Result<pb::ServoCommand, Status>>,
+) {
+    loop {
+        let msg = match inbound.message().await {
+            Ok(Some(m)) => m,
+            Ok(None) => break,
+            Err(status) => {
+                tracing::info!(session = %attached.id, code = ?status.code(), "servo stream broken by the client");
+                break;
+            }
+        };
+        let answer = serve_frame(&ctx, &mut attached, msg).await;
+        if let Err(s) = &answer {
+            tracing::info!(session = %attached.id, code = ?s.code(), message = s.message(), "frame rejected");
+        }
+        let last = answer.is_err();
+        if tx.send(answer).await.is_err() || last {
+            break;
+        }
+    }
+}
+
+async fn serve_frame(
+    ctx: &ServoContext,
+    attached: &mut Attached,
+    msg: pb::ServoRequest,
+) -> Result<pb::ServoCommand, Status> {
+    let frame = match msg.msg {
+        Some(Msg::Frame(f)) => f,
+        Some(Msg::Start(_)) => {
+            return Err(Status::invalid_argument(
+                "a stream has one ServoStart, its first message",
+            ))
+        }
+        None => return Err(Status::invalid_argument("msg: required (start or frame)")),
+    };
+    let state = attached
+        .servo
+        .take()
+        .ok_or_else(|| Status::internal("servo state missing"))?;
+    // Refuse what the state refuses before paying for the image.
+    if let Some(last) = state.last_step().filter(|&l| frame.step <= l) {
+        attached.servo = Some(state);
+        return Err(FrameError::OutOfOrder {
+            step: frame.step,
+            last,
+        }
+        .into());
+    }
+    let control = ctx.control.clone();
+    let (w, h) = (
+        control.config.image_width as u32,
+        control.config.image_height as u32,
+    );
+    let (step, feedback_mm, image) = (frame.step, frame.feedback_mm, frame.image);
+    let (state, answer) = tokio::task::spawn_blocking(move || {
+        let mut state = state;
+        let answer = (|| {
+            let image = images::image_from_pb(image.as_ref(), "frame.image", w, h)?;
+            let z = control
+                .encode(&[&image])
+                .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;
+            let z = z.into_iter().next().unwrap_or_default();
+            Ok::<_, Status>(state.frame(&control, &z, feedback_mm, step)?)
+        })();
+        (state, answer)
+    })
+    .await
+    .map_err(blocking_failed)?;
+    attached.servo = Some(state);
+    let answer = answer?;
+    ctx.sessions.touch_frame(&attached.id)?;
+    let (mode, reason) = match &answer.command.mode {
+        Mode::Servo => (pb::ServoMode::Servo, String::new()),
+        Mode::Hold => (pb::ServoMode::Hold, String::new()),
+        Mode::Abort(r) => (pb::ServoMode::Abort, r.clone()),
+    };
+    Ok(pb::ServoCommand {
+        step,
+        delta_u_mm: answer.command.delta_u_mm,
+        error: answer.command.error,
+        mode: mode as i32,
+        reason,
+        session_id: attached.id.clone(),
+        estimated_force_n: answer.force_n,
+        error_vector: answer.error_vector,
+    })
+}

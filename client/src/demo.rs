@@ -1,6 +1,6 @@
 //! The `demo` command (one grasp, every frame shown and written) and the
 //! `servo-eval` command (many grasps over the four categories, the servo's
-//! success statistics of issue 5 and DESIGN §9, with plots).
+//! success statistics of docs/evaluation.md, with plots).
 
 use std::fmt::Write as _;
 use std::path::Path;

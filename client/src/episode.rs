@@ -150,7 +150,7 @@ pub struct EpisodeResult {
     pub reason: String,
     /// Every servo frame.
     pub frames: Vec<ServoFrame>,
-    /// The lift's outcome (DESIGN §5).
+    /// The lift's outcome (docs/simulator.md).
     pub outcome: Outcome,
     /// Frames before contact.
     pub approach_frames: u32,

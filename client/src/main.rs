@@ -80,7 +80,7 @@ enum Command {
         #[arg(long, default_value = "out/servo_eval")]
         out: PathBuf,
     },
-    /// Generate the simulated physics-conditioned data set (DESIGN §4).
+    /// Generate the simulated physics-conditioned data set (docs/simulator.md, "The data set").
     Dataset {
         /// Output folder.
         #[arg(long)]
@@ -239,7 +239,7 @@ fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
 }
 
 fn main() -> anyhow::Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     let cli = Cli::parse();
     match cli.command {
         Command::Dataset {

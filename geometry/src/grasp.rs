@@ -95,7 +95,7 @@ impl Grasp {
     /// Lever arm, mm, of gravity's torque on `com` about the line through
     /// the grasp centre along the closing axis, gravity along −z of the
     /// frame the pose is given in: the torque the patches' friction moment
-    /// must resist (DESIGN §5's rotational condition) is M·g times it, so
+    /// must resist (the simulator's rotational condition, docs/simulator.md) is M·g times it, so
     /// the slip force grows with it. For a horizontal axis it is the
     /// horizontal offset of `com` across the axis; it shrinks with the
     /// axis' tilt as cos(tilt) and is 0 for a vertical one. O(1).

@@ -68,7 +68,7 @@ impl RankError {
     }
 }
 
-/// α, β, γ, δ of DESIGN §6.
+/// α, β, γ, δ of the ranking (docs/method.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Weights {
     /// Weight of S_rough in F.
@@ -288,7 +288,7 @@ fn parallel_map<T: Send>(items: &[usize], f: impl Fn(usize) -> T + Sync) -> Vec<
     })
 }
 
-/// The combination of DESIGN §6 for one candidate.
+/// F and W_p of one candidate (docs/method.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Combined {
     /// Normalised terms.

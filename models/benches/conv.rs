@@ -25,7 +25,7 @@ fn median_ms(mut f: impl FnMut(), reps: usize) -> f64 {
 }
 
 fn main() -> candle_core::Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process().map_err(candle_core::Error::wrap)?;
     phytac_models::compute::run(run)
 }
 

@@ -19,7 +19,7 @@ fn median_us(f: impl Fn() -> candle_core::Result<Tensor>, reps: usize) -> candle
 }
 
 fn main() -> anyhow::Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     let dev = Device::Cpu;
     phytac_models::compute::run_serial(|| -> anyhow::Result<()> {
         for (b, n, m, c) in [

@@ -24,7 +24,7 @@ fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::
 }
 
 fn main() -> anyhow::Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     let dir = std::env::args()
         .nth(1)
         .unwrap_or_else(|| "models/weights".into());

@@ -49,15 +49,34 @@ pub fn configured_threads() -> usize {
     *THREADS.get_or_init(|| candle_core::utils::get_num_threads().max(1))
 }
 
-/// Process set-up for network work; binaries call it first thing in
+/// Why [`init_process`] refused to run.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InitError {
+    /// Other threads exist already: writing the environment now could race
+    /// with one of them reading it.
+    #[error(
+        "init_process must run before any other thread starts; {0} threads are running (call it first thing in main)"
+    )]
+    ThreadsRunning(usize),
+}
+
+/// Process set-up for network work. The contract: call it first thing in
 /// `main`, before any other thread exists (it writes the environment,
-/// which another thread reading it at the same time would race with):
+/// which another thread reading it at the same time would race with). On
+/// Linux it enforces that by counting the process's threads, and changes
+/// nothing, returning [`InitError::ThreadsRunning`], when there is more
+/// than one; elsewhere the contract is the caller's. What it does:
 ///
 /// - sets `RAYON_NUM_THREADS` to [`threads`] when it is unset or not a
 ///   positive number, so candle stops re-counting cores on every matmul;
 /// - on glibc, keeps freed blocks of up to 32 MB in the heap instead of
 ///   unmapping them (`mallopt`: mmap threshold 32 MB, no trimming).
-pub fn init_process() {
+///
+/// Costs a directory listing of `/proc/self/task` and one core count.
+pub fn init_process() -> Result<(), InitError> {
+    if let Some(n) = running_threads().filter(|&n| n > 1) {
+        return Err(InitError::ThreadsRunning(n));
+    }
     let set = std::env::var("RAYON_NUM_THREADS")
         .ok()
         .and_then(|v| v.parse::<usize>().ok())
@@ -66,6 +85,12 @@ pub fn init_process() {
         std::env::set_var("RAYON_NUM_THREADS", configured_threads().to_string());
     }
     keep_freed_memory();
+    Ok(())
+}
+
+/// Threads of this process, where the OS tells (Linux: `/proc/self/task`).
+fn running_threads() -> Option<usize> {
+    std::fs::read_dir("/proc/self/task").ok().map(|d| d.count())
 }
 
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -217,6 +242,24 @@ pub fn join_in_lanes<RA: Send, RB: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn init_process_refuses_once_other_threads_run() {
+        // The test harness runs this test beside its main thread, so the
+        // process has several threads: the contract is broken and nothing
+        // may be written. A spawned, parked thread makes that certain.
+        let (tx, rx) = std::sync::mpsc::channel::<()>();
+        let t = std::thread::spawn(move || rx.recv().ok());
+        match running_threads() {
+            Some(n) => {
+                assert!(n >= 2, "{n} threads with one spawned");
+                assert!(matches!(init_process(), Err(InitError::ThreadsRunning(m)) if m >= 2));
+            }
+            None => eprintln!("SKIPPED: this OS does not list a process's threads"),
+        }
+        drop(tx);
+        let _ = t.join();
+    }
 
     #[test]
     fn run_executes_on_a_pool_worker_and_nests() {

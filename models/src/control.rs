@@ -1,4 +1,4 @@
-//! The control-aware encoder E_p of the latent servo (DESIGN §8): a small
+//! The control-aware encoder E_p of the latent servo (docs/method.md): a small
 //! convolutional network from a tactile frame to an m-dimensional latent
 //! whose every component is a physical quantity the gripper controls, so
 //! the latent error to a goal shrinks monotonically as the gripper closes

@@ -175,7 +175,13 @@ fn extent(rows: usize, cols: usize, (rs, cs): (isize, isize)) -> usize {
 }
 
 /// `dst = lhs · rhs`, or `dst += lhs · rhs` when `accumulate`, for an
-/// `m × k` lhs and `k × n` rhs with arbitrary (row, column) strides.
+/// `m × k` lhs and `k × n` rhs with non-negative (row, column) strides.
+///
+/// Safe to call with any arguments: it panics, before touching memory,
+/// when a stride is negative or a buffer is too short for the extents and
+/// strides it is given (three multiplications per call, nothing next to
+/// the GEMM). `&mut` and `&` already rule out aliasing between `dst` and
+/// the operands.
 #[allow(clippy::too_many_arguments)]
 fn gemm_acc<T: Float>(
     parallelism: gemm::Parallelism,
@@ -188,12 +194,27 @@ fn gemm_acc<T: Float>(
     rhs: &[T],
     (rhs_rs, rhs_cs): (isize, isize),
 ) {
-    debug_assert!(extent(m, n, (dst_rs, dst_cs)) <= dst.len());
-    debug_assert!(extent(m, k, (lhs_rs, lhs_cs)) <= lhs.len());
-    debug_assert!(extent(k, n, (rhs_rs, rhs_cs)) <= rhs.len());
-    // SAFETY: the callers size `dst`, `lhs` and `rhs` to hold every element
-    // the (m, n, k) extents and strides address (checked in debug builds);
-    // the buffers do not alias.
+    assert!(
+        [dst_rs, dst_cs, lhs_rs, lhs_cs, rhs_rs, rhs_cs]
+            .iter()
+            .all(|&s| s >= 0),
+        "gemm_acc: negative stride"
+    );
+    assert!(
+        extent(m, n, (dst_rs, dst_cs)) <= dst.len(),
+        "gemm_acc: dst too short"
+    );
+    assert!(
+        extent(m, k, (lhs_rs, lhs_cs)) <= lhs.len(),
+        "gemm_acc: lhs too short"
+    );
+    assert!(
+        extent(k, n, (rhs_rs, rhs_cs)) <= rhs.len(),
+        "gemm_acc: rhs too short"
+    );
+    // SAFETY: the asserts above guarantee that every element the (m, n, k)
+    // extents and non-negative strides address lies inside `dst`, `lhs` and
+    // `rhs`; the borrows guarantee that `dst` aliases neither operand.
     unsafe {
         gemm::gemm(
             m,

@@ -8,7 +8,7 @@ use tracing_subscriber::EnvFilter;
 
 fn main() -> anyhow::Result<()> {
     // Before the runtime starts its threads: this writes the environment.
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -49,7 +49,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     // As the server binary does, before the runtime starts its threads.
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?

@@ -101,7 +101,7 @@ fn quantile(v: &[f64], q: f64) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     // As the server binary does, before the runtime starts its threads.
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?

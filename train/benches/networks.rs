@@ -33,7 +33,7 @@ fn median_ms(
 }
 
 fn main() -> candle_core::Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process().map_err(candle_core::Error::wrap)?;
     phytac_models::compute::run(run)
 }
 

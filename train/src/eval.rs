@@ -1,4 +1,4 @@
-//! Evaluation of goal prediction (DESIGN §9): the model against two trivial
+//! Evaluation of goal prediction (docs/evaluation.md): the model against two trivial
 //! predictors on the same pairs — copying x_c, and the mean training x_s —
 //! over whole images and over the imprint region, overall and per category,
 //! with an image grid a person can look at.
@@ -558,7 +558,7 @@ pub fn readout_markdown(overall: &GoalReadout, per_cat: &BTreeMap<String, GoalRe
 
 /// How close to the true goal a predictor can come that knows everything
 /// about a grasp (the object, the pose, the whole closing trajectory) except
-/// the trial's friction μ, which DESIGN §5 hides: its goal is the trial's
+/// the trial's friction μ, which the simulator hides from every input: its goal is the trial's
 /// own frame, in the goal frame's phase, whose force is nearest to
 /// 1.1·F_slip for the object's nominal μ (F_slip ∝ 1/μ), against the true
 /// goal at 1.1·F_slip for the trial's μ.

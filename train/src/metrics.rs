@@ -1,4 +1,4 @@
-//! Image metrics of DESIGN §9 on [0, 1] images: MAE, RMSE, PSNR (peak 1)
+//! Image metrics of docs/evaluation.md on [0, 1] images: MAE, RMSE, PSNR (peak 1)
 //! and SSIM exactly as scikit-image's
 //! `structural_similarity(a, b, channel_axis=2, data_range=1,
 //! gaussian_weights=True, sigma=1.5, use_sample_covariance=False)`

@@ -1,5 +1,5 @@
 //! The data-set generator: simulated trials written in the layout of the
-//! real Phy-Tac sample (DESIGN §4), both fingers, with the simulator's ground
+//! real Phy-Tac sample (docs/simulator.md, "The data set"), both fingers, with the simulator's ground
 //! truth beside each trial in `truth.json`.
 
 use std::{

@@ -1,4 +1,4 @@
-//! Stability of a lifted grasp (DESIGN §5), the true slip force by
+//! Stability of a lifted grasp (docs/simulator.md), the true slip force by
 //! bisection, and the grasp outcomes.
 //!
 //! Gravity is −z of the object frame. With each pad pressing with normal
@@ -8,9 +8,9 @@
 //! - **rotational** (soft-finger torsion): `M·(g + a)·r_⊥ ≤ μ·Σ_pads ∫ p·|r − r_cop| dA`
 //!   — the friction moment of the two patches resists gravity's torque about
 //!   the closing axis, r_⊥ being the horizontal lever arm of the centre of
-//!   mass about that axis. (DESIGN writes M·g for the object at rest; under
+//!   mass about that axis. (the condition is often written with M·g, the object at rest; under
 //!   lift the same torque scales with g + a, as the translational load does.)
-//!   The two conditions are checked separately, as DESIGN states; the coupled
+//!   The two conditions are checked separately, as the Phy-Tac paper states them; the coupled
 //!   limit surface of a soft finger (force and moment sharing one friction
 //!   budget) would demand somewhat more force off-centre.
 //! - **damage**: `F_n ≥ F_damage`.
@@ -99,7 +99,7 @@ pub fn slip_force(
     Some((hi, contact.balance(hi).force))
 }
 
-/// Outcome classes of DESIGN §5.
+/// Outcome classes: SuG, StG, FOSG (docs/simulator.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Outcome {
     /// Lifted without falling.

@@ -1,4 +1,4 @@
-//! One session's servo law (DESIGN §8): identification refined online, the
+//! One session's servo law (docs/method.md): identification refined online, the
 //! LQR gain from the Riccati equation, the step and closure bounds, and the
 //! SERVO → HOLD → SERVO hysteresis, frame by frame.
 //!

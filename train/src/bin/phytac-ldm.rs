@@ -412,7 +412,7 @@ enum Command {
         #[arg(long, default_value = "out/weights_goal_decoder")]
         out: PathBuf,
     },
-    /// Metrics of DESIGN §9 on a split, with baselines and an image grid.
+    /// MAE, RMSE, PSNR and SSIM on a split, with baselines and an image grid.
     Eval {
         #[arg(long, default_value = "models/weights")]
         weights: PathBuf,
@@ -432,8 +432,8 @@ enum Command {
         /// Output folder (metrics.json, metrics.md, grid.png).
         #[arg(long, default_value = "out/eval")]
         out: PathBuf,
-        /// Also record the reports in the weights' `phy_ldm.json` (under
-        /// `training.test_metrics`), replacing earlier ones of the same
+        /// Also record the reports in the weights' training record
+        /// (`phy_ldm.training.json`, under `test_metrics`), replacing earlier ones of the same
         /// test set, and the `--decode` used.
         #[arg(long)]
         record: bool,
@@ -569,7 +569,7 @@ fn split(ds: &Dataset, args: &SplitArgs) -> Result<Split> {
 }
 
 fn main() -> Result<()> {
-    phytac_models::compute::init_process();
+    phytac_models::compute::init_process()?;
     let cli = Cli::parse();
     // Every command is network work: run it on a compute worker, so the
     // parallel ops inside split in place.

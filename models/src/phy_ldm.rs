@@ -195,8 +195,8 @@ pub const DEFAULT_DDIM_STEPS: u32 = 2;
 /// Default draws averaged into a goal (the server's `--goal-samples`):
 /// the mean estimates the goal's expectation, the least-squares goal, and
 /// at 2 steps 16 draws cost fewer U-Net rows than 4 draws at 10 (32
-/// against 40) for 41.22 against 41.01 dB on held-out grasps (stage 16;
-/// see the README). A request of 16 draws holds more rows than the
+/// against 40) and scored higher on held-out grasps
+/// (docs/experiments.md). A request of 16 draws holds more rows than the
 /// server's default batch of 8 and runs as a batch of its own: past a few
 /// rows the U-Net's cost grows nearly with the rows, so there is little
 /// for batching to gain.
@@ -607,7 +607,7 @@ impl PhyLdm {
     /// contacts for the residual decoding (the one part of the decode that
     /// does not wait for the sampler); a larger one split into one share
     /// per lane, each sampled on its own thread. Medians of the `networks`
-    /// and `goal_grpc` benches are in the README (Benchmarks).
+    /// and `goal_grpc` benches are in docs/benchmarks.md.
     pub fn predict(
         &self,
         inputs: &[GoalInput],

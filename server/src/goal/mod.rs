@@ -226,6 +226,42 @@ mod tests {
         }
     }
 
+    /// A gap map renders over its own depth band; the request's band
+    /// applies only to a map that carries none, and 3 mm to neither.
+    #[test]
+    fn a_depth_map_renders_over_its_own_band() {
+        let render = |map_band: f64, request_band: f64| {
+            let req = pb::PredictTactileGoalRequest {
+                first_contact: grey(1, 1),
+                contact_depth_map: Some(pb::ContactDepthImage {
+                    width: 1,
+                    height: 1,
+                    pixel_width_mm: 0.25,
+                    pixel_height_mm: 0.25,
+                    gap_mm: vec![3.0],
+                    depth_band_mm: map_band,
+                    ..Default::default()
+                }),
+                depth_band_mm: request_band,
+                mass_g: 20.0,
+                ..Default::default()
+            };
+            let checked = goal_request(&req, 1, 1, GoalLimits::default()).expect("valid");
+            checked.input.contact_depth.data
+        };
+        // 3 mm of gap is the middle of a 6 mm band and the top of a 3 mm one.
+        let middle = phytac_image::viridis(0.5).to_vec();
+        let top = phytac_image::viridis(1.0).to_vec();
+        assert_eq!(render(6.0, 3.0), middle, "the map's band wins");
+        assert_eq!(
+            render(0.0, 6.0),
+            middle,
+            "no band on the map: the request's"
+        );
+        assert_eq!(render(0.0, 0.0), top, "neither: 3 mm");
+        assert_ne!(middle, top);
+    }
+
     /// A request that leaves steps and draws unset gets the operator's
     /// defaults, not the library's; one that sets them keeps its own, and
     /// the limits bound both.

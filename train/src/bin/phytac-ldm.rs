@@ -377,7 +377,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         add_refiner: usize,
         /// Residual blocks of an added refiner (two generalised to unseen
-        /// objects where four did not; models/weights/README.md, stage 24).
+        /// objects where four did not; docs/experiments.md, stage 24).
         #[arg(long, default_value_t = 2)]
         refiner_blocks: usize,
         /// Train only the refiner; the decoder stays as it is.

@@ -23,7 +23,7 @@ use tonic::transport::Channel;
 
 use crate::sim::{
     contact::GraspContact,
-    grasp_physics::{self, Outcome},
+    grasp_physics::{self, Load, Outcome, Verdict},
     sensor::{render, SensorNoise, SensorParams},
     trial::{draw_trial, Gripper, GripperParams, Scene, TrialPlan},
 };
@@ -232,6 +232,43 @@ impl Rig<'_> {
     fn closure(&self) -> f64 {
         (self.contact.object_width - self.gripper.feedback).max(0.0)
     }
+
+    /// Closes by `cfg.approach_step_mm` a frame until the force passes
+    /// `cfg.contact_force_n`, then holds the command at the contact
+    /// opening; returns the first-contact frame and the frames it took.
+    fn approach(&mut self, cfg: &EpisodeConfig, scene: &Scene) -> anyhow::Result<(RgbImage, u32)> {
+        let mut frames = 0;
+        let first_contact = loop {
+            self.gripper.command -= cfg.approach_step_mm;
+            let (img, force) = self.tick();
+            frames += 1;
+            if force > cfg.contact_force_n {
+                break img;
+            }
+            if frames > 400 {
+                bail!("{}: no contact after 400 approach frames", scene.spec.name);
+            }
+        };
+        self.gripper.command = self.gripper.feedback;
+        Ok((first_contact, frames))
+    }
+
+    /// Lifts at the final command, `lift_accel` for the first half of
+    /// `cfg.lift_frames` and at rest after; the simulator's verdict per
+    /// frame.
+    fn lift(&mut self, cfg: &EpisodeConfig, load: &Load, lift_accel: f64) -> Vec<Verdict> {
+        (0..cfg.lift_frames)
+            .map(|i| {
+                let accel = if i < cfg.lift_frames / 2 {
+                    lift_accel
+                } else {
+                    0.0
+                };
+                let b = self.gripper.step(&self.contact);
+                grasp_physics::verdict(&self.contact, load, b.closure, accel)
+            })
+            .collect()
+    }
 }
 
 /// Runs one grasp of `scene`. `rng` draws the planner's candidates, the
@@ -252,7 +289,87 @@ pub async fn run_episode(
     rng: &mut ChaCha8Rng,
     seed: u64,
 ) -> anyhow::Result<EpisodeResult> {
-    // The planner's candidates, and the slip force each would face.
+    let ranked = rank(client, scene, cfg, rng).await?;
+    let plan = ranked.plan;
+    let contact = scene.contact(&plan.actual, &cfg.sensor);
+    let load = scene.load(&plan.actual, plan.friction);
+    let slip = grasp_physics::slip_force(&contact, &load, plan.lift_accel, 15.0);
+    let slip_force_n = slip.map_or(f64::INFINITY, |(_, f)| f);
+    let mut rig = Rig {
+        gripper: Gripper::new(cfg.gripper, contact.object_width + 1.5),
+        contact,
+        noise: SensorNoise::new(&cfg.sensor, seed),
+        sensor: &cfg.sensor,
+    };
+
+    let (first_contact, approach_frames) = rig.approach(cfg, scene)?;
+    let query = GoalQuery {
+        depth: &ranked.depth,
+        lever_arm_mm: cfg.pass_lever_arm.then_some(ranked.lever_arm_mm),
+        scene,
+        cfg,
+        seed,
+    };
+    let t_goal = std::time::Instant::now();
+    let (start, goal_image) = goal(client, &query, &rig, &first_contact, slip).await?;
+    let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
+    let servo = servo(client, &mut rig, start, &query).await?;
+
+    let final_force_n = rig.contact.balance(rig.closure()).force;
+    let lift = rig.lift(cfg, &load, plan.lift_accel);
+    let outcome = if servo.end_mode == pb::ServoMode::Abort {
+        Outcome {
+            success: false,
+            stable: false,
+            force_optimal: false,
+        }
+    } else {
+        Outcome::classify(&lift, final_force_n, slip_force_n)
+    };
+    Ok(EpisodeResult {
+        object: scene.spec.name.clone(),
+        category: scene.spec.category.folder().to_string(),
+        chosen: ranked.chosen,
+        lever_arm_mm: ranked.lever_arm_mm,
+        slip_force_n,
+        final_force_n,
+        frames_to_hold: servo.frames_to_hold,
+        end_mode: servo.end_mode,
+        reason: servo.reason,
+        frames: servo.frames,
+        outcome,
+        approach_frames,
+        images: [
+            first_contact,
+            servo.refreshed_goal.unwrap_or(goal_image),
+            servo.last_image,
+        ],
+        frame_images: servo.frame_images,
+        goal_ms,
+        refreshed: servo.refreshed,
+    })
+}
+
+/// The pose RankGrasps chose among the planner's candidates, with what the
+/// goal request needs of it.
+struct Ranked {
+    /// The chosen candidate's plan (the pose planned and the pose reached).
+    plan: TrialPlan,
+    /// Its index among the candidates sent.
+    chosen: usize,
+    /// The left finger's contact-depth map, as RankGrasps returned it.
+    depth: pb::ContactDepthImage,
+    /// Its lever arm about the closing axis, mm.
+    lever_arm_mm: f64,
+}
+
+/// The planner's candidates from a noisy view, re-ranked by RankGrasps.
+async fn rank(
+    client: &mut PhytacClient<Channel>,
+    scene: &Scene,
+    cfg: &EpisodeConfig,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<Ranked> {
     let mut plans: Vec<TrialPlan> = Vec::new();
     for _ in 0..cfg.candidates.max(1) * 8 {
         if plans.len() == cfg.candidates.max(1) {
@@ -307,116 +424,122 @@ pub async fn run_episode(
         .as_ref()
         .and_then(|l| l.depth.clone())
         .context("RankGrasps returned no contact depth for the left finger")?;
-    let best_lever_arm_mm = best.lever_arm_mm;
-    let lever_arm_mm = cfg.pass_lever_arm.then_some(best_lever_arm_mm);
+    Ok(Ranked {
+        plan,
+        chosen,
+        depth,
+        lever_arm_mm: best.lever_arm_mm,
+    })
+}
 
-    let contact = scene.contact(&plan.actual, &cfg.sensor);
-    let load = scene.load(&plan.actual, plan.friction);
-    let slip = grasp_physics::slip_force(&contact, &load, plan.lift_accel, 15.0);
-    let slip_force_n = slip.map_or(f64::INFINITY, |(_, f)| f);
-    let mut rig = Rig {
-        gripper: Gripper::new(cfg.gripper, contact.object_width + 1.5),
-        contact,
-        noise: SensorNoise::new(&cfg.sensor, seed),
-        sensor: &cfg.sensor,
+/// The goal the servo closes toward and the stream's start: predicted by
+/// PredictTactileGoal, or the simulator's own frame at 1.1·F_slip (through
+/// the VAE when asked). `slip` is the true slip closure and force.
+async fn goal(
+    client: &mut PhytacClient<Channel>,
+    query: &GoalQuery<'_>,
+    rig: &Rig<'_>,
+    first_contact: &RgbImage,
+    slip: Option<(f64, f64)>,
+) -> anyhow::Result<(pb::ServoStart, RgbImage)> {
+    let cfg = query.cfg;
+    let scene = query.scene;
+    if let GoalSource::Predicted = &cfg.goal {
+        return query
+            .predict(client, first_contact, rig.gripper.command)
+            .await;
+    }
+    let Some((_, f)) = slip else {
+        bail!(
+            "{}: no stable closure exists for the oracle goal",
+            scene.spec.name
+        );
     };
-
-    // Close to first contact.
-    let mut approach_frames = 0;
-    let first_contact = loop {
-        rig.gripper.command -= cfg.approach_step_mm;
-        let (img, force) = rig.tick();
-        approach_frames += 1;
-        if force > cfg.contact_force_n {
-            break img;
-        }
-        if approach_frames > 400 {
-            bail!("{}: no contact after 400 approach frames", scene.spec.name);
-        }
-    };
-    // Stop closing: hold the command at the contact opening.
-    rig.gripper.command = rig.gripper.feedback;
-
-    // The goal.
-    let t_goal = std::time::Instant::now();
-    let (start, mut goal_image) = match &cfg.goal {
-        GoalSource::Predicted => {
-            let query = GoalQuery {
-                depth: &depth,
-                lever_arm_mm,
-                scene,
-                cfg,
-                seed,
-            };
-            query
-                .predict(client, &first_contact, rig.gripper.command)
-                .await?
-        }
-        GoalSource::Oracle | GoalSource::OracleThroughVae(_) => {
-            let Some((_, f)) = slip else {
-                bail!(
-                    "{}: no stable closure exists for the oracle goal",
-                    scene.spec.name
-                );
-            };
-            let c = rig.contact.closure_for_force(1.1 * f);
-            let b = rig.contact.balance(c);
-            // The same sensor as the trial's frames: its background
-            // residual is a property of the sensor, not of a frame.
-            let mut noise = SensorNoise::new(&cfg.sensor, seed);
-            let img = render(
-                &cfg.sensor,
-                &rig.contact.left.gel_indentation(b.delta_left),
-                &mut noise,
-            );
-            let img = match &cfg.goal {
-                GoalSource::OracleThroughVae(model) => {
-                    // At the model's resolution, area-averaged as the
-                    // server resizes what it is sent.
-                    let (w, h) = (model.config.image_width, model.config.image_height);
-                    let target = img.resize(w as u32, h as u32)?;
-                    let first = first_contact.resize(w as u32, h as u32)?;
-                    let model = Arc::clone(model);
-                    let mut goals = tokio::task::spawn_blocking(move || {
-                        model.round_trip(&[&target], &[&first])
-                    })
+    let c = rig.contact.closure_for_force(1.1 * f);
+    let b = rig.contact.balance(c);
+    // The same sensor as the trial's frames: its background residual is a
+    // property of the sensor, not of a frame.
+    let mut noise = SensorNoise::new(&cfg.sensor, query.seed);
+    let img = render(
+        &cfg.sensor,
+        &rig.contact.left.gel_indentation(b.delta_left),
+        &mut noise,
+    );
+    let img = match &cfg.goal {
+        GoalSource::OracleThroughVae(model) => {
+            // At the model's resolution, area-averaged as the server
+            // resizes what it is sent.
+            let (w, h) = (model.config.image_width, model.config.image_height);
+            let target = img.resize(w as u32, h as u32)?;
+            let first = first_contact.resize(w as u32, h as u32)?;
+            let model = Arc::clone(model);
+            let mut goals =
+                tokio::task::spawn_blocking(move || model.round_trip(&[&target], &[&first]))
                     .await
                     .context("the VAE round trip panicked")??;
-                    goals
-                        .pop()
-                        .context("the VAE round trip returned no image")?
-                }
-                _ => img,
-            };
-            (
-                pb::ServoStart {
-                    goal: raw(&img),
-                    ..Default::default()
-                },
-                img,
-            )
+            goals
+                .pop()
+                .context("the VAE round trip returned no image")?
         }
+        _ => img,
     };
-    let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
+    Ok((
+        pb::ServoStart {
+            goal: raw(&img),
+            ..Default::default()
+        },
+        img,
+    ))
+}
 
-    // Servo, lock-step: each frame's answer moves the gripper before the
-    // next frame is taken (the real loop at 40 Hz does the same within a
-    // tick).
+/// What the servo phase leaves.
+struct ServoRun {
+    frames: Vec<ServoFrame>,
+    frames_to_hold: Option<u32>,
+    end_mode: pb::ServoMode,
+    reason: String,
+    /// The step of a goal refresh and how long its prediction took, ms.
+    refreshed: Option<(u64, f64)>,
+    /// The refreshed goal's image, when one was predicted.
+    refreshed_goal: Option<RgbImage>,
+    frame_images: Vec<RgbImage>,
+    /// The last frame taken, after the stream closed.
+    last_image: RgbImage,
+}
+
+/// ServoStep, lock-step: each frame's answer moves the gripper before the
+/// next frame is taken (the real loop at 40 Hz does the same within a
+/// tick), until HOLD has settled, ABORT, or the frame budget is spent.
+async fn servo(
+    client: &mut PhytacClient<Channel>,
+    rig: &mut Rig<'_>,
+    start: pb::ServoStart,
+    query: &GoalQuery<'_>,
+) -> anyhow::Result<ServoRun> {
+    let cfg = query.cfg;
     let mut stream = ServoStream::open(client, start).await?;
-    let mut frames = Vec::new();
-    let mut frames_to_hold = None;
-    let mut end_mode = pb::ServoMode::Servo;
-    let mut reason = String::new();
-    let mut refreshed = None;
+    let mut run = ServoRun {
+        frames: Vec::new(),
+        frames_to_hold: None,
+        end_mode: pb::ServoMode::Servo,
+        reason: String::new(),
+        refreshed: None,
+        refreshed_goal: None,
+        frame_images: Vec::new(),
+        last_image: RgbImage {
+            width: 0,
+            height: 0,
+            data: Vec::new(),
+        },
+    };
     let (mut img, mut force) = rig.tick();
     let mut settled = 0;
     let mut step = 0u64;
-    let mut frame_images = Vec::new();
     while step < u64::from(cfg.max_servo_frames + cfg.settle_frames) {
         step += 1;
         let feedback_mm = rig.gripper.feedback;
         if cfg.record_frames {
-            frame_images.push(img.clone());
+            run.frame_images.push(img.clone());
         }
         let cmd = stream
             .frame(pb::TactileFrame {
@@ -426,7 +549,7 @@ pub async fn run_episode(
             })
             .await?;
         let mode = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
-        frames.push(ServoFrame {
+        run.frames.push(ServoFrame {
             step,
             error: cmd.error,
             delta_u_mm: cmd.delta_u_mm,
@@ -436,43 +559,36 @@ pub async fn run_episode(
             error_vector: cmd.error_vector,
             feedback_mm,
         });
-        end_mode = mode;
+        run.end_mode = mode;
         if mode == pb::ServoMode::Abort {
-            reason = cmd.reason;
+            run.reason = cmd.reason;
             rig.gripper.command = rig.gripper.feedback + 2.0;
             break;
         }
         if mode == pb::ServoMode::Hold {
-            frames_to_hold.get_or_insert(step as u32);
+            run.frames_to_hold.get_or_insert(step as u32);
         }
         let refresh = cfg
             .refresh_goal_below
             .filter(|&d| matches!(cfg.goal, GoalSource::Predicted) && cmd.error <= d);
-        if refresh.is_some() && refreshed.is_none() && mode == pb::ServoMode::Servo {
+        if refresh.is_some() && run.refreshed.is_none() && mode == pb::ServoMode::Servo {
             // The contact the servo has made shows what first contact could
             // not: the object's curvature and give under this pad. The
             // gripper holds still while the goal is predicted again from
             // this frame, and that wait counts against the frame budget.
             stream.close(client).await?;
-            let query = GoalQuery {
-                depth: &depth,
-                lever_arm_mm,
-                scene,
-                cfg,
-                seed,
-            };
             let t = std::time::Instant::now();
             let (start, image) = query.predict(client, &img, rig.gripper.command).await?;
             let ms = t.elapsed().as_secs_f64() * 1e3;
-            refreshed = Some((step, ms));
-            goal_image = image;
+            run.refreshed = Some((step, ms));
+            run.refreshed_goal = Some(image);
             for _ in 0..(ms / 25.0).ceil() as u64 {
                 step += 1;
                 rig.tick();
             }
             stream = ServoStream::open(client, start).await?;
         } else {
-            if frames_to_hold.is_some() {
+            if run.frames_to_hold.is_some() {
                 settled += 1;
                 if settled > cfg.settle_frames {
                     break;
@@ -485,51 +601,8 @@ pub async fn run_episode(
         (img, force) = rig.tick();
     }
     stream.close(client).await?;
-
-    // Lift at the final command.
-    let final_force_n = rig.contact.balance(rig.closure()).force;
-    let mut lift = Vec::new();
-    for i in 0..cfg.lift_frames {
-        let accel = if i < cfg.lift_frames / 2 {
-            plan.lift_accel
-        } else {
-            0.0
-        };
-        let b = rig.gripper.step(&rig.contact);
-        lift.push(grasp_physics::verdict(
-            &rig.contact,
-            &load,
-            b.closure,
-            accel,
-        ));
-    }
-    let outcome = if end_mode == pb::ServoMode::Abort {
-        Outcome {
-            success: false,
-            stable: false,
-            force_optimal: false,
-        }
-    } else {
-        Outcome::classify(&lift, final_force_n, slip_force_n)
-    };
-    Ok(EpisodeResult {
-        object: scene.spec.name.clone(),
-        category: scene.spec.category.folder().to_string(),
-        chosen,
-        lever_arm_mm: best_lever_arm_mm,
-        slip_force_n,
-        final_force_n,
-        frames_to_hold,
-        end_mode,
-        reason,
-        frames,
-        outcome,
-        approach_frames,
-        images: [first_contact, goal_image, img],
-        frame_images,
-        goal_ms,
-        refreshed,
-    })
+    run.last_image = img;
+    Ok(run)
 }
 
 /// What PredictTactileGoal is asked about one grasp, whatever the frame.

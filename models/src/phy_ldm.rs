@@ -186,10 +186,9 @@ pub enum ModelError {
 
 /// Default DDIM steps of a goal (PredictTactileGoal, `predict`, `eval`;
 /// the server's `--goal-steps`). A goal is the mean of many draws, and
-/// the mean is settled after two steps: with 4 draws, 2, 5 and 10 steps
-/// score 41.03, 41.06 and 41.01 dB on held-out grasps (stage 16; one step
-/// 40.2 dB). More steps sharpen each draw, which the mean averages out.
-/// Cost: one U-Net pass per step.
+/// the mean is settled after two steps (more steps scored the same, one
+/// step less: docs/experiments.md): more steps sharpen each draw, which
+/// the mean averages out. Cost: one U-Net pass per step.
 pub const DEFAULT_DDIM_STEPS: u32 = 2;
 
 /// Default draws averaged into a goal (the server's `--goal-samples`):

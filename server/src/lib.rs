@@ -1,12 +1,15 @@
 //! The phytac gRPC service.
 //!
-//! `phytac-server` serves the three decisions of the Phy-Tac method: which
-//! grasp pose to take ([`ranking`], RankGrasps), what the tactile image of the
-//! force-optimal stable grasp looks like (PredictTactileGoal) and how far to
-//! close the gripper frame by frame (ServoStep). [`serve`] runs the service
-//! with the standard health and reflection services beside it; [`service`]
-//! holds the thin handlers; the physics and numerics live in plain-Rust
-//! modules the handlers call.
+//! `phytac-server` serves the three decisions of the Phy-Tac method, one
+//! module per RPC: which grasp pose to take ([`rank`], RankGrasps, on the
+//! geometry of `phytac-geometry`), what the tactile image of the
+//! force-optimal stable grasp looks like ([`goal`], PredictTactileGoal,
+//! with its batcher) and how far to close the gripper frame by frame
+//! ([`servo`], ServoStep, with its sessions and numerics). [`images`]
+//! decodes frames on the wire; [`service`] holds the thin handlers;
+//! [`serve`] runs the service with the standard health and reflection
+//! services beside it; [`config`] is plain data the binary fills from its
+//! flags.
 
 pub mod config;
 pub mod goal;

@@ -90,8 +90,8 @@ pub struct GoalRequest {
 pub use phytac_models::phy_ldm::{DEFAULT_DDIM_STEPS, DEFAULT_GOAL_SAMPLES};
 
 /// Default of the most draws a request may ask for (`--max-goal-samples`):
-/// 16 draws at 20 steps take about 0.55 s on two cores (the median of
-/// 100 `servo-eval` goals).
+/// each draw adds one U-Net row to every step, so this bounds what one
+/// request costs (docs/benchmarks.md has the times).
 pub const MAX_GOAL_SAMPLES: u32 = 16;
 
 /// What a PredictTactileGoal request may ask for, and its defaults.

@@ -241,7 +241,13 @@ async fn bad_input_is_invalid_argument_naming_the_field() -> anyhow::Result<()> 
     n_big.top_n = Some(4);
     expect_rejected(c, n_big, Code::InvalidArgument, "top_n").await?;
 
-    for (w, h, field) in [(0.0, 35.0, "pad.width_mm"), (20.0, -1.0, "pad.height_mm")] {
+    // 0 means the default side (20 × 35 mm), so a zero beside a bad side
+    // leaves the bad one to be named.
+    for (w, h, field) in [
+        (-5.0, 35.0, "pad.width_mm"),
+        (20.0, -1.0, "pad.height_mm"),
+        (0.0, f64::NAN, "pad.height_mm"),
+    ] {
         let mut pad = cloud_request(good_points.clone());
         pad.pad = Some(pb::PadGeometry {
             width_mm: w,

@@ -108,9 +108,17 @@ pub fn rank_input(req: &pb::RankGraspsRequest) -> Result<RankInput, RankError> {
             .map_err(|e| e.within(&at))
         })
         .collect::<Result<Vec<_>, _>>()?;
+    // The wire's convention: an unset or zero side takes its default.
     let pad = match &req.pad {
         None => Pad::default(),
-        Some(p) => Pad::new(p.width_mm, p.height_mm).map_err(|e| e.within("pad"))?,
+        Some(p) => {
+            let d = Pad::default();
+            Pad::new(
+                or_default(p.width_mm, d.width),
+                or_default(p.height_mm, d.height),
+            )
+            .map_err(|e| e.within("pad"))?
+        }
     };
     let weights = match &req.weights {
         None => Weights::default(),
@@ -292,4 +300,50 @@ pub fn rank_grasps(req: &pb::RankGraspsRequest) -> Result<pb::RankGraspsResponse
         normals_estimated,
         num_points: input.cloud.len() as u32,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(pad: Option<pb::PadGeometry>) -> pb::RankGraspsRequest {
+        pb::RankGraspsRequest {
+            object: Some(pb::ObjectGeometry {
+                shape: Some(pb::object_geometry::Shape::Cloud(pb::PointCloud {
+                    positions: vec![0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    ..Default::default()
+                })),
+            }),
+            pad,
+            ..Default::default()
+        }
+    }
+
+    /// The proto documents 0 or unset as 20 × 35 mm, side by side; a bad
+    /// side is named as itself, whatever the other holds.
+    #[test]
+    fn unset_or_zero_pad_sides_take_their_defaults_and_errors_name_the_side() {
+        let pad = |width_mm, height_mm| {
+            rank_input(&request(Some(pb::PadGeometry {
+                width_mm,
+                height_mm,
+            })))
+            .map(|i| (i.params.pad.width, i.params.pad.height))
+        };
+        assert_eq!(pad(0.0, 0.0), Ok((20.0, 35.0)));
+        assert_eq!(pad(0.0, 30.0), Ok((20.0, 30.0)));
+        assert_eq!(pad(25.0, 0.0), Ok((25.0, 35.0)));
+        let unset = rank_input(&request(None)).map(|i| (i.params.pad.width, i.params.pad.height));
+        assert_eq!(unset, Ok((20.0, 35.0)));
+        let err = pad(0.0, f64::NAN).map_err(|e| e.to_string());
+        assert!(
+            err.as_ref().is_err_and(|e| e.starts_with("pad.height_mm")),
+            "{err:?}"
+        );
+        let err = pad(-1.0, 35.0).map_err(|e| e.to_string());
+        assert!(
+            err.as_ref().is_err_and(|e| e.starts_with("pad.width_mm")),
+            "{err:?}"
+        );
+    }
 }

@@ -316,6 +316,25 @@ async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() ->
         Code::NotFound,
         "0123",
     );
+    // An id longer than any id could be is refused by its length and not
+    // echoed: the status stays far below a client's 16 KiB metadata limit.
+    let long = "x".repeat(20_000);
+    let refused = open(&mut client, start_session(&long)).await;
+    assert!(refused
+        .as_ref()
+        .err()
+        .is_some_and(|e| e.message().len() < 300));
+    expect_open(refused, Code::InvalidArgument, "20000 bytes");
+    let closed = client
+        .close_session(pb::CloseSessionRequest { session_id: long })
+        .await
+        .map(drop)
+        .err();
+    assert_eq!(
+        closed.as_ref().map(|e| e.code()),
+        Some(Code::InvalidArgument)
+    );
+    assert!(closed.is_some_and(|e| e.message().len() < 300));
     expect_open(
         open(&mut client, frame(1, frame_image(5.0), 40.0)).await,
         Code::InvalidArgument,

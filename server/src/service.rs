@@ -86,6 +86,7 @@ impl From<SessionError> for Status {
             SessionError::Full(_) => Status::resource_exhausted(e.to_string()),
             SessionError::NotFound(_) => Status::not_found(e.to_string()),
             SessionError::Busy(_) => Status::failed_precondition(e.to_string()),
+            SessionError::BadId(_) => Status::invalid_argument(e.to_string()),
         }
     }
 }

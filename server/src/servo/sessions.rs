@@ -51,6 +51,24 @@ pub enum SessionError {
     /// Another ServoStep stream drives this session.
     #[error("session {0:?} already has a ServoStep stream; end it before reconnecting")]
     Busy(String),
+    /// The id is longer than any id this server hands out: not echoed, so
+    /// an error never carries a caller's string of unbounded size.
+    #[error("session_id of {0} bytes is no session id (at most {MAX_SESSION_ID_BYTES} bytes: send the id PredictTactileGoal or ServoStep returned)")]
+    BadId(usize),
+}
+
+/// Longest session id a caller may send, bytes. The server's own ids are 32
+/// hex characters; the margin lets a later id format grow.
+pub const MAX_SESSION_ID_BYTES: usize = 128;
+
+/// The error for an id the table does not hold: [`SessionError::NotFound`]
+/// echoing it when it could be an id, [`SessionError::BadId`] otherwise.
+fn missing(id: &str) -> SessionError {
+    if id.len() > MAX_SESSION_ID_BYTES {
+        SessionError::BadId(id.len())
+    } else {
+        SessionError::NotFound(id.to_string())
+    }
 }
 
 /// The session table. All operations take one short lock, O(1), except
@@ -125,9 +143,7 @@ impl SessionStore {
     /// streaming. [`SessionError::Busy`] when a stream is attached already.
     pub fn attach(&self, id: &str) -> Result<Session, SessionError> {
         let mut map = self.lock();
-        let s = map
-            .get_mut(id)
-            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        let s = map.get_mut(id).ok_or_else(|| missing(id))?;
         if s.streaming {
             return Err(SessionError::Busy(id.to_string()));
         }
@@ -141,9 +157,7 @@ impl SessionStore {
     /// or evicted.
     pub fn touch_frame(&self, id: &str) -> Result<(), SessionError> {
         let mut map = self.lock();
-        let s = map
-            .get_mut(id)
-            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        let s = map.get_mut(id).ok_or_else(|| missing(id))?;
         s.frames += 1;
         s.last_used = Instant::now();
         Ok(())
@@ -171,15 +185,13 @@ impl SessionStore {
         self.lock()
             .remove(id)
             .map(|s| s.frames)
-            .ok_or_else(|| SessionError::NotFound(id.to_string()))
+            .ok_or_else(|| missing(id))
     }
 
     /// A copy of a session's state, touching its idle clock.
     pub fn get(&self, id: &str) -> Result<Session, SessionError> {
         let mut map = self.lock();
-        let s = map
-            .get_mut(id)
-            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        let s = map.get_mut(id).ok_or_else(|| missing(id))?;
         s.last_used = Instant::now();
         Ok(s.clone())
     }
@@ -220,6 +232,29 @@ mod tests {
                 height: 1,
                 data: vec![0, 0, 0],
             },
+        }
+    }
+
+    /// An id no longer than an id could be is echoed in NOT_FOUND; a longer
+    /// one is refused by its length alone, so the message stays short.
+    #[test]
+    fn unknown_ids_are_echoed_only_when_they_could_be_ids() {
+        let store = SessionStore::new(4, Duration::from_secs(60));
+        let short = "f".repeat(MAX_SESSION_ID_BYTES);
+        assert_eq!(
+            store.close(&short),
+            Err(SessionError::NotFound(short.clone()))
+        );
+        let long = "x".repeat(20_000);
+        for err in [
+            store.close(&long).err(),
+            store.attach(&long).err(),
+            store.get(&long).err(),
+            store.touch_frame(&long).err(),
+        ] {
+            assert_eq!(err, Some(SessionError::BadId(20_000)));
+            let message = err.map(|e| e.to_string()).unwrap_or_default();
+            assert!(message.len() < 200, "{} bytes", message.len());
         }
     }
 

@@ -342,7 +342,7 @@ pub async fn run_episode(
         images: [
             first_contact,
             servo.refreshed_goal.unwrap_or(goal_image),
-            servo.last_image,
+            servo.frame,
         ],
         frame_images: servo.frame_images,
         goal_ms,
@@ -503,8 +503,9 @@ struct ServoRun {
     /// The refreshed goal's image, when one was predicted.
     refreshed_goal: Option<RgbImage>,
     frame_images: Vec<RgbImage>,
-    /// The last frame taken, after the stream closed.
-    last_image: RgbImage,
+    /// The frame in hand: the one being answered, and after the stream
+    /// closed the last one taken.
+    frame: RgbImage,
 }
 
 /// ServoStep, lock-step: each frame's answer moves the gripper before the
@@ -518,6 +519,7 @@ async fn servo(
 ) -> anyhow::Result<ServoRun> {
     let cfg = query.cfg;
     let mut stream = ServoStream::open(client, start).await?;
+    let (frame, mut force) = rig.tick();
     let mut run = ServoRun {
         frames: Vec::new(),
         frames_to_hold: None,
@@ -526,25 +528,20 @@ async fn servo(
         refreshed: None,
         refreshed_goal: None,
         frame_images: Vec::new(),
-        last_image: RgbImage {
-            width: 0,
-            height: 0,
-            data: Vec::new(),
-        },
+        frame,
     };
-    let (mut img, mut force) = rig.tick();
     let mut settled = 0;
     let mut step = 0u64;
     while step < u64::from(cfg.max_servo_frames + cfg.settle_frames) {
         step += 1;
         let feedback_mm = rig.gripper.feedback;
         if cfg.record_frames {
-            run.frame_images.push(img.clone());
+            run.frame_images.push(run.frame.clone());
         }
         let cmd = stream
             .frame(pb::TactileFrame {
                 step,
-                image: raw(&img),
+                image: raw(&run.frame),
                 feedback_mm,
             })
             .await?;
@@ -578,7 +575,9 @@ async fn servo(
             // this frame, and that wait counts against the frame budget.
             stream.close(client).await?;
             let t = std::time::Instant::now();
-            let (start, image) = query.predict(client, &img, rig.gripper.command).await?;
+            let (start, image) = query
+                .predict(client, &run.frame, rig.gripper.command)
+                .await?;
             let ms = t.elapsed().as_secs_f64() * 1e3;
             run.refreshed = Some((step, ms));
             run.refreshed_goal = Some(image);
@@ -598,10 +597,9 @@ async fn servo(
             }
             rig.gripper.command += cmd.delta_u_mm;
         }
-        (img, force) = rig.tick();
+        (run.frame, force) = rig.tick();
     }
     stream.close(client).await?;
-    run.last_image = img;
     Ok(run)
 }
 

@@ -295,6 +295,86 @@ async fn sessions_survive_a_dropped_stream_and_refuse_a_second_one() -> anyhow::
     server.shutdown().await
 }
 
+/// Moves bytes from `from` to `to` until either side closes, holding them
+/// (and both sockets) while `frozen` is set.
+async fn pump(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    frozen: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = vec![0u8; 64 << 10];
+    while let Ok(n) = from.read(&mut buf).await {
+        while frozen.load(std::sync::atomic::Ordering::Acquire) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        if n == 0 || to.write_all(&buf[..n]).await.is_err() {
+            break;
+        }
+    }
+}
+
+/// A loopback TCP relay to `target` that can freeze: it stops moving bytes
+/// both ways but keeps every socket open, as a client that lost power or
+/// its network looks to the server.
+async fn freezable_relay(
+    target: std::net::SocketAddr,
+) -> anyhow::Result<(String, std::sync::Arc<std::sync::atomic::AtomicBool>)> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let frozen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = frozen.clone();
+    tokio::spawn(async move {
+        while let Ok((client, _)) = listener.accept().await {
+            let Ok(server) = tokio::net::TcpStream::connect(target).await else {
+                return;
+            };
+            let (client_rx, client_tx) = client.into_split();
+            let (server_rx, server_tx) = server.into_split();
+            tokio::spawn(pump(client_rx, server_tx, flag.clone()));
+            tokio::spawn(pump(server_rx, client_tx, flag.clone()));
+        }
+    });
+    Ok((url, frozen))
+}
+
+/// A client that vanishes without closing its connection frees its stream
+/// within the HTTP/2 keepalive's interval plus timeout, not at the session
+/// TTL: the session is detached with its state and a new stream resumes
+/// it at the next step.
+#[tokio::test]
+async fn a_vanished_client_frees_its_stream_within_the_keepalive() -> anyhow::Result<()> {
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.keepalive_interval_s = 0.3;
+    config.keepalive_timeout_s = 0.3;
+    let server = InProcessServer::start(config).await?;
+    let (relay, frozen) = freezable_relay(server.addr()).await?;
+    let mut through_relay = PhytacClient::connect(relay).await?;
+    let mut direct = PhytacClient::connect(server.url()).await?;
+    let mut s = open(&mut through_relay, start_with_goal()).await?;
+    let c1 = s.send(frame(1, frame_image(5.0), 40.0)).await?;
+    assert_eq!(live_sessions(&mut direct).await?, (1, 1));
+    frozen.store(true, std::sync::atomic::Ordering::Release);
+    let t0 = std::time::Instant::now();
+    while live_sessions(&mut direct).await? != (1, 0) && t0.elapsed() < Duration::from_secs(20) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let freed_after = t0.elapsed();
+    assert_eq!(
+        live_sessions(&mut direct).await?,
+        (1, 0),
+        "stream never freed"
+    );
+    // PING after 0.3 s idle, closed 0.3 s later; allow for the pings'
+    // timer granularity and a busy machine.
+    assert!(freed_after < Duration::from_secs(5), "{freed_after:?}");
+    let mut resumed = open(&mut direct, start_session(&c1.session_id)).await?;
+    let c2 = resumed.send(frame(2, frame_image(6.0), 39.9)).await?;
+    assert_eq!((c2.step, c2.session_id), (2, c1.session_id));
+    drop((s, resumed));
+    server.shutdown().await
+}
+
 #[tokio::test]
 async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() -> anyhow::Result<()>
 {

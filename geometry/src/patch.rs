@@ -2,8 +2,9 @@
 //! contact-depth images.
 //!
 //! A patch is the part of the object's surface a pad would touch: points
-//! inside the `w × h` pad window, in the pad's own frame, no farther than the
-//! depth band behind the first point the pad reaches. The band is the most the
+//! inside the `w × h` pad window and between the two open pads, in the
+//! pad's own frame, no farther than the depth band behind the first point
+//! the pad reaches. The band is the most the
 //! gel can indent; surface beyond it never touches the pad.
 
 use nalgebra::{Point3, Vector3};
@@ -176,12 +177,15 @@ pub fn grasp_patches(
         grasp.finger_frame(Finger::Right),
     ];
     let (hw, hh) = (0.5 * pad.width, 0.5 * pad.height);
-    // Window test in the left frame; the right frame mirrors x and z.
+    // Window test in the left frame; the right frame mirrors x and z. Only
+    // the surface between the open pads can be reached as they close:
+    // behind a pad (z < 0 in its frame) lies what the finger would have to
+    // pass through, not touch.
     let mut window: Vec<(u32, Point3<f64>)> = Vec::new();
     let left = &frames[0];
     for (i, p) in points.iter().enumerate() {
         let q = left.to_pad(p);
-        if q.x.abs() <= hw && q.y.abs() <= hh {
+        if q.x.abs() <= hw && q.y.abs() <= hh && (0.0..=grasp.width).contains(&q.z) {
             window.push((i as u32, q));
         }
     }

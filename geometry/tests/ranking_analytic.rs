@@ -427,3 +427,65 @@ fn the_lever_arm_is_the_centroids_horizontal_offset_across_the_closing_axis() {
         );
     }
 }
+
+#[test]
+fn a_candidate_off_the_object_along_its_closing_axis_touches_nothing() {
+    // The 40 × 30 × 60 box spans x ∈ [−20, 20]. A 50 mm grasp closing
+    // along x and centred at x = 200 has its pads at x = 175 and 225: the
+    // box lies behind both, and the pads close to x = 200 without touching
+    // it, however wide its faces are in the pad window. Centred at x = 40,
+    // the pads sit at 15 (inside the box) and 65: the right pad reaches the
+    // face at x = 20, but the left pad's reachable span [15, 65] holds only
+    // that same face, which faces away from it (+x, its closing
+    // direction): one finger alone is not a grasp. Centred, both faces are
+    // reached.
+    let (pts, nrm) = box_cloud(20.0, 15.0, 30.0, 1.0);
+    let cloud = SurfaceCloud::new(pts, Some(nrm)).expect("valid cloud");
+    let at = |x: f64| {
+        Grasp::new(
+            Point3::new(x, 0.0, 0.0),
+            Vector3::x(),
+            Vector3::z(),
+            50.0,
+            0.5,
+        )
+        .expect("valid grasp")
+    };
+    for (x, touches) in [(0.0, true), (200.0, false), (-200.0, false), (40.0, false)] {
+        let [left, right] = grasp_patches(
+            cloud.points(),
+            cloud.normals(),
+            &at(x),
+            &Pad::default(),
+            &PatchParams::default(),
+        );
+        assert_eq!(
+            left.in_contact() && right.in_contact(),
+            touches,
+            "centre at x = {x}: {} and {} points",
+            left.terms.num_points,
+            right.terms.num_points
+        );
+        assert_eq!(left.in_contact(), touches, "left pad, centre at x = {x}");
+        assert_eq!(
+            right.in_contact(),
+            touches || x == 40.0,
+            "right pad, x = {x}"
+        );
+        if x.abs() == 200.0 {
+            assert!(left
+                .depth
+                .gap
+                .iter()
+                .chain(&right.depth.gap)
+                .all(|&g| g < 0.0));
+            assert_eq!(left.terms.num_points + right.terms.num_points, 0);
+        }
+    }
+    let ranked = rank(&cloud, &[at(200.0), at(0.0)], &RankParams::default()).expect("ranks");
+    assert_eq!(ranked[0].index, 1, "the centred grasp ranks first");
+    assert!(
+        !ranked[1].in_contact,
+        "the grasp 200 mm off is not in contact"
+    );
+}

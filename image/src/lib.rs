@@ -21,7 +21,21 @@ pub enum ImageError {
     Shape(String),
     /// The PNG decoder rejected the bytes.
     #[error("PNG decode failed: {0}")]
-    Decode(String),
+    Png(String),
+    /// The JPEG decoder rejected the bytes.
+    #[error("JPEG decode failed: {0}")]
+    Jpeg(String),
+    /// The bytes are neither a PNG nor a JPEG.
+    #[error("neither a PNG nor a JPEG (unknown file signature)")]
+    UnknownFormat,
+    /// The image is valid but its pixels are not colour ([`RgbImage::decode`]).
+    #[error("{format} of colour type {colour}: a tactile image must be colour (RGB; RGBA's alpha is ignored)")]
+    NotColour {
+        /// "PNG" or "JPEG".
+        format: &'static str,
+        /// The colour type found.
+        colour: String,
+    },
     /// The PNG encoder failed (only on I/O of the target buffer).
     #[error("PNG encode failed: {0}")]
     Encode(String),
@@ -92,7 +106,7 @@ impl RgbImage {
         dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
         let mut reader = dec
             .read_info()
-            .map_err(|e| ImageError::Decode(e.to_string()))?;
+            .map_err(|e| ImageError::Png(e.to_string()))?;
         let (width, height) = {
             let info = reader.info();
             (info.width, info.height)
@@ -107,7 +121,7 @@ impl RgbImage {
         let mut buf = vec![0; reader.output_buffer_size()];
         let frame = reader
             .next_frame(&mut buf)
-            .map_err(|e| ImageError::Decode(e.to_string()))?;
+            .map_err(|e| ImageError::Png(e.to_string()))?;
         let channels = frame.color_type.samples();
         let pixels = frame.width as usize * frame.height as usize;
         let src = &buf[..frame.buffer_size()];
@@ -123,7 +137,7 @@ impl RgbImage {
                     data.extend_from_slice(&px[..3]);
                 }
             }
-            n => return Err(ImageError::Decode(format!("unsupported channel count {n}"))),
+            n => return Err(ImageError::Png(format!("unsupported channel count {n}"))),
         }
         RgbImage::new(frame.width, frame.height, data)
     }
@@ -182,25 +196,49 @@ impl RgbImage {
 }
 
 impl RgbImage {
-    /// Decodes a PNG or a JPEG (by its signature) into RGB8; grey JPEGs are
-    /// replicated, CMYK ones refused. Refuses images over `max_pixels`
-    /// before allocating their buffer.
+    /// Decodes a PNG or a JPEG (by its signature) holding a colour image
+    /// into RGB8, as the wire takes tactile images: PNG of colour type RGB,
+    /// RGBA (alpha ignored: the data set's contact-depth maps carry one)
+    /// or palette, 8 or 16 bits; colour JPEG. Grey images, whose channels
+    /// the networks cannot read a tactile image from, and CMYK JPEGs are
+    /// refused ([`ImageError::NotColour`]), as are images over
+    /// `max_pixels`, before their buffer is allocated. Errors name the
+    /// format. Files read from a data set go through the lenient
+    /// [`Self::from_png`] instead.
     pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Self, ImageError> {
         const PNG_SIGNATURE: &[u8] = &[0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
         if bytes.starts_with(PNG_SIGNATURE) {
+            let colour = png::Decoder::new(Cursor::new(bytes))
+                .read_info()
+                .map_err(|e| ImageError::Png(e.to_string()))?
+                .info()
+                .color_type;
+            if matches!(
+                colour,
+                png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha
+            ) {
+                return Err(ImageError::NotColour {
+                    format: "PNG",
+                    colour: format!("{colour:?}"),
+                });
+            }
             return Self::from_png(bytes, max_pixels);
         }
         if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
-            return Err(ImageError::Decode(
-                "neither a PNG nor a JPEG (unknown file signature)".into(),
-            ));
+            return Err(ImageError::UnknownFormat);
         }
         let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
         dec.read_info()
-            .map_err(|e| ImageError::Decode(format!("JPEG: {e}")))?;
+            .map_err(|e| ImageError::Jpeg(e.to_string()))?;
         let info = dec
             .info()
-            .ok_or_else(|| ImageError::Decode("JPEG: no header".into()))?;
+            .ok_or_else(|| ImageError::Jpeg("no header".into()))?;
+        if info.pixel_format != jpeg_decoder::PixelFormat::RGB24 {
+            return Err(ImageError::NotColour {
+                format: "JPEG",
+                colour: format!("{:?}", info.pixel_format),
+            });
+        }
         let (width, height) = (u32::from(info.width), u32::from(info.height));
         if u64::from(width) * u64::from(height) > max_pixels {
             return Err(ImageError::TooLarge {
@@ -209,21 +247,8 @@ impl RgbImage {
                 limit: max_pixels,
             });
         }
-        let pixels = dec
-            .decode()
-            .map_err(|e| ImageError::Decode(format!("JPEG: {e}")))?;
-        let data = match info.pixel_format {
-            jpeg_decoder::PixelFormat::RGB24 => pixels,
-            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
-            jpeg_decoder::PixelFormat::L16 => pixels
-                .chunks_exact(2)
-                .flat_map(|v| [v[0], v[0], v[0]])
-                .collect(),
-            jpeg_decoder::PixelFormat::CMYK32 => {
-                return Err(ImageError::Decode("JPEG: CMYK is not supported".into()))
-            }
-        };
-        RgbImage::new(width, height, data)
+        let pixels = dec.decode().map_err(|e| ImageError::Jpeg(e.to_string()))?;
+        RgbImage::new(width, height, pixels)
     }
 }
 
@@ -364,7 +389,7 @@ mod tests {
     fn corrupt_and_oversize_png_are_errors() {
         assert!(matches!(
             RgbImage::from_png(b"not a png", 1 << 20),
-            Err(ImageError::Decode(_))
+            Err(ImageError::Png(_))
         ));
         let img = RgbImage::new(10, 10, vec![0; 300]).expect("shape");
         let png = img.to_png().expect("encode");
@@ -372,5 +397,86 @@ mod tests {
             RgbImage::from_png(&png, 99),
             Err(ImageError::TooLarge { .. })
         ));
+    }
+
+    fn png_of(colour: png::ColorType, width: u32, height: u32, data: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, width, height);
+        enc.set_color(colour);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().expect("header");
+        w.write_image_data(data).expect("data");
+        drop(w);
+        out
+    }
+
+    fn jpeg_of(colour: jpeg_encoder::ColorType, width: u16, height: u16, data: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        jpeg_encoder::Encoder::new(&mut out, 100)
+            .encode(data, width, height, colour)
+            .expect("jpeg");
+        out
+    }
+
+    /// The wire takes colour: RGB and RGBA PNGs (alpha dropped) and colour
+    /// JPEGs decode to their pixels; grey PNGs and JPEGs are refused as
+    /// not colour, whatever their size; corrupt JPEGs are named JPEG.
+    #[test]
+    fn the_wire_decoder_takes_colour_images_and_names_what_it_refuses() {
+        let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 11 % 256) as u8).collect();
+        let rgba: Vec<u8> = rgb
+            .chunks_exact(3)
+            .flat_map(|p| [p[0], p[1], p[2], 7])
+            .collect();
+        let expect = RgbImage::new(4, 3, rgb.clone()).expect("shape");
+        let from_rgb = RgbImage::decode(&png_of(png::ColorType::Rgb, 4, 3, &rgb), 1 << 20);
+        assert_eq!(from_rgb.expect("RGB PNG"), expect);
+        let from_rgba = RgbImage::decode(&png_of(png::ColorType::Rgba, 4, 3, &rgba), 1 << 20);
+        assert_eq!(from_rgba.expect("RGBA PNG"), expect);
+
+        let grey = png_of(png::ColorType::Grayscale, 4, 3, &[90; 12]);
+        let err = RgbImage::decode(&grey, 1 << 20).expect_err("grey PNG refused");
+        assert!(
+            matches!(err, ImageError::NotColour { format: "PNG", .. }),
+            "{err}"
+        );
+        assert!(
+            RgbImage::from_png(&grey, 1 << 20).is_ok(),
+            "files may be grey"
+        );
+
+        // A flat colour survives JPEG within its rounding.
+        let flat: Vec<u8> = [200u8, 60, 30].repeat(16 * 16);
+        let jpeg = jpeg_of(jpeg_encoder::ColorType::Rgb, 16, 16, &flat);
+        let back = RgbImage::decode(&jpeg, 1 << 20).expect("colour JPEG");
+        assert_eq!((back.width, back.height), (16, 16));
+        for (a, b) in back.data.iter().zip(&flat) {
+            assert!((i16::from(*a) - i16::from(*b)).abs() <= 3, "{a} vs {b}");
+        }
+        let grey_jpeg = jpeg_of(jpeg_encoder::ColorType::Luma, 16, 16, &[90; 256]);
+        let err = RgbImage::decode(&grey_jpeg, 1 << 20).expect_err("grey JPEG refused");
+        assert!(
+            matches!(err, ImageError::NotColour { format: "JPEG", .. }),
+            "{err}"
+        );
+        let err = RgbImage::decode(&jpeg, 255).expect_err("over the pixel cap");
+        assert!(
+            matches!(
+                err,
+                ImageError::TooLarge {
+                    width: 16,
+                    height: 16,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+
+        let mut corrupt = jpeg[..40].to_vec();
+        corrupt.extend_from_slice(&[0x55; 40]);
+        let err = RgbImage::decode(&corrupt, 1 << 20).expect_err("corrupt JPEG");
+        assert!(err.to_string().starts_with("JPEG decode failed"), "{err}");
+        let err = RgbImage::decode(b"GIF89a....", 1 << 20).expect_err("unknown");
+        assert!(matches!(err, ImageError::UnknownFormat), "{err}");
     }
 }

@@ -231,11 +231,75 @@ pub struct GoalInput {
     pub samples: usize,
 }
 
+/// Largest mass a goal query may carry, g: far beyond any object a
+/// parallel gripper lifts, small enough that `ln(1 + M)` stays well inside
+/// the embedder's trained range.
+pub const MAX_MASS_G: f32 = 1.0e6;
+
+/// Largest |gripper command| a goal query may carry, mm: no gripper opens
+/// a metre, and the command token's input `u_c / 100 mm` stays O(1).
+pub const MAX_COMMAND_MM: f32 = 1000.0;
+
+/// Largest lever arm a goal query may carry, mm (as the ranking's bound).
+pub const MAX_LEVER_ARM_MM: f32 = 1000.0;
+
+/// Checks a goal query's scalars as the model will use them, in f32: a
+/// mass that is positive as an f64 can be 0 as an f32, a command finite as
+/// an f64 can be infinite, and either would break the whole batch it rides
+/// in. Mass in (0, [`MAX_MASS_G`]], command within ±[`MAX_COMMAND_MM`],
+/// lever arm in [0, [`MAX_LEVER_ARM_MM`]]. Errors
+/// ([`ModelError::Input`]) start with the wire's field name. O(1).
+pub fn check_goal_scalars(
+    mass_g: f32,
+    command_mm: Option<f32>,
+    lever_arm_mm: Option<f32>,
+) -> Result<(), ModelError> {
+    if !(mass_g.is_finite() && mass_g > 0.0 && mass_g <= MAX_MASS_G) {
+        return Err(ModelError::Input(format!(
+            "mass_g: {mass_g} g as f32 (must be finite, > 0 and at most {MAX_MASS_G} g)"
+        )));
+    }
+    if let Some(c) = command_mm {
+        if !(c.is_finite() && c.abs() <= MAX_COMMAND_MM) {
+            return Err(ModelError::Input(format!(
+                "command_mm: {c} mm as f32 (must be finite and within ±{MAX_COMMAND_MM} mm)"
+            )));
+        }
+    }
+    if let Some(r) = lever_arm_mm {
+        if !(r.is_finite() && (0.0..=MAX_LEVER_ARM_MM).contains(&r)) {
+            return Err(ModelError::Input(format!(
+                "lever_arm_mm: {r} mm as f32 (must be finite and in [0, {MAX_LEVER_ARM_MM}] mm)"
+            )));
+        }
+    }
+    Ok(())
+}
+
 impl GoalInput {
     /// The draws this query averages: `samples`, at least one. Each is one
     /// U-Net row of every DDIM step.
     pub fn draws(&self) -> usize {
         self.samples.max(1)
+    }
+
+    /// Checks the query in the arithmetic the model uses (f32): its
+    /// scalars by [`check_goal_scalars`], and its images non-empty. Errors
+    /// name the field as the wire does. O(1).
+    pub fn check(&self) -> Result<(), ModelError> {
+        check_goal_scalars(self.mass_g, self.command_mm, self.lever_arm_mm)?;
+        for (img, field) in [
+            (&self.first_contact, "first_contact"),
+            (&self.contact_depth, "contact_depth"),
+        ] {
+            if img.width == 0 || img.height == 0 {
+                return Err(ModelError::Input(format!(
+                    "{field}: empty image ({}×{})",
+                    img.width, img.height
+                )));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -626,9 +690,8 @@ impl PhyLdm {
         }
         let b = inputs.len();
         for (i, g) in inputs.iter().enumerate() {
-            if !(g.mass_g.is_finite() && g.mass_g > 0.0) {
-                return Err(ModelError::Input(format!("input {i}: mass {} g", g.mass_g)));
-            }
+            g.check()
+                .map_err(|e| ModelError::Input(format!("input {i}: {e}")))?;
         }
         let mut imgs: Vec<&RgbImage> = inputs.iter().map(|g| &g.first_contact).collect();
         imgs.extend(inputs.iter().map(|g| &g.contact_depth));

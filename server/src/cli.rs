@@ -67,9 +67,33 @@ pub struct Args {
     /// On SIGTERM or Ctrl-C: how long streams may drain before exit, seconds.
     #[arg(long, env = "PHYTAC_SHUTDOWN_GRACE_S", default_value_t = Config::default().shutdown_grace_s)]
     pub shutdown_grace_s: f64,
+    /// HTTP/2 PING on a connection idle this long, seconds (0: never), so
+    /// that a client that vanished frees its servo stream and session
+    /// within this plus --keepalive-timeout-s.
+    #[arg(long, env = "PHYTAC_KEEPALIVE_INTERVAL_S", default_value_t = Config::default().keepalive_interval_s)]
+    pub keepalive_interval_s: f64,
+    /// How long a PING may go unanswered before the connection is closed,
+    /// seconds.
+    #[arg(long, env = "PHYTAC_KEEPALIVE_TIMEOUT_S", default_value_t = Config::default().keepalive_timeout_s)]
+    pub keepalive_timeout_s: f64,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
+    /// One line per finished call is written at info under the target
+    /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
     #[arg(long, env = "PHYTAC_LOG", default_value = "info")]
     pub log: String,
+    /// Log line format: `text` for people, `json` (one object a line, the
+    /// call's fields as keys) for log collectors.
+    #[arg(long, env = "PHYTAC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+/// How log lines are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines, coloured on a terminal.
+    Text,
+    /// One JSON object per line.
+    Json,
 }
 
 impl Args {
@@ -94,6 +118,8 @@ impl Args {
             max_concurrent_calls: self.max_concurrent_calls,
             request_timeout_s: self.request_timeout_s,
             shutdown_grace_s: self.shutdown_grace_s,
+            keepalive_interval_s: self.keepalive_interval_s,
+            keepalive_timeout_s: self.keepalive_timeout_s,
         }
     }
 }

@@ -49,6 +49,14 @@ pub struct Config {
     pub request_timeout_s: f64,
     /// On SIGTERM or Ctrl-C: how long streams may drain before exit, seconds.
     pub shutdown_grace_s: f64,
+    /// HTTP/2 PING on a connection idle this long, seconds (0: never): a
+    /// client that vanished without closing its connection (power cut,
+    /// cable, frozen process) frees its servo stream, and so its session,
+    /// within this plus `keepalive_timeout_s`, not at the session TTL.
+    pub keepalive_interval_s: f64,
+    /// How long a PING may go unanswered before the connection is closed,
+    /// seconds.
+    pub keepalive_timeout_s: f64,
 }
 
 /// The weights shipped in this source tree.
@@ -74,6 +82,8 @@ impl Default for Config {
             max_concurrent_calls: 256,
             request_timeout_s: 30.0,
             shutdown_grace_s: 10.0,
+            keepalive_interval_s: 10.0,
+            keepalive_timeout_s: 5.0,
         }
     }
 }
@@ -87,6 +97,16 @@ impl Config {
     /// Drain time at shutdown.
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_s.max(0.0))
+    }
+
+    /// HTTP/2 keepalive: the PING interval (`None`: off) and its timeout.
+    pub fn keepalive(&self) -> (Option<Duration>, Duration) {
+        let interval = (self.keepalive_interval_s > 0.0)
+            .then(|| Duration::from_secs_f64(self.keepalive_interval_s.max(0.001)));
+        (
+            interval,
+            Duration::from_secs_f64(self.keepalive_timeout_s.max(0.001)),
+        )
     }
 
     /// What a goal request may ask for.

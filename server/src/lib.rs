@@ -11,7 +11,9 @@
 //! services beside it; [`config`] is plain data the binary fills from its
 //! flags.
 
+pub mod calls;
 pub mod config;
+pub mod deadline;
 pub mod goal;
 pub mod images;
 pub mod rank;
@@ -180,8 +182,12 @@ pub async fn serve_with(
         let _ = drain_tx.send(true);
     };
 
+    // No `.timeout()` here: tonic's timer answers CANCELLED; the deadline
+    // layer below keeps the server's timeout and answers DEADLINE_EXCEEDED.
+    let (keepalive_interval, keepalive_timeout) = config.keepalive();
     let router = tonic::transport::Server::builder()
-        .timeout(config.request_timeout())
+        .http2_keepalive_interval(keepalive_interval)
+        .http2_keepalive_timeout(Some(keepalive_timeout))
         // Large windows: a 20,000-point cloud is 240 kB, a depth-image answer
         // several hundred; the 64 kB default costs a round trip per window.
         .initial_stream_window_size(4 << 20)
@@ -189,7 +195,9 @@ pub async fn serve_with(
         .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
         .layer(
             ServiceBuilder::new()
+                .layer(calls::CallLogLayer::new())
                 .map_response(oversize_is_resource_exhausted)
+                .layer(deadline::DeadlineLayer::new(Some(config.request_timeout())))
                 .load_shed()
                 .layer(GlobalConcurrencyLimitLayer::new(
                     config.max_concurrent_calls,

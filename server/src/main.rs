@@ -20,12 +20,23 @@ async fn run() -> anyhow::Result<()> {
     let args = cli::Args::parse();
     let config = args.config();
     let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&args.log))?;
-    // Colour only on a terminal: log collectors in containers get plain text.
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stdout());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(ansi)
-        .init();
+    match args.log_format {
+        cli::LogFormat::Text => {
+            // Colour only on a terminal: log collectors in containers get
+            // plain text.
+            let ansi = std::io::IsTerminal::is_terminal(&std::io::stdout());
+            tracing_subscriber::fmt()
+                .with_env_filter(filter)
+                .with_ansi(ansi)
+                .init();
+        }
+        cli::LogFormat::Json => tracing_subscriber::fmt()
+            .json()
+            .flatten_event(true)
+            .with_current_span(false)
+            .with_env_filter(filter)
+            .init(),
+    }
     let listener = phytac_server::bind(&config)
         .await
         .with_context(|| format!("cannot listen on {}", config.listen))?;

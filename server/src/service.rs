@@ -13,6 +13,7 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::{
+    calls::CallSession,
     goal::{self, GoalBatcher, GoalError, GoalLimits},
     images, rank,
     servo::sessions::{Goal, SessionError, SessionStore},
@@ -146,10 +147,6 @@ impl Phytac for PhytacService {
         let result = tokio::task::spawn_blocking(move || rank::rank_grasps(&req))
             .await
             .map_err(|e| Status::internal(format!("ranking task failed: {e}")))?;
-        match &result {
-            Ok(r) => tracing::debug!(ranked = r.ranked.len(), "ranked"),
-            Err(s) => tracing::info!(code = ?s.code(), message = s.message(), "rejected"),
-        }
         result.map(Response::new)
     }
 
@@ -164,6 +161,7 @@ impl Phytac for PhytacService {
             ));
         };
         let arrival = goal.arrival();
+        let call = CallSession::of(&request).cloned();
         let req = request.into_inner();
         let (w, h) = {
             let c = &goal.model().config;
@@ -172,8 +170,7 @@ impl Phytac for PhytacService {
         let limits = self.limits;
         let checked = tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits))
             .await
-            .map_err(|e| Status::internal(format!("decoding task failed: {e}")))?
-            .inspect_err(|s| tracing::info!(code = ?s.code(), message = s.message(), "rejected"))?;
+            .map_err(|e| Status::internal(format!("decoding task failed: {e}")))??;
         let out = goal.predict(arrival, checked.input, checked.steps).await?;
         let shape = goal.model().config.latent_shape();
         let session_id = match checked.session {
@@ -185,6 +182,9 @@ impl Phytac for PhytacService {
             )?,
             None => String::new(),
         };
+        if let Some(call) = call.filter(|_| !session_id.is_empty()) {
+            call.set(&session_id);
+        }
         Ok(Response::new(pb::PredictTactileGoalResponse {
             goal: Some(images::raw_image_to_pb(&out.image)),
             goal_latent: Some(pb::Latent {
@@ -211,9 +211,8 @@ impl Phytac for PhytacService {
             control,
             sessions: self.sessions.clone(),
         };
-        let stream = stream::start(ctx, request.into_inner()).await.inspect_err(
-            |s| tracing::info!(code = ?s.code(), message = s.message(), "servo start rejected"),
-        )?;
+        let call = CallSession::of(&request).cloned().unwrap_or_default();
+        let stream = stream::start(ctx, request.into_inner(), call).await?;
         Ok(Response::new(Box::pin(stream) as ServoStream))
     }
 
@@ -238,11 +237,15 @@ impl Phytac for PhytacService {
         &self,
         request: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        let call = CallSession::of(&request).cloned();
         let id = request.into_inner().session_id;
         if id.is_empty() {
             return Err(Status::invalid_argument("session_id: required"));
         }
         let frames = self.sessions.close(&id)?;
+        if let Some(call) = call {
+            call.set(&id);
+        }
         Ok(Response::new(pb::CloseSessionResponse { frames }))
     }
 }

@@ -149,3 +149,103 @@ fn a_missing_or_corrupt_weights_file_stops_the_start_naming_it() -> anyhow::Resu
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
+
+/// With `--log-format json`, every finished call is one JSON line with its
+/// method, code, latency and session; refusals past five a window per
+/// method and code are counted, not logged, and the count rides on the
+/// next line logged.
+#[tokio::test]
+async fn json_logs_have_one_line_per_call_and_sample_refusals() -> anyhow::Result<()> {
+    use phytac_proto::v1 as pb;
+    use std::io::BufRead;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_phytac-server"))
+        .args([
+            "--no-model",
+            "--log-format",
+            "json",
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .env_remove("RUST_LOG")
+        .env("PHYTAC_SHUTDOWN_GRACE_S", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let Some(stdout) = child.stdout.take() else {
+        anyhow::bail!("no stdout pipe");
+    };
+    let (tx, rx) = std::sync::mpsc::channel::<serde_json::Value>();
+    let reader = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
+                let _ = tx.send(v);
+            }
+        }
+    });
+    let addr = loop {
+        let v = rx.recv_timeout(Duration::from_secs(20))?;
+        if let Some(a) = v.get("addr").and_then(|a| a.as_str()) {
+            break a.to_string();
+        }
+    };
+    let mut client = pb::phytac_client::PhytacClient::connect(format!("http://{addr}")).await?;
+    client.get_model_info(pb::GetModelInfoRequest {}).await?;
+    for _ in 0..7 {
+        let refused = client
+            .close_session(pb::CloseSessionRequest {
+                session_id: String::new(),
+            })
+            .await;
+        assert_eq!(
+            refused.map(|_| ()).map_err(|s| s.code()),
+            Err(tonic::Code::InvalidArgument)
+        );
+    }
+    let unknown = client
+        .close_session(pb::CloseSessionRequest {
+            session_id: "no-such-session".into(),
+        })
+        .await;
+    assert_eq!(
+        unknown.map(|_| ()).map_err(|s| s.code()),
+        Err(tonic::Code::NotFound)
+    );
+    let kill = Command::new("kill")
+        .arg("-TERM")
+        .arg(child.id().to_string())
+        .status()?;
+    assert!(kill.success());
+    let status = child.wait()?;
+    assert!(status.success(), "exit status {status:?}");
+    let _ = reader.join();
+    let calls: Vec<serde_json::Value> = rx
+        .try_iter()
+        .filter(|v| v.get("target").and_then(|t| t.as_str()) == Some("phytac::call"))
+        .collect();
+    let field =
+        |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_str()).map(str::to_string);
+    let of = |method: &str, code: &str| {
+        calls
+            .iter()
+            .filter(|v| {
+                field(v, "method").as_deref() == Some(method)
+                    && field(v, "code").as_deref() == Some(code)
+            })
+            .collect::<Vec<_>>()
+    };
+    let info = of("/phytac.v1.Phytac/GetModelInfo", "Ok");
+    assert_eq!(info.len(), 1, "{calls:#?}");
+    assert!(info[0]
+        .get("ms")
+        .and_then(|m| m.as_f64())
+        .is_some_and(|m| m >= 0.0));
+    let refused = of("/phytac.v1.Phytac/CloseSession", "InvalidArgument");
+    assert_eq!(refused.len(), 5, "five of seven logged: {calls:#?}");
+    assert!(field(refused[0], "message").is_some_and(|m| m.starts_with("session_id: required")));
+    let not_found = of("/phytac.v1.Phytac/CloseSession", "NotFound");
+    assert_eq!(not_found.len(), 1, "another code has its own budget");
+    Ok(())
+}

@@ -244,9 +244,19 @@ async fn run_batcher(
                     let _ = job.reply.send(Ok(out));
                 }
             }
+            Ok(Err(e)) if batch.len() > 1 => {
+                // Inputs are checked before they are queued, so this is a
+                // fault no check foresaw: find the request it belongs to
+                // by running each alone, so that one caller's request
+                // never fails another's.
+                tracing::warn!(error = %e, size, "goal batch failed: running its requests one by one");
+                for job in batch {
+                    run_alone(&model, job, steps).await;
+                }
+            }
             Ok(Err(e)) => {
                 let msg = e.to_string();
-                tracing::error!(error = %msg, "goal batch failed");
+                tracing::error!(error = %msg, "goal request failed");
                 for job in batch {
                     let _ = job.reply.send(Err(GoalError::Failed(msg.clone())));
                 }
@@ -261,6 +271,29 @@ async fn run_batcher(
             }
         }
     }
+}
+
+/// Runs one job as a batch of its own and answers it.
+async fn run_alone(model: &Arc<PhyLdm>, job: Job, steps: usize) {
+    if job.reply.is_closed() {
+        return;
+    }
+    let m = model.clone();
+    let input = job.input.clone();
+    let result = tokio::task::spawn_blocking(move || m.predict(&[input], steps)).await;
+    let answer = match result {
+        Ok(Ok(mut outputs)) if outputs.len() == 1 => outputs.pop().ok_or(GoalError::Stopped),
+        Ok(Ok(outputs)) => Err(GoalError::Failed(format!(
+            "the model answered {} goals for one request",
+            outputs.len()
+        ))),
+        Ok(Err(e)) => {
+            tracing::error!(error = %e, "goal request failed");
+            Err(GoalError::Failed(e.to_string()))
+        }
+        Err(join) => Err(GoalError::Failed(format!("goal task: {join}"))),
+    };
+    let _ = job.reply.send(answer);
 }
 
 #[cfg(test)]
@@ -454,5 +487,54 @@ mod tests {
         let (batch, pending, _) = gather_with(count, async {}, tx, rx, first).await;
         assert_eq!(batch.len(), 1, "12 draws > max_batch run alone");
         assert!(pending.is_empty(), "the next request stays queued");
+    }
+
+    /// A row that breaks inside the model fails its own request only: the
+    /// batch it rode in is rerun request by request. The bad row here
+    /// skips the server's checks (mass 0 reaches the model), as a fault
+    /// no check foresaw would.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_row_that_fails_in_the_model_fails_only_its_own_request() {
+        let dir = std::path::Path::new(crate::config::DEFAULT_WEIGHTS_DIR);
+        let model = PhyLdm::load(dir, &candle_core::Device::Cpu).expect("shipped weights");
+        let batcher = GoalBatcher::start(
+            model,
+            BatchConfig {
+                max_wait: Duration::from_millis(200),
+                ..CFG
+            },
+        );
+        let (w, h) = (
+            batcher.model().config.image_width as u32,
+            batcher.model().config.image_height as u32,
+        );
+        let grey = RgbImage::new(w, h, vec![128; (w * h * 3) as usize]).expect("shape");
+        let input = |mass_g: f32, seed: u64| {
+            let (job, _) = job_of_draws(1, 1, None);
+            GoalInput {
+                first_contact: grey.clone(),
+                contact_depth: grey.clone(),
+                mass_g,
+                seed,
+                ..job.input
+            }
+        };
+        let arrivals: Vec<Arrival> = (0..3).map(|_| batcher.arrival()).collect();
+        let mut arrivals = arrivals.into_iter();
+        let mut next = || arrivals.next().expect("three arrivals");
+        let (good_a, bad, good_b) = tokio::join!(
+            batcher.predict(next(), input(50.0, 1), 1),
+            batcher.predict(next(), input(0.0, 2), 1),
+            batcher.predict(next(), input(80.0, 3), 1),
+        );
+        assert!(good_a.is_ok(), "{:?}", good_a.err());
+        assert!(good_b.is_ok(), "{:?}", good_b.err());
+        match bad {
+            Err(GoalError::Failed(m)) => assert!(m.contains("mass_g"), "{m}"),
+            other => panic!(
+                "expected the bad row to fail alone, got {:?}",
+                other.map(|_| ())
+            ),
+        }
     }
 }

@@ -6,9 +6,9 @@ pub mod batcher;
 
 pub use batcher::{BatchConfig, GoalBatcher, GoalError};
 
-use phytac_geometry::{patch::DepthMap, DEFAULT_DEPTH_BAND_MM, MAX_LEVER_ARM_MM};
+use phytac_geometry::{patch::DepthMap, DEFAULT_DEPTH_BAND_MM};
 use phytac_image::RgbImage;
-use phytac_models::phy_ldm::GoalInput;
+use phytac_models::phy_ldm::{check_goal_scalars, GoalInput, ModelError};
 use phytac_proto::v1 as pb;
 use tonic::Status;
 
@@ -77,6 +77,9 @@ fn contact_depth(
     }
 }
 
+/// Longest texture label a request may carry, bytes.
+pub const MAX_TEXTURE_BYTES: usize = 256;
+
 /// A checked goal request.
 pub struct GoalRequest {
     /// The model's input at model resolution.
@@ -128,12 +131,6 @@ pub fn goal_request(
     limits: GoalLimits,
 ) -> Result<GoalRequest, Status> {
     let max_steps = limits.max_steps;
-    if !(req.mass_g.is_finite() && req.mass_g > 0.0 && req.mass_g <= 1.0e6) {
-        return Err(Status::invalid_argument(format!(
-            "mass_g: {} (must be finite, > 0 and at most 1e6 g)",
-            req.mass_g
-        )));
-    }
     let steps = req.ddim_steps.unwrap_or(limits.default_steps);
     if steps == 0 || steps > max_steps {
         return Err(Status::invalid_argument(format!(
@@ -148,23 +145,21 @@ pub fn goal_request(
             limits.max_samples, limits.default_samples
         )));
     }
-    if let Some(c) = req.command_mm {
-        if !c.is_finite() {
-            return Err(Status::invalid_argument(format!(
-                "command_mm: {c} (must be finite)"
-            )));
-        }
-    }
-    if let Some(r) = req.lever_arm_mm {
-        if !(r.is_finite() && (0.0..=MAX_LEVER_ARM_MM).contains(&r)) {
-            return Err(Status::invalid_argument(format!(
-                "lever_arm_mm: {r} (must be finite and in [0, {MAX_LEVER_ARM_MM}] mm)"
-            )));
-        }
-    }
-    if req.texture.len() > 256 {
+    // In the model's own f32 arithmetic, before any image is decoded: a
+    // value that passes as an f64 and breaks as an f32 must fail here, on
+    // its own, not inside a batch with other callers' requests.
+    let (mass_g, command_mm, lever_arm_mm) = (
+        req.mass_g as f32,
+        req.command_mm.map(|c| c as f32),
+        req.lever_arm_mm.map(|r| r as f32),
+    );
+    check_goal_scalars(mass_g, command_mm, lever_arm_mm).map_err(|e| match e {
+        ModelError::Input(message) => Status::invalid_argument(message),
+        other => Status::invalid_argument(other.to_string()),
+    })?;
+    if req.texture.len() > MAX_TEXTURE_BYTES {
         return Err(Status::invalid_argument(format!(
-            "texture: {} bytes (at most 256)",
+            "texture: {} bytes (at most {MAX_TEXTURE_BYTES})",
             req.texture.len()
         )));
     }
@@ -183,17 +178,18 @@ pub fn goal_request(
         }
         None
     };
+    let input = GoalInput {
+        first_contact,
+        contact_depth,
+        mass_g,
+        texture: req.texture.trim().to_string(),
+        command_mm,
+        lever_arm_mm,
+        seed: req.seed,
+        samples: samples as usize,
+    };
     Ok(GoalRequest {
-        input: GoalInput {
-            first_contact,
-            contact_depth,
-            mass_g: req.mass_g as f32,
-            texture: req.texture.trim().to_string(),
-            command_mm: req.command_mm.map(|c| c as f32),
-            lever_arm_mm: req.lever_arm_mm.map(|r| r as f32),
-            seed: req.seed,
-            samples: samples as usize,
-        },
+        input,
         steps: steps as usize,
         session,
     })

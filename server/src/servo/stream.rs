@@ -18,6 +18,7 @@ use tonic::{Status, Streaming};
 use super::controller::Mode;
 use super::sessions::{Goal, SessionStore};
 use super::state::{FrameError, ServoState};
+use crate::calls::CallSession;
 use crate::images;
 
 /// What a stream needs: the control encoder and the session table.
@@ -57,19 +58,42 @@ impl From<FrameError> for Status {
     }
 }
 
+/// The status that answers a message the server could not read: the
+/// codec's OUT_OF_RANGE for a message over `--max-message-bytes` becomes
+/// RESOURCE_EXHAUSTED (as the proto promises, and as gRPC's status guide
+/// names it), a message that is not valid protobuf INVALID_ARGUMENT;
+/// anything else (the client reset the stream) is passed on.
+pub fn inbound_error(status: Status) -> Status {
+    match status.code() {
+        tonic::Code::OutOfRange if status.message().contains("message length too large") => {
+            Status::resource_exhausted(format!(
+                "message over the server's size limit (--max-message-bytes): {}",
+                status.message()
+            ))
+        }
+        tonic::Code::Internal if status.message().starts_with("failed to decode") => {
+            Status::invalid_argument(format!("not a valid ServoRequest: {}", status.message()))
+        }
+        _ => status,
+    }
+}
+
 fn blocking_failed(e: tokio::task::JoinError) -> Status {
     Status::internal(format!("servo task failed: {e}"))
 }
 
 /// Reads the stream's ServoStart, attaches or opens its session, and spawns
 /// the task that answers its frames.
+/// `call` learns the session's id once it is attached, for the call log.
 pub async fn start(
     ctx: ServoContext,
     mut inbound: Streaming<pb::ServoRequest>,
+    call: CallSession,
 ) -> Result<CommandStream, Status> {
     let first = inbound
         .message()
-        .await?
+        .await
+        .map_err(inbound_error)?
         .ok_or_else(|| Status::invalid_argument("the stream ended before its ServoStart"))?;
     let start = match first.msg {
         Some(Msg::Start(s)) => s,
@@ -108,6 +132,7 @@ pub async fn start(
         let session = ctx.sessions.attach(&id)?;
         (id, session)
     };
+    call.set(&id);
     let mut attached = Attached {
         sessions: ctx.sessions.clone(),
         id: id.clone(),
@@ -135,7 +160,7 @@ pub async fn start(
         }
     };
     attached.servo = Some(servo);
-    tracing::info!(session = %id, "servo stream attached");
+    tracing::debug!(session = %id, "servo stream attached");
     let (tx, rx) = mpsc::channel(8);
     tokio::spawn(run(ctx, inbound, attached, tx));
     Ok(ReceiverStream::new(rx))
@@ -152,14 +177,13 @@ async fn run(
             Ok(Some(m)) => m,
             Ok(None) => break,
             Err(status) => {
-                tracing::info!(session = %attached.id, code = ?status.code(), "servo stream broken by the client");
+                // An over-size or undecodable frame is answered, as every
+                // frame is; a stream the client reset has no one to answer.
+                let _ = tx.send(Err(inbound_error(status))).await;
                 break;
             }
         };
         let answer = serve_frame(&ctx, &mut attached, msg).await;
-        if let Err(s) = &answer {
-            tracing::info!(session = %attached.id, code = ?s.code(), message = s.message(), "frame rejected");
-        }
         let last = answer.is_err();
         if tx.send(answer).await.is_err() || last {
             break;

@@ -10,16 +10,31 @@ use tokio::{sync::oneshot, task::JoinHandle};
 /// [`InProcessServer::shutdown`] aborts it.
 pub struct InProcessServer {
     addr: SocketAddr,
+    metrics_addr: Option<SocketAddr>,
     stop: Option<oneshot::Sender<()>>,
     task: Option<JoinHandle<Result<(), phytac_server::ServeError>>>,
 }
 
 impl InProcessServer {
     /// Binds 127.0.0.1 on a free port and serves with `config` (its `listen`
-    /// is ignored).
+    /// is ignored; a set `metrics_listen` serves the metrics on another
+    /// free loopback port, [`Self::metrics_addr`]).
     /// Fails when the goal model's weights cannot be loaded.
-    pub async fn start(config: Config) -> Result<Self, phytac_server::ServeError> {
+    pub async fn start(mut config: Config) -> Result<Self, phytac_server::ServeError> {
         let service = phytac_server::build_service(&config)?;
+        let metrics_addr = match config.metrics_listen.take() {
+            Some(_) => Some(
+                phytac_server::metrics::spawn(
+                    SocketAddr::from(([127, 0, 0, 1], 0)),
+                    service.metrics().clone(),
+                    service.sessions().clone(),
+                )
+                .await
+                .map_err(phytac_server::ServeError::Bind)?
+                .0,
+            ),
+            None => None,
+        };
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .map_err(phytac_server::ServeError::Bind)?;
@@ -35,6 +50,7 @@ impl InProcessServer {
         });
         Ok(Self {
             addr,
+            metrics_addr,
             stop: Some(tx),
             task: Some(task),
         })
@@ -48,6 +64,11 @@ impl InProcessServer {
     /// The bound address.
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// Where the metrics are served, when the config asked for them.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_addr
     }
 
     /// `http://addr`, for a tonic client.

@@ -25,6 +25,8 @@ use std::time::{Duration, Instant};
 use tonic::codegen::http;
 use tower::{Layer, Service};
 
+use crate::metrics::Metrics;
+
 /// Refusals of one method and code logged per window.
 pub const REFUSALS_LOGGED_PER_WINDOW: u32 = 5;
 
@@ -83,16 +85,21 @@ impl Sampler {
     }
 }
 
-/// Adds the call log to a service; see the module docs.
-#[derive(Debug, Clone, Default)]
+/// Adds the call log and the per-call metrics to a service; see the
+/// module docs.
+#[derive(Clone)]
 pub struct CallLogLayer {
     sampler: Arc<Mutex<Sampler>>,
+    metrics: Arc<Metrics>,
 }
 
 impl CallLogLayer {
-    /// A call log with its own refusal sampler.
-    pub fn new() -> Self {
-        Self::default()
+    /// A call log with its own refusal sampler, counting into `metrics`.
+    pub fn new(metrics: Arc<Metrics>) -> Self {
+        Self {
+            sampler: Arc::default(),
+            metrics,
+        }
     }
 }
 
@@ -103,15 +110,17 @@ impl<S> Layer<S> for CallLogLayer {
         CallLog {
             inner,
             sampler: self.sampler.clone(),
+            metrics: self.metrics.clone(),
         }
     }
 }
 
 /// The service [`CallLogLayer`] builds.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct CallLog<S> {
     inner: S,
     sampler: Arc<Mutex<Sampler>>,
+    metrics: Arc<Metrics>,
 }
 
 /// What is known of a call until it ends; logs it when dropped.
@@ -123,6 +132,7 @@ struct Record {
     code: Option<i32>,
     message: String,
     sampler: Arc<Mutex<Sampler>>,
+    metrics: Arc<Metrics>,
 }
 
 impl Record {
@@ -146,7 +156,9 @@ impl Drop for Record {
     fn drop(&mut self) {
         let code = self.code.unwrap_or(tonic::Code::Cancelled as i32);
         let name = format!("{:?}", tonic::Code::from_i32(code));
-        let ms = self.start.elapsed().as_secs_f64() * 1e3;
+        let elapsed = self.start.elapsed();
+        self.metrics.record_call(&self.method, &name, elapsed);
+        let ms = elapsed.as_secs_f64() * 1e3;
         let session = self.session.0.get().map(String::as_str).unwrap_or("");
         let peer = self.peer.map(|p| p.to_string()).unwrap_or_default();
         if code == 0 {
@@ -213,6 +225,7 @@ where
             code: None,
             message: String::new(),
             sampler: self.sampler.clone(),
+            metrics: self.metrics.clone(),
         };
         let fut = self.inner.call(req);
         Box::pin(async move {

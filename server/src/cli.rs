@@ -76,6 +76,10 @@ pub struct Args {
     /// seconds.
     #[arg(long, env = "PHYTAC_KEEPALIVE_TIMEOUT_S", default_value_t = Config::default().keepalive_timeout_s)]
     pub keepalive_timeout_s: f64,
+    /// Serve Prometheus metrics (`GET /metrics`) on this address, e.g.
+    /// `0.0.0.0:9090`; off when unset.
+    #[arg(long, env = "PHYTAC_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -120,6 +124,7 @@ impl Args {
             shutdown_grace_s: self.shutdown_grace_s,
             keepalive_interval_s: self.keepalive_interval_s,
             keepalive_timeout_s: self.keepalive_timeout_s,
+            metrics_listen: self.metrics_listen,
         }
     }
 }

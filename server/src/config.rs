@@ -57,6 +57,9 @@ pub struct Config {
     /// How long a PING may go unanswered before the connection is closed,
     /// seconds.
     pub keepalive_timeout_s: f64,
+    /// Where to serve Prometheus metrics (`GET /metrics`, OpenMetrics
+    /// text), on a port of their own; `None`: not served.
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 /// The weights shipped in this source tree.
@@ -84,6 +87,7 @@ impl Default for Config {
             shutdown_grace_s: 10.0,
             keepalive_interval_s: 10.0,
             keepalive_timeout_s: 5.0,
+            metrics_listen: None,
         }
     }
 }

@@ -16,6 +16,7 @@ pub mod config;
 pub mod deadline;
 pub mod goal;
 pub mod images;
+pub mod metrics;
 pub mod rank;
 pub mod service;
 pub mod servo;
@@ -59,6 +60,7 @@ pub enum ServeError {
 /// (a few MB, tens of ms). Must run inside a tokio runtime: it starts the
 /// goal batcher and the session sweeper.
 pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
+    let metrics = std::sync::Arc::new(metrics::Metrics::new());
     let (goal, control) = if config.no_model {
         (None, None)
     } else {
@@ -83,8 +85,14 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             source,
         })?;
         tracing::info!(latent = control.config.latent_dim, "control encoder loaded");
+        metrics.set_weight_files(&model.files);
+        metrics.set_weight_files(&control.files);
         (
-            Some(goal::GoalBatcher::start(model, config.batch())),
+            Some(goal::GoalBatcher::start(
+                model,
+                config.batch(),
+                metrics.clone(),
+            )),
             Some(std::sync::Arc::new(control)),
         )
     };
@@ -112,7 +120,8 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
     };
     Ok(
         PhytacService::new(goal, control, sessions, config.goal_limits())
-            .with_training_record(record),
+            .with_training_record(record)
+            .with_metrics(metrics),
     )
 }
 
@@ -164,6 +173,18 @@ pub async fn serve_with(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
+    let metrics_task = match config.metrics_listen {
+        Some(addr) => {
+            let (bound, task) =
+                metrics::spawn(addr, service.metrics().clone(), service.sessions().clone())
+                    .await
+                    .map_err(ServeError::Bind)?;
+            tracing::info!(addr = %bound, "metrics listening");
+            Some(task)
+        }
+        None => None,
+    };
+    let call_log = calls::CallLogLayer::new(service.metrics().clone());
     let phytac = PhytacServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
@@ -195,7 +216,7 @@ pub async fn serve_with(
         .trace_fn(|req| tracing::info_span!("grpc", method = %req.uri().path()))
         .layer(
             ServiceBuilder::new()
-                .layer(calls::CallLogLayer::new())
+                .layer(call_log)
                 .map_response(oversize_is_resource_exhausted)
                 .layer(deadline::DeadlineLayer::new(Some(config.request_timeout())))
                 .load_shed()
@@ -225,11 +246,17 @@ pub async fn serve_with(
         }
         tokio::time::sleep(grace).await;
     };
-    tokio::select! {
-        result = serving => result?,
-        () = deadline => tracing::warn!(grace_s = grace.as_secs_f64(), "drain time over: closing remaining streams"),
+    let result = tokio::select! {
+        result = serving => result.map_err(ServeError::from),
+        () = deadline => {
+            tracing::warn!(grace_s = grace.as_secs_f64(), "drain time over: closing remaining streams");
+            Ok(())
+        }
+    };
+    if let Some(task) = metrics_task {
+        task.abort();
     }
-    Ok(())
+    result
 }
 
 /// tonic's codec answers a request message over the size limit with

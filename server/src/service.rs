@@ -15,7 +15,9 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::{
     calls::CallSession,
     goal::{self, GoalBatcher, GoalError, GoalLimits},
-    images, rank,
+    images,
+    metrics::{Metrics, Work},
+    rank,
     servo::sessions::{Goal, SessionError, SessionStore},
     servo::stream::{self, ServoContext},
 };
@@ -29,6 +31,7 @@ pub struct PhytacService {
     sessions: Arc<SessionStore>,
     limits: GoalLimits,
     training_record: Arc<str>,
+    metrics: Arc<Metrics>,
 }
 
 impl Default for PhytacService {
@@ -65,7 +68,20 @@ impl PhytacService {
                 max_samples,
             },
             training_record: Arc::from(""),
+            metrics: Arc::new(Metrics::new()),
         }
+    }
+
+    /// Records into `metrics` (the goal batcher's, when it has one, so
+    /// that one registry holds everything).
+    pub fn with_metrics(mut self, metrics: Arc<Metrics>) -> Self {
+        self.metrics = metrics;
+        self
+    }
+
+    /// The service's metrics.
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
     }
 
     /// The goal model's training record, served verbatim (never parsed) as
@@ -144,9 +160,11 @@ impl Phytac for PhytacService {
         request: Request<pb::RankGraspsRequest>,
     ) -> Result<Response<pb::RankGraspsResponse>, Status> {
         let req = request.into_inner();
+        let t0 = std::time::Instant::now();
         let result = tokio::task::spawn_blocking(move || rank::rank_grasps(&req))
             .await
             .map_err(|e| Status::internal(format!("ranking task failed: {e}")))?;
+        self.metrics.record_busy(Work::Rank, t0.elapsed());
         result.map(Response::new)
     }
 
@@ -210,6 +228,7 @@ impl Phytac for PhytacService {
         let ctx = ServoContext {
             control,
             sessions: self.sessions.clone(),
+            metrics: self.metrics.clone(),
         };
         let call = CallSession::of(&request).cloned().unwrap_or_default();
         let stream = stream::start(ctx, request.into_inner(), call).await?;

@@ -25,6 +25,8 @@ use std::time::Duration;
 use phytac_models::phy_ldm::{GoalInput, GoalOutput, PhyLdm};
 use tokio::sync::{mpsc, oneshot};
 
+use crate::metrics::Metrics;
+
 /// Batching limits.
 #[derive(Debug, Clone, Copy)]
 pub struct BatchConfig {
@@ -94,20 +96,29 @@ pub struct GoalBatcher {
     tx: mpsc::Sender<Job>,
     queue: usize,
     arrivals: Arc<AtomicUsize>,
+    metrics: Arc<Metrics>,
 }
 
 impl GoalBatcher {
-    /// Starts the batcher task on the current tokio runtime.
-    pub fn start(model: PhyLdm, cfg: BatchConfig) -> Self {
+    /// Starts the batcher task on the current tokio runtime; it records
+    /// its queue depth and batches into `metrics`.
+    pub fn start(model: PhyLdm, cfg: BatchConfig, metrics: Arc<Metrics>) -> Self {
         let model = Arc::new(model);
         let (tx, rx) = mpsc::channel(cfg.queue.max(1));
         let arrivals = Arc::new(AtomicUsize::new(0));
-        tokio::spawn(run_batcher(model.clone(), rx, cfg, arrivals.clone()));
+        tokio::spawn(run_batcher(
+            model.clone(),
+            rx,
+            cfg,
+            arrivals.clone(),
+            metrics.clone(),
+        ));
         Self {
             model,
             tx,
             queue: cfg.queue,
             arrivals,
+            metrics,
         }
     }
 
@@ -142,6 +153,7 @@ impl GoalBatcher {
                 mpsc::error::TrySendError::Full(_) => GoalError::QueueFull(self.queue),
                 mpsc::error::TrySendError::Closed(_) => GoalError::Stopped,
             })?;
+        self.metrics.goal_queue_add(1);
         rx.await.map_err(|_| GoalError::Stopped)?
     }
 }
@@ -210,6 +222,7 @@ async fn run_batcher(
     mut rx: mpsc::Receiver<Job>,
     cfg: BatchConfig,
     arrivals: Arc<AtomicUsize>,
+    metrics: Arc<Metrics>,
 ) {
     let mut pending: VecDeque<Job> = VecDeque::new();
     loop {
@@ -222,6 +235,7 @@ async fn run_batcher(
         };
         let steps = first.steps;
         let mut batch = gather(first, &mut rx, &mut pending, &cfg, &arrivals).await;
+        metrics.goal_queue_add(-(batch.len() as i64));
         // Callers that gave up (deadline, disconnect) cost nothing.
         batch.retain(|j| !j.reply.is_closed());
         if batch.is_empty() {
@@ -231,7 +245,9 @@ async fn run_batcher(
         let m = model.clone();
         let size = inputs.len();
         let t0 = std::time::Instant::now();
+        let rows: usize = batch.iter().map(Job::rows).sum();
         let result = tokio::task::spawn_blocking(move || m.predict(&inputs, steps)).await;
+        metrics.record_goal_batch(rows, t0.elapsed());
         tracing::debug!(
             size,
             steps,
@@ -251,7 +267,7 @@ async fn run_batcher(
                 // never fails another's.
                 tracing::warn!(error = %e, size, "goal batch failed: running its requests one by one");
                 for job in batch {
-                    run_alone(&model, job, steps).await;
+                    run_alone(&model, job, steps, &metrics).await;
                 }
             }
             Ok(Err(e)) => {
@@ -274,13 +290,16 @@ async fn run_batcher(
 }
 
 /// Runs one job as a batch of its own and answers it.
-async fn run_alone(model: &Arc<PhyLdm>, job: Job, steps: usize) {
+async fn run_alone(model: &Arc<PhyLdm>, job: Job, steps: usize, metrics: &Metrics) {
     if job.reply.is_closed() {
         return;
     }
     let m = model.clone();
     let input = job.input.clone();
+    let rows = job.rows();
+    let t0 = std::time::Instant::now();
     let result = tokio::task::spawn_blocking(move || m.predict(&[input], steps)).await;
+    metrics.record_goal_batch(rows, t0.elapsed());
     let answer = match result {
         Ok(Ok(mut outputs)) if outputs.len() == 1 => outputs.pop().ok_or(GoalError::Stopped),
         Ok(Ok(outputs)) => Err(GoalError::Failed(format!(
@@ -503,6 +522,7 @@ mod tests {
                 max_wait: Duration::from_millis(200),
                 ..CFG
             },
+            Arc::new(Metrics::new()),
         );
         let (w, h) = (
             batcher.model().config.image_width as u32,

@@ -20,6 +20,7 @@ use super::sessions::{Goal, SessionStore};
 use super::state::{FrameError, ServoState};
 use crate::calls::CallSession;
 use crate::images;
+use crate::metrics::{Metrics, Work};
 
 /// What a stream needs: the control encoder and the session table.
 #[derive(Clone)]
@@ -28,6 +29,8 @@ pub struct ServoContext {
     pub control: Arc<ControlModel>,
     /// The sessions.
     pub sessions: Arc<SessionStore>,
+    /// Frame latencies and busy time.
+    pub metrics: Arc<Metrics>,
 }
 
 /// Answers of one stream.
@@ -183,7 +186,9 @@ async fn run(
                 break;
             }
         };
+        let t0 = std::time::Instant::now();
         let answer = serve_frame(&ctx, &mut attached, msg).await;
+        ctx.metrics.record_servo_frame(t0.elapsed());
         let last = answer.is_err();
         if tx.send(answer).await.is_err() || last {
             break;
@@ -224,6 +229,7 @@ async fn serve_frame(
         control.config.image_height as u32,
     );
     let (step, feedback_mm, image) = (frame.step, frame.feedback_mm, frame.image);
+    let t0 = std::time::Instant::now();
     let (state, answer) = tokio::task::spawn_blocking(move || {
         let mut state = state;
         let answer = (|| {
@@ -238,6 +244,7 @@ async fn serve_frame(
     })
     .await
     .map_err(blocking_failed)?;
+    ctx.metrics.record_busy(Work::Servo, t0.elapsed());
     attached.servo = Some(state);
     let answer = answer?;
     ctx.sessions.touch_frame(&attached.id)?;

@@ -213,9 +213,15 @@ where
     fn call(&mut self, mut req: http::Request<B>) -> Self::Future {
         let session = CallSession::default();
         req.extensions_mut().insert(session.clone());
-        let peer = req
-            .extensions()
+        let ext = req.extensions();
+        let peer = ext
             .get::<tonic::transport::server::TcpConnectInfo>()
+            .or_else(|| {
+                ext.get::<tonic::transport::server::TlsConnectInfo<
+                    tonic::transport::server::TcpConnectInfo,
+                >>()
+                .map(|t| t.get_ref())
+            })
             .and_then(|c| c.remote_addr());
         let mut record = Record {
             method: req.uri().path().to_string(),

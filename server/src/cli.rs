@@ -80,6 +80,19 @@ pub struct Args {
     /// `0.0.0.0:9090`; off when unset.
     #[arg(long, env = "PHYTAC_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
+    /// Serve TLS with this PEM certificate chain (with --tls-key).
+    #[arg(long, env = "PHYTAC_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert.
+    #[arg(long, env = "PHYTAC_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: clients must present a certificate this PEM CA signed.
+    #[arg(long, env = "PHYTAC_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// A file holding a bearer token (surrounding whitespace trimmed):
+    /// every call but health's must send `authorization: Bearer <token>`.
+    #[arg(long, env = "PHYTAC_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -101,10 +114,32 @@ pub enum LogFormat {
 }
 
 impl Args {
-    /// The service's configuration (all but the log filter, which is the
-    /// binary's own).
-    pub fn config(&self) -> Config {
-        Config {
+    /// The service's configuration (all but the log settings, which are
+    /// the binary's own). Reads the token file.
+    pub fn config(&self) -> anyhow::Result<Config> {
+        let auth_token = match &self.auth_token_file {
+            None => None,
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("--auth-token-file {}: {e}", path.display()))?;
+                let token = text.trim().to_string();
+                anyhow::ensure!(
+                    !token.is_empty(),
+                    "--auth-token-file {}: the file holds no token",
+                    path.display()
+                );
+                Some(token)
+            }
+        };
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(phytac_server::security::TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+                client_ca: self.tls_client_ca.clone(),
+            }),
+            _ => None,
+        };
+        Ok(Config {
             listen: self.listen,
             weights_dir: self.weights_dir.clone(),
             no_model: self.no_model,
@@ -125,6 +160,8 @@ impl Args {
             keepalive_interval_s: self.keepalive_interval_s,
             keepalive_timeout_s: self.keepalive_timeout_s,
             metrics_listen: self.metrics_listen,
-        }
+            tls,
+            auth_token,
+        })
     }
 }

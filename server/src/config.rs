@@ -60,6 +60,11 @@ pub struct Config {
     /// Where to serve Prometheus metrics (`GET /metrics`, OpenMetrics
     /// text), on a port of their own; `None`: not served.
     pub metrics_listen: Option<SocketAddr>,
+    /// TLS (and mutual TLS with a client CA); plaintext when `None`.
+    pub tls: Option<crate::security::TlsFiles>,
+    /// When set, every call but health's must carry `authorization:
+    /// Bearer <token>`, or it is UNAUTHENTICATED.
+    pub auth_token: Option<String>,
 }
 
 /// The weights shipped in this source tree.
@@ -88,6 +93,8 @@ impl Default for Config {
             keepalive_interval_s: 10.0,
             keepalive_timeout_s: 5.0,
             metrics_listen: None,
+            tls: None,
+            auth_token: None,
         }
     }
 }

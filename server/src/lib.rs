@@ -18,6 +18,7 @@ pub mod goal;
 pub mod images;
 pub mod metrics;
 pub mod rank;
+pub mod security;
 pub mod service;
 pub mod servo;
 
@@ -44,6 +45,9 @@ pub enum ServeError {
     /// The listening socket could not be set up.
     #[error("binding: {0}")]
     Bind(std::io::Error),
+    /// A TLS file could not be read.
+    #[error("TLS: {0}")]
+    Tls(#[from] security::TlsError),
     /// The goal model's or the control encoder's weights could not be
     /// loaded.
     #[error("loading the models from {dir}: {source} (pass --weights-dir, or --no-model to serve ranking only)")]
@@ -206,7 +210,11 @@ pub async fn serve_with(
     // No `.timeout()` here: tonic's timer answers CANCELLED; the deadline
     // layer below keeps the server's timeout and answers DEADLINE_EXCEEDED.
     let (keepalive_interval, keepalive_timeout) = config.keepalive();
-    let router = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(files) = &config.tls {
+        builder = builder.tls_config(security::server_tls_config(files)?)?;
+    }
+    let router = builder
         .http2_keepalive_interval(keepalive_interval)
         .http2_keepalive_timeout(Some(keepalive_timeout))
         // Large windows: a 20,000-point cloud is 240 kB, a depth-image answer
@@ -217,6 +225,7 @@ pub async fn serve_with(
         .layer(
             ServiceBuilder::new()
                 .layer(call_log)
+                .layer(security::BearerAuthLayer::new(config.auth_token.as_deref()))
                 .map_response(oversize_is_resource_exhausted)
                 .layer(deadline::DeadlineLayer::new(Some(config.request_timeout())))
                 .load_shed()

@@ -18,7 +18,7 @@ fn main() -> anyhow::Result<()> {
 
 async fn run() -> anyhow::Result<()> {
     let args = cli::Args::parse();
-    let config = args.config();
+    let config = args.config()?;
     let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&args.log))?;
     match args.log_format {
         cli::LogFormat::Text => {
@@ -44,6 +44,9 @@ async fn run() -> anyhow::Result<()> {
         addr = %listener.local_addr()?,
         max_message_bytes = config.max_message_bytes,
         max_concurrent_calls = config.max_concurrent_calls,
+        tls = config.tls.is_some(),
+        mutual_tls = config.tls.as_ref().is_some_and(|t| t.client_ca.is_some()),
+        bearer_token = config.auth_token.is_some(),
         "phytac-server listening"
     );
     phytac_server::serve(&config, listener, phytac_server::termination_signal()).await?;

@@ -93,6 +93,11 @@ pub struct Args {
     /// every call but health's must send `authorization: Bearer <token>`.
     #[arg(long, env = "PHYTAC_AUTH_TOKEN_FILE")]
     pub auth_token_file: Option<PathBuf>,
+    /// A file of at least 32 bytes, the same on every replica: servo
+    /// answers carry a resume token signed with it, and any replica
+    /// resumes a session from its token.
+    #[arg(long, env = "PHYTAC_RESUME_KEY_FILE")]
+    pub resume_key_file: Option<PathBuf>,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -139,6 +144,13 @@ impl Args {
             }),
             _ => None,
         };
+        let resume_key = match &self.resume_key_file {
+            None => None,
+            Some(path) => Some(
+                std::fs::read(path)
+                    .map_err(|e| anyhow::anyhow!("--resume-key-file {}: {e}", path.display()))?,
+            ),
+        };
         Ok(Config {
             listen: self.listen,
             weights_dir: self.weights_dir.clone(),
@@ -162,6 +174,7 @@ impl Args {
             metrics_listen: self.metrics_listen,
             tls,
             auth_token,
+            resume_key,
         })
     }
 }

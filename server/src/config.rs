@@ -65,6 +65,10 @@ pub struct Config {
     /// When set, every call but health's must carry `authorization:
     /// Bearer <token>`, or it is UNAUTHENTICATED.
     pub auth_token: Option<String>,
+    /// The key (at least 32 bytes) servo resume tokens are signed with,
+    /// shared by every replica; `None`: no tokens, and a session lives
+    /// only in the replica that serves it.
+    pub resume_key: Option<Vec<u8>>,
 }
 
 /// The weights shipped in this source tree.
@@ -95,6 +99,7 @@ impl Default for Config {
             metrics_listen: None,
             tls: None,
             auth_token: None,
+            resume_key: None,
         }
     }
 }

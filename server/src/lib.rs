@@ -45,6 +45,9 @@ pub enum ServeError {
     /// The listening socket could not be set up.
     #[error("binding: {0}")]
     Bind(std::io::Error),
+    /// The resume key is unusable.
+    #[error("--resume-key-file: {0}")]
+    ResumeKey(#[from] servo::resume::ResumeError),
     /// A TLS file could not be read.
     #[error("TLS: {0}")]
     Tls(#[from] security::TlsError),
@@ -122,10 +125,16 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
     } else {
         read_training_record(&config.weights_dir)
     };
+    let resume_key = config
+        .resume_key
+        .as_deref()
+        .map(servo::resume::ResumeKey::new)
+        .transpose()?;
     Ok(
         PhytacService::new(goal, control, sessions, config.goal_limits())
             .with_training_record(record)
-            .with_metrics(metrics),
+            .with_metrics(metrics)
+            .with_resume_key(resume_key),
     )
 }
 

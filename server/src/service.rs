@@ -18,6 +18,7 @@ use crate::{
     images,
     metrics::{Metrics, Work},
     rank,
+    servo::resume::ResumeKey,
     servo::sessions::{Goal, SessionError, SessionStore},
     servo::stream::{self, ServoContext},
 };
@@ -32,6 +33,7 @@ pub struct PhytacService {
     limits: GoalLimits,
     training_record: Arc<str>,
     metrics: Arc<Metrics>,
+    resume_key: Option<ResumeKey>,
 }
 
 impl Default for PhytacService {
@@ -69,7 +71,15 @@ impl PhytacService {
             },
             training_record: Arc::from(""),
             metrics: Arc::new(Metrics::new()),
+            resume_key: None,
         }
+    }
+
+    /// Signs every servo answer's resume token with `key`, and accepts
+    /// tokens signed with it (the replicas of one deployment share it).
+    pub fn with_resume_key(mut self, key: Option<ResumeKey>) -> Self {
+        self.resume_key = key;
+        self
     }
 
     /// Records into `metrics` (the goal batcher's, when it has one, so
@@ -226,9 +236,11 @@ impl Phytac for PhytacService {
             ));
         };
         let ctx = ServoContext {
+            weights_id: Arc::from(crate::servo::resume::weights_id(&control.files)),
             control,
             sessions: self.sessions.clone(),
             metrics: self.metrics.clone(),
+            resume_key: self.resume_key.clone(),
         };
         let call = CallSession::of(&request).cloned().unwrap_or_default();
         let stream = stream::start(ctx, request.into_inner(), call).await?;

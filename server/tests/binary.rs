@@ -249,3 +249,204 @@ async fn json_logs_have_one_line_per_call_and_sample_refusals() -> anyhow::Resul
     assert_eq!(not_found.len(), 1, "another code has its own budget");
     Ok(())
 }
+
+/// Starts `phytac-server` with `args` on a free loopback port; returns the
+/// child and its address.
+fn spawn_server(args: &[&str]) -> anyhow::Result<(std::process::Child, String)> {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_phytac-server"))
+        .args(["--listen", "127.0.0.1:0"])
+        .args(args)
+        .env_remove("RUST_LOG")
+        .env("PHYTAC_LOG_FORMAT", "text")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let Some(stdout) = child.stdout.take() else {
+        anyhow::bail!("no stdout pipe");
+    };
+    match listening_addr(stdout) {
+        Ok(addr) => Ok((child, addr)),
+        Err(e) => {
+            let _ = child.kill();
+            anyhow::bail!("server did not log its address: {e}")
+        }
+    }
+}
+
+/// A 100 × 175 difference image: grey with a bright disc of `radius` px.
+fn imprint(radius: f64) -> Option<phytac_proto::v1::Image> {
+    use phytac_proto::v1 as pb;
+    let (w, h) = (100usize, 175usize);
+    let mut d = vec![110u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            if (x as f64 - 50.0).powi(2) + (y as f64 - 88.0).powi(2) < radius * radius {
+                d[(y * w + x) * 3] = 170;
+                d[(y * w + x) * 3 + 2] = 70;
+            }
+        }
+    }
+    Some(pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: w as u32,
+            height: h as u32,
+            channels: 3,
+            data: d,
+        })),
+    })
+}
+
+/// The imprint's radius before the first frame, px: frames grow it by one
+/// px a step toward the goal's 25, close enough that the servo's steps are
+/// set by its gain and estimate, not by the step bound.
+const IMPRINT_START_PX: f64 = 18.0;
+
+/// Frames `steps` of a grasp closing on an imprint that grows with the
+/// step, on one stream opened with `start`; the answers, then the stream
+/// is dropped.
+async fn servo_frames(
+    addr: &str,
+    start: phytac_proto::v1::ServoStart,
+    steps: std::ops::RangeInclusive<u64>,
+) -> anyhow::Result<Vec<phytac_proto::v1::ServoCommand>> {
+    use phytac_proto::v1::{self as pb, servo_request::Msg};
+    let mut client = pb::phytac_client::PhytacClient::connect(format!("http://{addr}")).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::ServoRequest {
+        msg: Some(Msg::Start(start)),
+    })
+    .await?;
+    let mut answers = client
+        .servo_step(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    let mut out = Vec::new();
+    for step in steps {
+        tx.send(pb::ServoRequest {
+            msg: Some(Msg::Frame(pb::TactileFrame {
+                step,
+                image: imprint(IMPRINT_START_PX + step as f64),
+                feedback_mm: 40.0 - 0.2 * step as f64,
+            })),
+        })
+        .await?;
+        out.push(
+            answers
+                .message()
+                .await?
+                .ok_or_else(|| anyhow::anyhow!("stream ended at step {step}"))?,
+        );
+    }
+    Ok(out)
+}
+
+/// Two replicas sharing a resume key: a session served by A continues on
+/// B after A is killed with SIGKILL, from the token of A's last answer,
+/// and B's next Δu is bit for bit what one uninterrupted session answers
+/// (run on B beside it). Without the token B cannot know the session, and
+/// says where to look.
+#[tokio::test]
+async fn a_session_resumes_on_another_replica_after_a_kill_9() -> anyhow::Result<()> {
+    use phytac_proto::v1 as pb;
+    let dir = std::env::temp_dir().join(format!("phytac-resume-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let key = dir.join("resume.key");
+    std::fs::write(
+        &key,
+        (0..48u8).map(|i| i.wrapping_mul(37)).collect::<Vec<_>>(),
+    )?;
+    let key_arg = key.to_string_lossy().to_string();
+    let (mut a, addr_a) = spawn_server(&["--resume-key-file", &key_arg])?;
+    let (mut b, addr_b) = spawn_server(&["--resume-key-file", &key_arg])?;
+    let with_goal = || pb::ServoStart {
+        goal: imprint(25.0),
+        ..Default::default()
+    };
+    let on_a = servo_frames(&addr_a, with_goal(), 1..=5).await?;
+    let last = on_a
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("no answers"))?
+        .clone();
+    assert!(!last.resume_token.is_empty() && last.resume_token.len() < 1024);
+    a.kill()?;
+    a.wait()?;
+
+    let reference = servo_frames(&addr_b, with_goal(), 1..=6).await?;
+    for (x, y) in on_a.iter().zip(&reference) {
+        assert_eq!(
+            x.delta_u_mm.to_bits(),
+            y.delta_u_mm.to_bits(),
+            "replicas agree frame by frame"
+        );
+    }
+    let unknown = servo_frames(
+        &addr_b,
+        pb::ServoStart {
+            session_id: last.session_id.clone(),
+            ..Default::default()
+        },
+        6..=6,
+    )
+    .await;
+    let status = unknown
+        .err()
+        .and_then(|e| e.downcast::<tonic::Status>().ok())
+        .ok_or_else(|| anyhow::anyhow!("B knew a session it never served"))?;
+    assert_eq!(status.code(), tonic::Code::NotFound);
+    assert!(
+        status.message().contains("resume_token"),
+        "{}",
+        status.message()
+    );
+
+    let resumed = servo_frames(
+        &addr_b,
+        pb::ServoStart {
+            session_id: last.session_id.clone(),
+            resume_token: last.resume_token.clone(),
+            ..Default::default()
+        },
+        6..=6,
+    )
+    .await?;
+    let (got, want) = (&resumed[0], &reference[5]);
+    assert_eq!(got.session_id, last.session_id);
+    assert_eq!(got.step, 6);
+    assert_eq!(
+        got.delta_u_mm.to_bits(),
+        want.delta_u_mm.to_bits(),
+        "{got:?} vs {want:?}"
+    );
+    assert_eq!(
+        (got.mode, got.error.to_bits()),
+        (want.mode, want.error.to_bits())
+    );
+
+    let mut tampered = last.resume_token.clone();
+    let mid = tampered.len() / 2;
+    tampered[mid] ^= 1;
+    let refused = servo_frames(
+        &addr_b,
+        pb::ServoStart {
+            session_id: last.session_id.clone(),
+            resume_token: tampered,
+            ..Default::default()
+        },
+        7..=7,
+    )
+    .await;
+    let status = refused
+        .err()
+        .and_then(|e| e.downcast::<tonic::Status>().ok())
+        .ok_or_else(|| anyhow::anyhow!("a tampered token was accepted"))?;
+    assert_eq!(
+        status.code(),
+        tonic::Code::InvalidArgument,
+        "{}",
+        status.message()
+    );
+    let _ = b.kill();
+    let _ = b.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}

@@ -11,7 +11,7 @@ use super::lqr::solve_dare;
 use super::rls::{Rls, RlsConfig};
 
 /// What the servo tells the gripper to do.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Mode {
     /// Moving toward the goal.
     Servo,
@@ -22,7 +22,7 @@ pub enum Mode {
 }
 
 /// Bounds and hold logic.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ControllerConfig {
     /// δ_in: D at or below it counts toward HOLD.
     pub hold_threshold: f64,
@@ -97,8 +97,9 @@ pub struct Command {
 }
 
 /// A session's controller state. O(n³) per frame for the Riccati solve
-/// (n = latent size, about 10 µs at n = 8).
-#[derive(Debug, Clone)]
+/// (n = latent size, about 10 µs at n = 8). Serializable whole, for a
+/// session's resume token.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Controller {
     config: ControllerConfig,
     rls: Rls,

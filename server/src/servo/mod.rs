@@ -8,11 +8,14 @@
 //! - [`controller`], [`lqr`], [`rls`]: the numerics: the per-session law,
 //!   the Riccati solver and gain, and online identification of the error
 //!   dynamics by recursive least squares;
+//! - [`resume`]: signed resume tokens, so that any replica continues a
+//!   session;
 //! - [`wire`]: servo options from the wire.
 
 pub mod controller;
 pub mod lqr;
 mod options;
+pub mod resume;
 pub mod rls;
 pub mod sessions;
 pub mod state;

@@ -1,7 +1,7 @@
 //! What a session's servo may do: the hold band and the safety bounds.
 
 /// Safety bounds and hold logic of one session.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SessionOptions {
     /// δ_in: hold threshold on D = ‖e‖₂.
     pub hold_threshold: f64,

@@ -15,7 +15,7 @@
 use nalgebra::{DMatrix, DVector};
 
 /// Settings of the estimator.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RlsConfig {
     /// Forgetting factor λ ∈ (0, 1]: weight of a sample `c` steps old is λᶜ.
     pub forgetting: f64,
@@ -51,7 +51,7 @@ impl Default for RlsConfig {
 
 /// The estimator: Θ = [A B]ᵀ with regressor φ = [e; Δu], or Θ = Bᵀ with
 /// φ = Δu when A is held at A0.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Rls {
     theta: DMatrix<f64>,
     theta0: DMatrix<f64>,

@@ -24,8 +24,10 @@ pub struct Goal {
 /// One session's state.
 #[derive(Debug, Clone)]
 pub struct Session {
-    /// Its goal.
-    pub goal: Goal,
+    /// Its goal image, until the first stream encodes it into the servo
+    /// state; `None` for a session resumed from a token, whose servo state
+    /// carries the goal latent.
+    pub goal: Option<Goal>,
     /// Its options.
     pub options: SessionOptions,
     /// Frames served.
@@ -46,7 +48,7 @@ pub enum SessionError {
     #[error("session table full ({0} sessions); close sessions or retry later")]
     Full(usize),
     /// No session has this id (never opened, closed or expired).
-    #[error("no session {0:?} (never opened, closed, or idle past its TTL)")]
+    #[error("no session {0:?} on this replica (never opened, closed, idle past its TTL, or served by another replica: reconnect with its latest resume_token)")]
     NotFound(String),
     /// Another ServoStep stream drives this session.
     #[error("session {0:?} already has a ServoStep stream; end it before reconnecting")]
@@ -128,7 +130,7 @@ impl SessionStore {
         map.insert(
             id.clone(),
             Session {
-                goal,
+                goal: Some(goal),
                 options,
                 frames: 0,
                 last_used: Instant::now(),
@@ -150,6 +152,53 @@ impl SessionStore {
         s.streaming = true;
         s.last_used = Instant::now();
         Ok(s.clone())
+    }
+
+    /// Attaches a stream to session `id` with the state of a resume token
+    /// (`frames` served, `servo` after its last frame): opens the session,
+    /// attached, when this table lacks it; when it holds it without a
+    /// stream, keeps whichever state has served the later step (the
+    /// session may have moved to another replica and back).
+    /// [`SessionError::Busy`] when a stream is attached, `Full` when a new
+    /// entry does not fit.
+    pub fn attach_resumed(
+        &self,
+        id: &str,
+        options: SessionOptions,
+        frames: u64,
+        servo: ServoState,
+    ) -> Result<Session, SessionError> {
+        let mut map = self.lock();
+        if let Some(s) = map.get_mut(id) {
+            if s.streaming {
+                return Err(SessionError::Busy(id.to_string()));
+            }
+            let local = s.servo.as_ref().and_then(ServoState::last_step);
+            if servo.last_step() > local {
+                s.servo = Some(servo);
+                s.frames = frames;
+                s.options = options;
+            }
+            s.streaming = true;
+            s.last_used = Instant::now();
+            return Ok(s.clone());
+        }
+        if id.len() > MAX_SESSION_ID_BYTES {
+            return Err(SessionError::BadId(id.len()));
+        }
+        if map.len() >= self.max_sessions {
+            return Err(SessionError::Full(self.max_sessions));
+        }
+        let session = Session {
+            goal: None,
+            options,
+            frames,
+            last_used: Instant::now(),
+            servo: Some(servo),
+            streaming: true,
+        };
+        map.insert(id.to_string(), session.clone());
+        Ok(session)
     }
 
     /// Records one more frame served by an attached stream, touching the

@@ -35,7 +35,8 @@ pub enum FrameError {
 
 /// The servo state of one session (a few hundred bytes at m = 3); each
 /// frame costs one RLS update and one Riccati solve of size m.
-#[derive(Debug, Clone)]
+/// Serializable whole, for a session's resume token.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ServoState {
     goal: Vec<f64>,
     controller: Controller,
@@ -80,6 +81,15 @@ impl ServoState {
             controller,
             last_step: None,
         })
+    }
+
+    /// A state from its parts (a resumed or test session).
+    pub fn from_parts(goal: Vec<f64>, controller: Controller, last_step: Option<u64>) -> Self {
+        Self {
+            goal,
+            controller,
+            last_step,
+        }
     }
 
     /// The goal latent z_g.

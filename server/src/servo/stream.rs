@@ -16,8 +16,10 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Status, Streaming};
 
 use super::controller::Mode;
+use super::resume::{self, Payload, ResumeError, ResumeKey};
 use super::sessions::{Goal, SessionStore};
 use super::state::{FrameError, ServoState};
+use super::SessionOptions;
 use crate::calls::CallSession;
 use crate::images;
 use crate::metrics::{Metrics, Work};
@@ -31,6 +33,10 @@ pub struct ServoContext {
     pub sessions: Arc<SessionStore>,
     /// Frame latencies and busy time.
     pub metrics: Arc<Metrics>,
+    /// The key resume tokens are signed with; `None`: no tokens.
+    pub resume_key: Option<ResumeKey>,
+    /// The control weights' identity, bound into tokens.
+    pub weights_id: Arc<str>,
 }
 
 /// Answers of one stream.
@@ -43,6 +49,9 @@ struct Attached {
     sessions: Arc<SessionStore>,
     id: String,
     servo: Option<ServoState>,
+    /// The session's options and frames served, for its resume tokens.
+    options: SessionOptions,
+    frames: u64,
 }
 
 impl Drop for Attached {
@@ -78,6 +87,15 @@ pub fn inbound_error(status: Status) -> Status {
             Status::invalid_argument(format!("not a valid ServoRequest: {}", status.message()))
         }
         _ => status,
+    }
+}
+
+/// The status of a resume token the server does not accept.
+fn resume_status(e: ResumeError) -> Status {
+    match e {
+        ResumeError::Expired(_) => Status::not_found(e.to_string()),
+        ResumeError::OtherWeights(_) => Status::failed_precondition(e.to_string()),
+        _ => Status::invalid_argument(e.to_string()),
     }
 }
 
@@ -132,7 +150,21 @@ pub async fn start(
             ));
         }
         let id = start.session_id;
-        let session = ctx.sessions.attach(&id)?;
+        let session = match (&ctx.resume_key, start.resume_token.is_empty()) {
+            (Some(key), false) => {
+                let payload = resume::verify(
+                    key,
+                    &start.resume_token,
+                    &id,
+                    &ctx.weights_id,
+                    ctx.sessions.ttl(),
+                )
+                .map_err(resume_status)?;
+                ctx.sessions
+                    .attach_resumed(&id, payload.options, payload.frames, payload.servo)?
+            }
+            _ => ctx.sessions.attach(&id)?,
+        };
         (id, session)
     };
     call.set(&id);
@@ -140,12 +172,17 @@ pub async fn start(
         sessions: ctx.sessions.clone(),
         id: id.clone(),
         servo: None,
+        options: session.options,
+        frames: session.frames,
     };
     let servo = match session.servo {
         Some(s) => s,
         None => {
             let control = ctx.control.clone();
-            let goal = session.goal.image;
+            let goal = session
+                .goal
+                .ok_or_else(|| Status::internal("session without goal or servo state"))?
+                .image;
             let options = session.options;
             tokio::task::spawn_blocking(move || -> Result<ServoState, Status> {
                 let goal = goal
@@ -248,6 +285,21 @@ async fn serve_frame(
     attached.servo = Some(state);
     let answer = answer?;
     ctx.sessions.touch_frame(&attached.id)?;
+    attached.frames += 1;
+    let resume_token = match (&ctx.resume_key, &attached.servo) {
+        (Some(key), Some(servo)) => resume::issue(
+            key,
+            Payload {
+                session_id: attached.id.clone(),
+                weights: ctx.weights_id.to_string(),
+                issued_ms: 0,
+                options: attached.options,
+                frames: attached.frames,
+                servo: servo.clone(),
+            },
+        ),
+        _ => Vec::new(),
+    };
     let (mode, reason) = match &answer.command.mode {
         Mode::Servo => (pb::ServoMode::Servo, String::new()),
         Mode::Hold => (pb::ServoMode::Hold, String::new()),
@@ -262,5 +314,6 @@ async fn serve_frame(
         session_id: attached.id.clone(),
         estimated_force_n: answer.force_n,
         error_vector: answer.error_vector,
+        resume_token,
     })
 }

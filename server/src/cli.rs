@@ -5,10 +5,14 @@ use std::{net::SocketAddr, path::PathBuf};
 
 use phytac_server::Config;
 
-/// The phytac gRPC service (Phy-Tac grasping).
+/// The phytac gRPC service (Phy-Tac grasping). Without a subcommand it
+/// serves.
 #[derive(Debug, Clone, clap::Parser)]
 #[command(name = "phytac-server", version)]
 pub struct Args {
+    /// Something other than serving.
+    #[command(subcommand)]
+    pub command: Option<Command>,
     /// Address to listen on.
     #[arg(long, env = "PHYTAC_LISTEN", default_value_t = Config::default().listen)]
     pub listen: SocketAddr,
@@ -175,6 +179,81 @@ impl Args {
             tls,
             auth_token,
             resume_key,
+        })
+    }
+}
+
+/// Subcommands.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum Command {
+    /// Probe a running server's gRPC health (for HEALTHCHECK and exec
+    /// probes): exit 0 when it reports SERVING, 1 otherwise.
+    Health(HealthArgs),
+}
+
+/// `phytac-server health`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct HealthArgs {
+    /// The server to probe; defaults to this container's own
+    /// `--listen` (`PHYTAC_LISTEN`) on loopback.
+    #[arg(long)]
+    pub addr: Option<String>,
+    /// The service to ask about (empty: the server as a whole).
+    #[arg(long, default_value = "")]
+    pub service: String,
+    /// Longest the probe may take, seconds.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout_s: f64,
+    /// Probe over TLS, trusting this CA PEM.
+    #[arg(long, env = "PHYTAC_PROBE_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// The server name its certificate must carry.
+    #[arg(long, env = "PHYTAC_PROBE_TLS_DOMAIN", default_value = "localhost")]
+    pub tls_domain: String,
+    /// For a server with --tls-client-ca: the probe's certificate PEM.
+    #[arg(long, env = "PHYTAC_PROBE_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The probe's key PEM.
+    #[arg(long, env = "PHYTAC_PROBE_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl HealthArgs {
+    /// The probe, reading its PEM files. `listen` is the server's own
+    /// address: an unspecified host (0.0.0.0, ::) is probed on loopback.
+    pub fn probe(&self, listen: SocketAddr) -> anyhow::Result<phytac_server::probe::Probe> {
+        let read =
+            |p: &PathBuf| std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()));
+        let addr = match &self.addr {
+            Some(a) => a.clone(),
+            None => {
+                let mut own = listen;
+                if own.ip().is_unspecified() {
+                    own.set_ip(if own.is_ipv4() {
+                        std::net::Ipv4Addr::LOCALHOST.into()
+                    } else {
+                        std::net::Ipv6Addr::LOCALHOST.into()
+                    });
+                }
+                own.to_string()
+            }
+        };
+        let tls = match &self.tls_ca {
+            None => None,
+            Some(ca) => Some(phytac_server::probe::ProbeTls {
+                ca: read(ca)?,
+                domain: self.tls_domain.clone(),
+                identity: match (&self.tls_cert, &self.tls_key) {
+                    (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+                    _ => None,
+                },
+            }),
+        };
+        Ok(phytac_server::probe::Probe {
+            addr,
+            service: self.service.clone(),
+            timeout: std::time::Duration::from_secs_f64(self.timeout_s.clamp(0.01, 3600.0)),
+            tls,
         })
     }
 }

@@ -17,6 +17,7 @@ pub mod deadline;
 pub mod goal;
 pub mod images;
 pub mod metrics;
+pub mod probe;
 pub mod rank;
 pub mod security;
 pub mod service;

@@ -18,6 +18,17 @@ fn main() -> anyhow::Result<()> {
 
 async fn run() -> anyhow::Result<()> {
     let args = cli::Args::parse();
+    if let Some(cli::Command::Health(h)) = &args.command {
+        let probe = h.probe(args.listen)?;
+        return match phytac_server::probe::check(&probe).await {
+            Ok(tonic_health::pb::health_check_response::ServingStatus::Serving) => {
+                println!("{}: SERVING", probe.addr);
+                Ok(())
+            }
+            Ok(other) => anyhow::bail!("{}: {other:?}", probe.addr),
+            Err(e) => anyhow::bail!("{e}"),
+        };
+    }
     let config = args.config()?;
     let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&args.log))?;
     match args.log_format {

@@ -79,6 +79,16 @@ async fn serves_health_and_exits_zero_on_sigterm() -> anyhow::Result<()> {
         .into_inner()
         .status;
     assert_eq!(status, ServingStatus::Serving as i32);
+    // The probe the image's HEALTHCHECK runs says the same, by exit code.
+    let probe = |addr: &str| {
+        Command::new(env!("CARGO_BIN_EXE_phytac-server"))
+            .args(["health", "--addr", addr, "--timeout-s", "2"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+    };
+    assert!(probe(&addr)?.success(), "health probe of a serving server");
+    assert!(!probe("127.0.0.1:1")?.success(), "health probe of nothing");
 
     // Watch the phytac service's health, then ask the server to stop: the
     // watch must see NOT_SERVING before the process exits.

@@ -408,3 +408,55 @@ async fn images_are_taken_and_refused_as_the_proto_states() -> anyhow::Result<()
     );
     server.shutdown().await
 }
+
+/// Past `--max-concurrent-calls` a call is refused at once with
+/// RESOURCE_EXHAUSTED, saying why; health checks are never shed, so a
+/// busy pod is not restarted by its probes.
+#[tokio::test]
+async fn past_the_call_limit_calls_are_shed_and_health_still_answers() -> anyhow::Result<()> {
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.max_concurrent_calls = 1;
+    let server = InProcessServer::start(config).await?;
+    let client = PhytacClient::connect(server.url()).await?;
+    let mut busy = client.clone();
+    let slow = tokio::spawn(async move { busy.predict_tactile_goal(goal_request(16)).await });
+    let mut shed = None;
+    for _ in 0..50 {
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        match client
+            .clone()
+            .get_model_info(pb::GetModelInfoRequest {})
+            .await
+        {
+            Err(s) => {
+                shed = Some(s);
+                break;
+            }
+            Ok(_) => continue,
+        }
+    }
+    let shed = shed.ok_or_else(|| anyhow::anyhow!("nothing was shed while a goal ran"))?;
+    assert_eq!(shed.code(), Code::ResourceExhausted, "{}", shed.message());
+    assert!(
+        shed.message().starts_with("server busy: 1 calls in flight"),
+        "{}",
+        shed.message()
+    );
+    let channel = Channel::from_shared(server.url())?.connect().await?;
+    let health = tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await?;
+    assert_eq!(
+        health.get_ref().status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    assert!(slow.await?.is_ok(), "the call in flight is answered");
+    assert!(client
+        .clone()
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .is_ok());
+    server.shutdown().await
+}

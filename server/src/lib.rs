@@ -11,6 +11,7 @@
 //! services beside it; [`config`] is plain data the binary fills from its
 //! flags.
 
+pub mod admission;
 pub mod calls;
 pub mod config;
 pub mod deadline;
@@ -29,7 +30,7 @@ use phytac_proto::v1::phytac_server::PhytacServer;
 use tokio::net::TcpListener;
 use tonic::codegen::http;
 use tonic_health::ServingStatus;
-use tower::{limit::GlobalConcurrencyLimitLayer, ServiceBuilder};
+use tower::ServiceBuilder;
 
 pub use config::Config;
 pub use service::PhytacService;
@@ -238,10 +239,7 @@ pub async fn serve_with(
                 .layer(security::BearerAuthLayer::new(config.auth_token.as_deref()))
                 .map_response(oversize_is_resource_exhausted)
                 .layer(deadline::DeadlineLayer::new(Some(config.request_timeout())))
-                .load_shed()
-                .layer(GlobalConcurrencyLimitLayer::new(
-                    config.max_concurrent_calls,
-                )),
+                .layer(admission::AdmissionLayer::new(config.max_concurrent_calls)),
         )
         .add_service(health_service)
         .add_service(reflection_v1)

@@ -9,6 +9,7 @@ pub mod commands;
 pub mod demo;
 pub mod episode;
 pub mod inproc;
+pub mod load;
 pub mod mesh;
 pub mod rank;
 pub mod shapes;

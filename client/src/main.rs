@@ -116,6 +116,11 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Many clients at once: N servo sessions streaming frames at a rate,
+    /// M goal and K rank clients calling back to back; prints throughput,
+    /// p50 / p99 / max, missed periods and errors by code per RPC, and the
+    /// server's threads and RSS when it runs on this machine.
+    Load(LoadArgs),
     /// Render a simulated screw frame beside a real frame of the sample.
     Compare {
         /// Output folder.
@@ -162,6 +167,52 @@ struct GoalArgs {
     /// Output PNG of the goal image.
     #[arg(long, default_value = "out/goal.png")]
     out: PathBuf,
+}
+
+/// `phytac-client load`.
+#[derive(clap::Args)]
+struct LoadArgs {
+    /// Servo sessions streaming at once.
+    #[arg(long, default_value_t = 16)]
+    servo: usize,
+    /// Frames per second per session.
+    #[arg(long, default_value_t = 40.0)]
+    rate_hz: f64,
+    /// Frame encoding.
+    #[arg(long, value_enum, default_value_t = phytac_client::load::Encoding::Png)]
+    encoding: phytac_client::load::Encoding,
+    /// Frame size WxH sent (default: the source's own, 400x700).
+    #[arg(long, value_parser = parse_resolution)]
+    size: Option<(u32, u32)>,
+    /// Frames replayed: the real sample's trial, or a synthetic imprint.
+    #[arg(long, value_enum, default_value_t = phytac_client::load::FrameSource::Real)]
+    frames: phytac_client::load::FrameSource,
+    /// Goal clients calling PredictTactileGoal back to back.
+    #[arg(long, default_value_t = 0)]
+    goal: usize,
+    /// Draws per goal (default: the server's).
+    #[arg(long)]
+    goal_samples: Option<u32>,
+    /// Rank clients calling RankGrasps back to back.
+    #[arg(long, default_value_t = 0)]
+    rank: usize,
+    /// Seconds counted.
+    #[arg(long, default_value_t = 10.0)]
+    duration_s: f64,
+    /// Seconds before counting starts.
+    #[arg(long, default_value_t = 1.0)]
+    warmup_s: f64,
+    /// HTTP/2 connections the clients share, round robin (a robot cell
+    /// has one per controller).
+    #[arg(long, default_value_t = 8)]
+    connections: usize,
+    /// The server's process id, to sample its threads and RSS (default:
+    /// this process when the server runs in it).
+    #[arg(long)]
+    server_pid: Option<u32>,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 /// Settings shared by `demo` and `servo-eval`.
@@ -407,6 +458,45 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 &out,
             )
             .await?;
+        }
+        Command::Load(args) => {
+            let mut channels = Vec::new();
+            for _ in 0..args.connections.max(1) {
+                channels.push(
+                    tonic::transport::Channel::from_shared(url.clone())?
+                        .connect()
+                        .await
+                        .with_context(|| format!("connecting to {url}"))?,
+                );
+            }
+            let cfg = phytac_client::load::LoadConfig {
+                servo_sessions: args.servo,
+                rate_hz: args.rate_hz,
+                encoding: args.encoding,
+                size: args.size,
+                frames: args.frames,
+                goal_clients: args.goal,
+                goal_samples: args.goal_samples,
+                rank_clients: args.rank,
+                duration: std::time::Duration::from_secs_f64(args.duration_s.max(0.1)),
+                warmup: std::time::Duration::from_secs_f64(args.warmup_s.max(0.0)),
+                server_pid: args
+                    .server_pid
+                    .or_else(|| local.as_ref().map(|_| std::process::id())),
+            };
+            let report = phytac_client::load::run(channels, cfg).await?;
+            print!("{}", phytac_client::load::format_report(&report));
+            if local.is_some() && args.server_pid.is_none() {
+                println!("(the server ran in this process: its threads and RSS include the load's own)");
+            }
+            if let Some(path) = args.json {
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                std::fs::write(&path, serde_json::to_vec_pretty(&report)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                println!("report written to {}", path.display());
+            }
         }
         Command::Dataset { .. } | Command::Compare { .. } => {
             anyhow::bail!("this command runs locally, without a server")

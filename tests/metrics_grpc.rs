@@ -206,3 +206,63 @@ async fn metrics_count_what_the_clients_did() -> anyhow::Result<()> {
     }
     server.shutdown().await
 }
+
+/// `phytac-client load` and the metrics agree: scraped during the run the
+/// server shows the load's streams; after it, the frames and calls it
+/// counted are the ones the load command reports, code by code.
+#[tokio::test]
+async fn metrics_scraped_during_a_load_run_agree_with_its_report() -> anyhow::Result<()> {
+    use phytac_client::load::{self, Encoding, FrameSource, LoadConfig};
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.metrics_listen = Some(([127, 0, 0, 1], 0).into());
+    let server = InProcessServer::start(config).await?;
+    let metrics = server
+        .metrics_addr()
+        .ok_or_else(|| anyhow::anyhow!("no metrics address"))?;
+    let channel = tonic::transport::Channel::from_shared(server.url())?.connect().await?;
+    let cfg = LoadConfig {
+        servo_sessions: 3,
+        rate_hz: 40.0,
+        encoding: Encoding::Png,
+        size: Some((100, 175)),
+        frames: FrameSource::Synthetic,
+        goal_clients: 0,
+        goal_samples: None,
+        rank_clients: 1,
+        duration: std::time::Duration::from_millis(1500),
+        warmup: std::time::Duration::ZERO,
+        server_pid: Some(std::process::id()),
+    };
+    let run = tokio::spawn(load::run(vec![channel], cfg));
+    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    let during = scrape(metrics).await?.1;
+    assert_eq!(sample(&during, "phytac_sessions_streaming"), Some(3.0), "{during}");
+    let report = run.await??;
+    let servo = &report.rpcs["ServoStep"];
+    let rank = &report.rpcs["RankGrasps"];
+    assert!(servo.errors.is_empty() && rank.errors.is_empty(), "{report:?}");
+    // 3 sessions × 40 Hz × 1.5 s, less the start-up.
+    assert!(servo.ok > 120, "{servo:?}");
+    let mut after = String::new();
+    for _ in 0..100 {
+        after = scrape(metrics).await?.1;
+        if sample(&after, "phytac_sessions_streaming") == Some(0.0) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        sample(&after, "phytac_servo_frame_duration_seconds_count"),
+        Some(servo.ok as f64),
+        "frames answered"
+    );
+    assert_eq!(calls(&after, "RankGrasps", "Ok"), rank.ok as f64);
+    assert_eq!(
+        calls(&after, "ServoStep", "Ok") + calls(&after, "ServoStep", "Cancelled"),
+        3.0,
+        "one stream per session"
+    );
+    let print = load::format_report(&report);
+    assert!(print.contains("ServoStep") && print.contains("p99 ms"), "{print}");
+    server.shutdown().await
+}

@@ -135,7 +135,10 @@ struct Tally {
 
 impl Tally {
     fn error(&mut self, status: &tonic::Status) {
-        *self.errors.entry(format!("{:?}", status.code())).or_default() += 1;
+        *self
+            .errors
+            .entry(format!("{:?}", status.code()))
+            .or_default() += 1;
     }
 
     fn merge(&mut self, other: Tally) {
@@ -152,7 +155,8 @@ impl Tally {
             if self.latencies_ms.is_empty() {
                 return 0.0;
             }
-            let i = ((p * self.latencies_ms.len() as f64).ceil() as usize).clamp(1, self.latencies_ms.len());
+            let i = ((p * self.latencies_ms.len() as f64).ceil() as usize)
+                .clamp(1, self.latencies_ms.len());
             self.latencies_ms[i - 1]
         };
         RpcReport {
@@ -267,11 +271,14 @@ fn workload(cfg: &LoadConfig) -> anyhow::Result<Workload> {
     let (mut images, depth) = match cfg.frames {
         FrameSource::Real => {
             let (frames, pad) = real_frames()?;
-            let depth = RgbImage::from_png(&std::fs::read(pad.join("contact_depth.png"))?, 1 << 24)?;
+            let depth =
+                RgbImage::from_png(&std::fs::read(pad.join("contact_depth.png"))?, 1 << 24)?;
             (frames, depth)
         }
         FrameSource::Synthetic => {
-            let frames: Vec<RgbImage> = (0..60).map(|i| synthetic_frame(20.0 + 2.0 * i as f64)).collect();
+            let frames: Vec<RgbImage> = (0..60)
+                .map(|i| synthetic_frame(20.0 + 2.0 * i as f64))
+                .collect();
             (frames, synthetic_frame(100.0))
         }
     };
@@ -335,7 +342,13 @@ async fn servo_session(
             goal: Some(work.goal.clone()),
             ..Default::default()
         };
-        if tx.send(pb::ServoRequest { msg: Some(Msg::Start(start)) }).await.is_err() {
+        if tx
+            .send(pb::ServoRequest {
+                msg: Some(Msg::Start(start)),
+            })
+            .await
+            .is_err()
+        {
             break;
         }
         let mut answers = match client.servo_step(ReceiverStream::new(rx)).await {
@@ -363,7 +376,13 @@ async fn servo_session(
                 image: Some(image),
                 feedback_mm: 40.0,
             };
-            if tx.send(pb::ServoRequest { msg: Some(Msg::Frame(frame)) }).await.is_err() {
+            if tx
+                .send(pb::ServoRequest {
+                    msg: Some(Msg::Frame(frame)),
+                })
+                .await
+                .is_err()
+            {
                 break;
             }
             let answer = answers.message().await;
@@ -408,7 +427,9 @@ where
             Ok(_) => tally.latencies_ms.push(sent.elapsed().as_secs_f64() * 1e3),
             Err(s) => {
                 tally.error(&s);
-                if s.code() == tonic::Code::ResourceExhausted || s.code() == tonic::Code::Unavailable {
+                if s.code() == tonic::Code::ResourceExhausted
+                    || s.code() == tonic::Code::Unavailable
+                {
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             }
@@ -421,7 +442,8 @@ where
 /// task on this runtime; frames are encoded before the clock starts.
 pub async fn run(channels: Vec<Channel>, cfg: LoadConfig) -> anyhow::Result<LoadReport> {
     anyhow::ensure!(!channels.is_empty(), "no connection to load");
-    let work = Arc::new(tokio::task::block_in_place(|| workload(&cfg))?);
+    let settings = cfg.clone();
+    let work = Arc::new(tokio::task::spawn_blocking(move || workload(&settings)).await??);
     let clients: Vec<PhytacClient<Channel>> = channels
         .into_iter()
         .map(|c| {

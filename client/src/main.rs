@@ -487,7 +487,9 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
             let report = phytac_client::load::run(channels, cfg).await?;
             print!("{}", phytac_client::load::format_report(&report));
             if local.is_some() && args.server_pid.is_none() {
-                println!("(the server ran in this process: its threads and RSS include the load's own)");
+                println!(
+                    "(the server ran in this process: its threads and RSS include the load's own)"
+                );
             }
             if let Some(path) = args.json {
                 if let Some(dir) = path.parent() {

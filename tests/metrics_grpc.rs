@@ -219,7 +219,9 @@ async fn metrics_scraped_during_a_load_run_agree_with_its_report() -> anyhow::Re
     let metrics = server
         .metrics_addr()
         .ok_or_else(|| anyhow::anyhow!("no metrics address"))?;
-    let channel = tonic::transport::Channel::from_shared(server.url())?.connect().await?;
+    let channel = tonic::transport::Channel::from_shared(server.url())?
+        .connect()
+        .await?;
     let cfg = LoadConfig {
         servo_sessions: 3,
         rate_hz: 40.0,
@@ -236,11 +238,18 @@ async fn metrics_scraped_during_a_load_run_agree_with_its_report() -> anyhow::Re
     let run = tokio::spawn(load::run(vec![channel], cfg));
     tokio::time::sleep(std::time::Duration::from_millis(800)).await;
     let during = scrape(metrics).await?.1;
-    assert_eq!(sample(&during, "phytac_sessions_streaming"), Some(3.0), "{during}");
+    assert_eq!(
+        sample(&during, "phytac_sessions_streaming"),
+        Some(3.0),
+        "{during}"
+    );
     let report = run.await??;
     let servo = &report.rpcs["ServoStep"];
     let rank = &report.rpcs["RankGrasps"];
-    assert!(servo.errors.is_empty() && rank.errors.is_empty(), "{report:?}");
+    assert!(
+        servo.errors.is_empty() && rank.errors.is_empty(),
+        "{report:?}"
+    );
     // 3 sessions × 40 Hz × 1.5 s, less the start-up.
     assert!(servo.ok > 120, "{servo:?}");
     let mut after = String::new();
@@ -263,6 +272,9 @@ async fn metrics_scraped_during_a_load_run_agree_with_its_report() -> anyhow::Re
         "one stream per session"
     );
     let print = load::format_report(&report);
-    assert!(print.contains("ServoStep") && print.contains("p99 ms"), "{print}");
+    assert!(
+        print.contains("ServoStep") && print.contains("p99 ms"),
+        "{print}"
+    );
     server.shutdown().await
 }

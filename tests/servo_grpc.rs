@@ -295,6 +295,58 @@ async fn sessions_survive_a_dropped_stream_and_refuse_a_second_one() -> anyhow::
     server.shutdown().await
 }
 
+/// A reconnecting controller takes its session over from a stream the
+/// server still holds: that stream ends with ABORTED after its frame, and
+/// the new one continues from its state (the step order included).
+#[tokio::test]
+async fn a_new_stream_takes_a_session_over_from_the_old_one() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    let mut old = open(&mut client, start_with_goal()).await?;
+    let c1 = old.send(frame(1, frame_image(5.0), 40.0)).await?;
+    old.send(frame(2, frame_image(6.0), 39.9)).await?;
+    let id = c1.session_id.clone();
+    let take_over = pb::ServoRequest {
+        msg: Some(Msg::Start(pb::ServoStart {
+            session_id: id.clone(),
+            take_over: true,
+            ..Default::default()
+        })),
+    };
+    let mut new = open(&mut client, take_over).await?;
+    let ended = old.rx.message().await;
+    let status = ended
+        .err()
+        .ok_or_else(|| anyhow::anyhow!("the old stream went on"))?;
+    assert_eq!(status.code(), Code::Aborted, "{}", status.message());
+    assert!(
+        status.message().contains("taken over"),
+        "{}",
+        status.message()
+    );
+    let replay = new.send(frame(2, frame_image(6.0), 39.9)).await;
+    assert_eq!(
+        replay.err().map(|e| e.code()),
+        Some(Code::InvalidArgument),
+        "the step order came along"
+    );
+    let mut new = open(
+        &mut client,
+        pb::ServoRequest {
+            msg: Some(Msg::Start(pb::ServoStart {
+                session_id: id.clone(),
+                take_over: true,
+                ..Default::default()
+            })),
+        },
+    )
+    .await?;
+    let c3 = new.send(frame(3, frame_image(7.0), 39.8)).await?;
+    assert_eq!((c3.step, c3.session_id.as_str()), (3, id.as_str()));
+    assert_eq!(live_sessions(&mut client).await?, (1, 1));
+    drop(new);
+    server.shutdown().await
+}
+
 /// Moves bytes from `from` to `to` until either side closes, holding them
 /// (and both sockets) while `frozen` is set.
 async fn pump(

@@ -5,8 +5,10 @@
 //! goal image) and ends with CloseSession or when idle longer than the TTL.
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
+
 use std::time::{Duration, Instant};
+use tokio::sync::Notify;
 
 use phytac_image::RgbImage;
 use rand::Rng;
@@ -39,6 +41,10 @@ pub struct Session {
     pub servo: Option<ServoState>,
     /// A ServoStep stream is attached.
     pub streaming: bool,
+    /// Set while a stream is attached: notified when a newer stream takes
+    /// the session over ([`SessionStore::request_handover`]), which ends
+    /// the attached one so that it hands its state back.
+    pub handover: Option<Arc<Notify>>,
 }
 
 /// Why a session operation failed.
@@ -51,7 +57,9 @@ pub enum SessionError {
     #[error("no session {0:?} on this replica (never opened, closed, idle past its TTL, or served by another replica: reconnect with its latest resume_token)")]
     NotFound(String),
     /// Another ServoStep stream drives this session.
-    #[error("session {0:?} already has a ServoStep stream; end it before reconnecting")]
+    #[error(
+        "session {0:?} already has a ServoStep stream; end it, or reconnect with start.take_over"
+    )]
     Busy(String),
     /// The id is longer than any id this server hands out: not echoed, so
     /// an error never carries a caller's string of unbounded size.
@@ -136,6 +144,7 @@ impl SessionStore {
                 last_used: Instant::now(),
                 servo: None,
                 streaming,
+                handover: streaming.then(|| Arc::new(Notify::new())),
             },
         );
         Ok(id)
@@ -150,8 +159,21 @@ impl SessionStore {
             return Err(SessionError::Busy(id.to_string()));
         }
         s.streaming = true;
+        s.handover = Some(Arc::new(Notify::new()));
         s.last_used = Instant::now();
         Ok(s.clone())
+    }
+
+    /// Asks the stream attached to `id`, if any, to end and hand its state
+    /// back, so that a newer stream can attach (a robot reconnecting
+    /// before the keepalive noticed its old connection died). O(1).
+    pub fn request_handover(&self, id: &str) -> Result<(), SessionError> {
+        let map = self.lock();
+        let s = map.get(id).ok_or_else(|| missing(id))?;
+        if let Some(h) = s.handover.as_ref().filter(|_| s.streaming) {
+            h.notify_one();
+        }
+        Ok(())
     }
 
     /// Attaches a stream to session `id` with the state of a resume token
@@ -180,6 +202,7 @@ impl SessionStore {
                 s.options = options;
             }
             s.streaming = true;
+            s.handover = Some(Arc::new(Notify::new()));
             s.last_used = Instant::now();
             return Ok(s.clone());
         }
@@ -196,6 +219,7 @@ impl SessionStore {
             last_used: Instant::now(),
             servo: Some(servo),
             streaming: true,
+            handover: Some(Arc::new(Notify::new())),
         };
         map.insert(id.to_string(), session.clone());
         Ok(session)
@@ -217,6 +241,7 @@ impl SessionStore {
     pub fn detach(&self, id: &str, servo: Option<ServoState>) {
         if let Some(s) = self.lock().get_mut(id) {
             s.streaming = false;
+            s.handover = None;
             s.last_used = Instant::now();
             if servo.is_some() {
                 s.servo = servo;

@@ -17,7 +17,7 @@ use tonic::{Status, Streaming};
 
 use super::controller::Mode;
 use super::resume::{self, Payload, ResumeError, ResumeKey};
-use super::sessions::{Goal, SessionStore};
+use super::sessions::{Goal, SessionError, SessionStore};
 use super::state::{FrameError, ServoState};
 use super::SessionOptions;
 use crate::calls::CallSession;
@@ -90,6 +90,10 @@ pub fn inbound_error(status: Status) -> Status {
     }
 }
 
+/// Longest a taking-over stream waits for the attached one to hand its
+/// state back (it finishes the frame it is serving first).
+pub const HANDOVER_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// The status of a resume token the server does not accept.
 fn resume_status(e: ResumeError) -> Status {
     match e {
@@ -150,20 +154,44 @@ pub async fn start(
             ));
         }
         let id = start.session_id;
-        let session = match (&ctx.resume_key, start.resume_token.is_empty()) {
-            (Some(key), false) => {
-                let payload = resume::verify(
+        let payload = match (&ctx.resume_key, start.resume_token.is_empty()) {
+            (Some(key), false) => Some(
+                resume::verify(
                     key,
                     &start.resume_token,
                     &id,
                     &ctx.weights_id,
                     ctx.sessions.ttl(),
                 )
-                .map_err(resume_status)?;
-                ctx.sessions
-                    .attach_resumed(&id, payload.options, payload.frames, payload.servo)?
+                .map_err(resume_status)?,
+            ),
+            _ => None,
+        };
+        let attach = || match &payload {
+            Some(p) => ctx
+                .sessions
+                .attach_resumed(&id, p.options, p.frames, p.servo.clone()),
+            None => ctx.sessions.attach(&id),
+        };
+        let session = match attach() {
+            Err(SessionError::Busy(_)) if start.take_over => {
+                ctx.sessions.request_handover(&id)?;
+                let deadline = tokio::time::Instant::now() + HANDOVER_WAIT;
+                loop {
+                    tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+                    match attach() {
+                        Err(SessionError::Busy(_)) if tokio::time::Instant::now() < deadline => {}
+                        Err(SessionError::Busy(_)) => {
+                            return Err(Status::failed_precondition(format!(
+                                "session {id:?}: its stream did not hand over within {} ms",
+                                HANDOVER_WAIT.as_millis()
+                            )))
+                        }
+                        other => break other?,
+                    }
+                }
             }
-            _ => ctx.sessions.attach(&id)?,
+            other => other?,
         };
         (id, session)
     };
@@ -202,7 +230,8 @@ pub async fn start(
     attached.servo = Some(servo);
     tracing::debug!(session = %id, "servo stream attached");
     let (tx, rx) = mpsc::channel(8);
-    tokio::spawn(run(ctx, inbound, attached, tx));
+    let handover = session.handover.unwrap_or_default();
+    tokio::spawn(run(ctx, inbound, attached, tx, handover));
     Ok(ReceiverStream::new(rx))
 }
 
@@ -211,9 +240,21 @@ async fn run(
     mut inbound: Streaming<pb::ServoRequest>,
     mut attached: Attached,
     tx: mpsc::Sender<Result<pb::ServoCommand, Status>>,
+    handover: Arc<tokio::sync::Notify>,
 ) {
     loop {
-        let msg = match inbound.message().await {
+        let next = tokio::select! {
+            next = inbound.message() => next,
+            () = handover.notified() => {
+                let _ = tx
+                    .send(Err(Status::aborted(
+                        "session taken over by a newer ServoStep stream (take_over)",
+                    )))
+                    .await;
+                break;
+            }
+        };
+        let msg = match next {
             Ok(Some(m)) => m,
             Ok(None) => break,
             Err(status) => {

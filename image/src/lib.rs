@@ -51,6 +51,9 @@ pub enum ImageError {
     },
 }
 
+/// The first bytes of every PNG file.
+const PNG_SIGNATURE: &[u8] = &[0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
+
 /// An RGB8 image, row-major, top row first.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RgbImage {
@@ -196,6 +199,28 @@ impl RgbImage {
 }
 
 impl RgbImage {
+    /// Width and height of a PNG or JPEG from its header, without decoding
+    /// its pixels (a few hundred bytes read). Errors as [`Self::decode`].
+    pub fn encoded_size(bytes: &[u8]) -> Result<(u32, u32), ImageError> {
+        if bytes.starts_with(PNG_SIGNATURE) {
+            let reader = png::Decoder::new(Cursor::new(bytes))
+                .read_info()
+                .map_err(|e| ImageError::Png(e.to_string()))?;
+            let info = reader.info();
+            return Ok((info.width, info.height));
+        }
+        if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
+            return Err(ImageError::UnknownFormat);
+        }
+        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+        dec.read_info()
+            .map_err(|e| ImageError::Jpeg(e.to_string()))?;
+        let info = dec
+            .info()
+            .ok_or_else(|| ImageError::Jpeg("no header".into()))?;
+        Ok((u32::from(info.width), u32::from(info.height)))
+    }
+
     /// Decodes a PNG or a JPEG (by its signature) holding a colour image
     /// into RGB8, as the wire takes tactile images: PNG of colour type RGB,
     /// RGBA (alpha ignored: the data set's contact-depth maps carry one)
@@ -206,7 +231,6 @@ impl RgbImage {
     /// format. Files read from a data set go through the lenient
     /// [`Self::from_png`] instead.
     pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Self, ImageError> {
-        const PNG_SIGNATURE: &[u8] = &[0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
         if bytes.starts_with(PNG_SIGNATURE) {
             let colour = png::Decoder::new(Cursor::new(bytes))
                 .read_info()

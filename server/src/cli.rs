@@ -102,6 +102,18 @@ pub struct Args {
     /// resumes a session from its token.
     #[arg(long, env = "PHYTAC_RESUME_KEY_FILE")]
     pub resume_key_file: Option<PathBuf>,
+    /// Largest image a call may carry, pixels; larger ones are
+    /// INVALID_ARGUMENT before they are decoded.
+    #[arg(long, env = "PHYTAC_MAX_IMAGE_PIXELS", default_value_t = Config::default().max_image_pixels)]
+    pub max_image_pixels: u64,
+    /// Pixels being decoded at once across all calls; an image that would
+    /// exceed it is RESOURCE_EXHAUSTED (retry).
+    #[arg(long, env = "PHYTAC_DECODE_PIXEL_BUDGET", default_value_t = Config::default().decode_pixel_budget)]
+    pub decode_pixel_budget: u64,
+    /// Threads of the blocking pool (decoding, ranking, servo frames):
+    /// fixed, so that overload queues work rather than adding threads.
+    #[arg(long, env = "PHYTAC_BLOCKING_THREADS", default_value_t = Config::default().blocking_threads)]
+    pub blocking_threads: usize,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -179,6 +191,9 @@ impl Args {
             tls,
             auth_token,
             resume_key,
+            max_image_pixels: self.max_image_pixels,
+            decode_pixel_budget: self.decode_pixel_budget,
+            blocking_threads: self.blocking_threads,
         })
     }
 }

@@ -69,6 +69,16 @@ pub struct Config {
     /// shared by every replica; `None`: no tokens, and a session lives
     /// only in the replica that serves it.
     pub resume_key: Option<Vec<u8>>,
+    /// Largest image a call may carry, pixels.
+    pub max_image_pixels: u64,
+    /// Pixels being decoded at once across all calls; past it an image is
+    /// RESOURCE_EXHAUSTED.
+    pub decode_pixel_budget: u64,
+    /// Threads of the blocking pool (image decoding, ranking, servo
+    /// frames, goal batches' hand-off): fixed, so that overload queues
+    /// work instead of growing threads. The binary's runtime only; an
+    /// embedding runtime keeps its own.
+    pub blocking_threads: usize,
 }
 
 /// The weights shipped in this source tree.
@@ -100,6 +110,9 @@ impl Default for Config {
             tls: None,
             auth_token: None,
             resume_key: None,
+            max_image_pixels: crate::images::MAX_IMAGE_PIXELS,
+            decode_pixel_budget: crate::images::DECODE_PIXEL_BUDGET,
+            blocking_threads: 8,
         }
     }
 }

@@ -136,7 +136,11 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
         PhytacService::new(goal, control, sessions, config.goal_limits())
             .with_training_record(record)
             .with_metrics(metrics)
-            .with_resume_key(resume_key),
+            .with_resume_key(resume_key)
+            .with_image_limits(images::ImageLimits::new(
+                config.max_image_pixels,
+                config.decode_pixel_budget,
+            )),
     )
 }
 

@@ -9,15 +9,18 @@ use tracing_subscriber::EnvFilter;
 fn main() -> anyhow::Result<()> {
     // Before the runtime starts its threads: this writes the environment.
     phytac_models::compute::init_process()?;
+    let args = cli::Args::parse();
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
+        // A fixed pool: under overload, blocking work queues instead of
+        // adding threads (tokio's default grows to 512).
+        .max_blocking_threads(args.blocking_threads.max(1))
         .build()
         .context("cannot start the async runtime")?
-        .block_on(run())
+        .block_on(run(args))
 }
 
-async fn run() -> anyhow::Result<()> {
-    let args = cli::Args::parse();
+async fn run(args: cli::Args) -> anyhow::Result<()> {
     if let Some(cli::Command::Health(h)) = &args.command {
         let probe = h.probe(args.listen)?;
         return match phytac_server::probe::check(&probe).await {

@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::{
     calls::CallSession,
     goal::{self, GoalBatcher, GoalError, GoalLimits},
-    images,
+    images::{self, ImageLimits},
     metrics::{Metrics, Work},
     rank,
     servo::resume::ResumeKey,
@@ -34,6 +34,7 @@ pub struct PhytacService {
     training_record: Arc<str>,
     metrics: Arc<Metrics>,
     resume_key: Option<ResumeKey>,
+    images: ImageLimits,
 }
 
 impl Default for PhytacService {
@@ -72,7 +73,14 @@ impl PhytacService {
             training_record: Arc::from(""),
             metrics: Arc::new(Metrics::new()),
             resume_key: None,
+            images: ImageLimits::default(),
         }
+    }
+
+    /// Image caps and the decode budget (shared by goal and servo calls).
+    pub fn with_image_limits(mut self, images: ImageLimits) -> Self {
+        self.images = images;
+        self
     }
 
     /// Signs every servo answer's resume token with `key`, and accepts
@@ -196,9 +204,11 @@ impl Phytac for PhytacService {
             (c.image_width as u32, c.image_height as u32)
         };
         let limits = self.limits;
-        let checked = tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits))
-            .await
-            .map_err(|e| Status::internal(format!("decoding task failed: {e}")))??;
+        let images = self.images.clone();
+        let checked =
+            tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits, &images))
+                .await
+                .map_err(|e| Status::internal(format!("decoding task failed: {e}")))??;
         let out = goal.predict(arrival, checked.input, checked.steps).await?;
         let shape = goal.model().config.latent_shape();
         let session_id = match checked.session {
@@ -241,6 +251,7 @@ impl Phytac for PhytacService {
             sessions: self.sessions.clone(),
             metrics: self.metrics.clone(),
             resume_key: self.resume_key.clone(),
+            images: self.images.clone(),
         };
         let call = CallSession::of(&request).cloned().unwrap_or_default();
         let stream = stream::start(ctx, request.into_inner(), call).await?;

@@ -12,7 +12,7 @@ use phytac_models::phy_ldm::{check_goal_scalars, GoalInput, ModelError};
 use phytac_proto::v1 as pb;
 use tonic::Status;
 
-use crate::images::{image_from_pb, MAX_IMAGE_PIXELS};
+use crate::images::ImageLimits;
 use crate::servo::{wire::session_options, SessionOptions};
 
 /// The contact-depth condition of a goal request: `contact_depth`, or
@@ -22,21 +22,22 @@ fn contact_depth(
     req: &pb::PredictTactileGoalRequest,
     width: u32,
     height: u32,
+    images: &ImageLimits,
 ) -> Result<RgbImage, Status> {
     match (&req.contact_depth, &req.contact_depth_map) {
         (Some(_), Some(_)) => Err(Status::invalid_argument(
             "contact_depth and contact_depth_map are both set; send one",
         )),
-        (Some(img), None) => image_from_pb(Some(img), "contact_depth", width, height),
+        (Some(img), None) => images.decode(Some(img), "contact_depth", width, height),
         (None, Some(map)) if !map.png.is_empty() => {
             let img = pb::Image {
                 data: Some(pb::image::Data::Encoded(map.png.clone())),
             };
-            image_from_pb(Some(&img), "contact_depth_map.png", width, height)
+            images.decode(Some(&img), "contact_depth_map.png", width, height)
         }
         (None, Some(map)) => {
             let n = u64::from(map.width) * u64::from(map.height);
-            if n == 0 || n > MAX_IMAGE_PIXELS || map.gap_mm.len() as u64 != n {
+            if n == 0 || n > images.max_pixels() || map.gap_mm.len() as u64 != n {
                 return Err(Status::invalid_argument(format!(
                     "contact_depth_map: {}×{} with {} gap_mm values",
                     map.width,
@@ -129,6 +130,7 @@ pub fn goal_request(
     width: u32,
     height: u32,
     limits: GoalLimits,
+    images: &ImageLimits,
 ) -> Result<GoalRequest, Status> {
     let max_steps = limits.max_steps;
     let steps = req.ddim_steps.unwrap_or(limits.default_steps);
@@ -163,8 +165,9 @@ pub fn goal_request(
             req.texture.len()
         )));
     }
-    let first_contact = image_from_pb(req.first_contact.as_ref(), "first_contact", width, height)?;
-    let contact_depth = contact_depth(req, width, height)?;
+    let first_contact =
+        images.decode(req.first_contact.as_ref(), "first_contact", width, height)?;
+    let contact_depth = contact_depth(req, width, height, images)?;
     let session = if req.open_session {
         Some(session_options(
             req.session_options.as_ref(),
@@ -242,7 +245,8 @@ mod tests {
                 mass_g: 20.0,
                 ..Default::default()
             };
-            let checked = goal_request(&req, 1, 1, GoalLimits::default()).expect("valid");
+            let checked = goal_request(&req, 1, 1, GoalLimits::default(), &ImageLimits::default())
+                .expect("valid");
             checked.input.contact_depth.data
         };
         // 3 mm of gap is the middle of a 6 mm band and the top of a 3 mm one.
@@ -269,18 +273,38 @@ mod tests {
             default_samples: 3,
             max_samples: 5,
         };
-        let unset = goal_request(&request(None, None), 32, 56, limits).expect("valid");
+        let unset = goal_request(
+            &request(None, None),
+            32,
+            56,
+            limits,
+            &ImageLimits::default(),
+        )
+        .expect("valid");
         assert_eq!((unset.steps, unset.input.samples), (7, 3));
-        let set = goal_request(&request(Some(20), Some(5)), 32, 56, limits).expect("valid");
+        let set = goal_request(
+            &request(Some(20), Some(5)),
+            32,
+            56,
+            limits,
+            &ImageLimits::default(),
+        )
+        .expect("valid");
         assert_eq!((set.steps, set.input.samples), (20, 5));
         for (steps, samples, field) in [
             (Some(51), None, "ddim_steps"),
             (Some(0), None, "ddim_steps"),
             (None, Some(6), "samples"),
         ] {
-            let err = goal_request(&request(steps, samples), 32, 56, limits)
-                .err()
-                .expect("refused");
+            let err = goal_request(
+                &request(steps, samples),
+                32,
+                56,
+                limits,
+                &ImageLimits::default(),
+            )
+            .err()
+            .expect("refused");
             assert_eq!(err.code(), tonic::Code::InvalidArgument);
             assert!(err.message().starts_with(field), "{}", err.message());
         }

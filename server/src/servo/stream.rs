@@ -21,7 +21,7 @@ use super::sessions::{Goal, SessionError, SessionStore};
 use super::state::{FrameError, ServoState};
 use super::SessionOptions;
 use crate::calls::CallSession;
-use crate::images;
+use crate::images::ImageLimits;
 use crate::metrics::{Metrics, Work};
 
 /// What a stream needs: the control encoder and the session table.
@@ -37,6 +37,8 @@ pub struct ServoContext {
     pub resume_key: Option<ResumeKey>,
     /// The control weights' identity, bound into tokens.
     pub weights_id: Arc<str>,
+    /// Image caps and the decode budget.
+    pub images: ImageLimits,
 }
 
 /// Answers of one stream.
@@ -136,11 +138,11 @@ pub async fn start(
     let (id, session) = if start.session_id.is_empty() {
         let options = super::wire::session_options(start.options.as_ref(), "start.options")?;
         let goal = start.goal;
-        let image = tokio::task::spawn_blocking(move || {
-            images::image_from_pb(goal.as_ref(), "start.goal", w, h)
-        })
-        .await
-        .map_err(blocking_failed)??;
+        let images = ctx.images.clone();
+        let image =
+            tokio::task::spawn_blocking(move || images.decode(goal.as_ref(), "start.goal", w, h))
+                .await
+                .map_err(blocking_failed)??;
         ctx.sessions.open_attached(Goal { image }, options)?
     } else {
         if start.goal.is_some() {
@@ -302,6 +304,7 @@ async fn serve_frame(
         .into());
     }
     let control = ctx.control.clone();
+    let images = ctx.images.clone();
     let (w, h) = (
         control.config.image_width as u32,
         control.config.image_height as u32,
@@ -311,7 +314,7 @@ async fn serve_frame(
     let (state, answer) = tokio::task::spawn_blocking(move || {
         let mut state = state;
         let answer = (|| {
-            let image = images::image_from_pb(image.as_ref(), "frame.image", w, h)?;
+            let image = images.decode(image.as_ref(), "frame.image", w, h)?;
             let z = control
                 .encode(&[&image])
                 .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;

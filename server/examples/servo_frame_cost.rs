@@ -33,13 +33,14 @@ fn main() -> anyhow::Result<()> {
                 data: vec![110; (fw * fh * 3) as usize],
             })),
         };
-        let goal = phytac_server::images::ImageLimits::default().decode(Some(&img), "g", w, h)?;
+        let images = phytac_server::images::ImageLimits::default();
+        let goal = images.decode(Some(&img), "g", w, h)?;
         let z_goal = model.encode(&[&goal])?.remove(0);
         let mut state = ServoState::new(&model, z_goal, &SessionOptions::default())?;
         let (mut t_img, mut t_enc, mut t_ctl) = (Vec::new(), Vec::new(), Vec::new());
         for step in 1..=2000u64 {
             let t0 = Instant::now();
-            let x = phytac_server::images::ImageLimits::default().decode(Some(&img), "f", w, h)?;
+            let x = images.decode(Some(&img), "f", w, h)?;
             let t1 = Instant::now();
             let z = if reference {
                 model.encode_reference(&[&x])?.remove(0)

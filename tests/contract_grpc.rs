@@ -5,7 +5,7 @@
 //! reach, and images the proto does not take. Each ends with a good call.
 
 use phytac_client::inproc::InProcessServer;
-use phytac_e2e::server_and_client;
+use phytac_e2e::{imprint_pixels as imprint, server_and_client};
 use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -26,21 +26,6 @@ fn encoded(bytes: Vec<u8>) -> Option<pb::Image> {
     Some(pb::Image {
         data: Some(Data::Encoded(bytes)),
     })
-}
-
-/// A 100 × 175 difference image: grey with a bright disc of `radius` px.
-fn imprint(radius: f64) -> Vec<u8> {
-    let (w, h) = (100usize, 175usize);
-    let mut d = vec![110u8; w * h * 3];
-    for y in 0..h {
-        for x in 0..w {
-            if (x as f64 - 50.0).powi(2) + (y as f64 - 88.0).powi(2) < radius * radius {
-                d[(y * w + x) * 3] = 170;
-                d[(y * w + x) * 3 + 2] = 70;
-            }
-        }
-    }
-    d
 }
 
 /// A cheap goal request: two DDIM steps of `samples` draws.

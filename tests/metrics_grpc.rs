@@ -4,7 +4,8 @@
 //! checked against the test's own tally.
 
 use phytac_client::inproc::InProcessServer;
-use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
+use phytac_e2e::imprint as image;
+use phytac_proto::v1::{self as pb, phytac_client::PhytacClient, servo_request::Msg};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -44,26 +45,6 @@ fn calls(text: &str, method: &str, code: &str) -> f64 {
         &format!("phytac_calls_total{{method=\"/phytac.v1.Phytac/{method}\",code=\"{code}\"}}"),
     )
     .unwrap_or(0.0)
-}
-
-fn image(radius: f64) -> Option<pb::Image> {
-    let (w, h) = (100usize, 175usize);
-    let mut d = vec![110u8; w * h * 3];
-    for y in 0..h {
-        for x in 0..w {
-            if (x as f64 - 50.0).powi(2) + (y as f64 - 88.0).powi(2) < radius * radius {
-                d[(y * w + x) * 3] = 170;
-            }
-        }
-    }
-    Some(pb::Image {
-        data: Some(Data::Raw(pb::RawImage {
-            width: w as u32,
-            height: h as u32,
-            channels: 3,
-            data: d,
-        })),
-    })
 }
 
 #[tokio::test]

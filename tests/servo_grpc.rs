@@ -11,36 +11,12 @@ use phytac_client::episode::{run_episode, EpisodeConfig, GoalSource};
 use phytac_client::inproc::InProcessServer;
 use phytac_client::sim::objects::library;
 use phytac_client::sim::trial::Scene;
-use phytac_e2e::server_and_client;
+use phytac_e2e::{imprint as frame_image, server_and_client};
 use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
 use rand::SeedableRng;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{transport::Channel, Code, Streaming};
-
-/// A 100×175 difference image: the sensor's grey with a disc of `level`
-/// (a flat press of growing depth brightens and widens the imprint).
-fn frame_image(radius: f64) -> Option<pb::Image> {
-    let (w, h) = (100usize, 175usize);
-    let mut d = vec![110u8; w * h * 3];
-    for y in 0..h {
-        for x in 0..w {
-            let r2 = (x as f64 - 50.0).powi(2) + (y as f64 - 88.0).powi(2);
-            if r2 < radius * radius {
-                d[(y * w + x) * 3] = 170;
-                d[(y * w + x) * 3 + 2] = 70;
-            }
-        }
-    }
-    Some(pb::Image {
-        data: Some(Data::Raw(pb::RawImage {
-            width: w as u32,
-            height: h as u32,
-            channels: 3,
-            data: d,
-        })),
-    })
-}
 
 fn start_with_goal() -> pb::ServoRequest {
     pb::ServoRequest {

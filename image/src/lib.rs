@@ -202,23 +202,10 @@ impl RgbImage {
     /// Width and height of a PNG or JPEG from its header, without decoding
     /// its pixels (a few hundred bytes read). Errors as [`Self::decode`].
     pub fn encoded_size(bytes: &[u8]) -> Result<(u32, u32), ImageError> {
-        if bytes.starts_with(PNG_SIGNATURE) {
-            let reader = png::Decoder::new(Cursor::new(bytes))
-                .read_info()
-                .map_err(|e| ImageError::Png(e.to_string()))?;
-            let info = reader.info();
-            return Ok((info.width, info.height));
-        }
-        if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
-            return Err(ImageError::UnknownFormat);
-        }
-        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
-        dec.read_info()
-            .map_err(|e| ImageError::Jpeg(e.to_string()))?;
-        let info = dec
-            .info()
-            .ok_or_else(|| ImageError::Jpeg("no header".into()))?;
-        Ok((u32::from(info.width), u32::from(info.height)))
+        Ok(match Header::read(bytes)? {
+            Header::Png { width, height, .. } => (width, height),
+            Header::Jpeg { info, .. } => (u32::from(info.width), u32::from(info.height)),
+        })
     }
 
     /// Decodes a PNG or a JPEG (by its signature) holding a colour image
@@ -231,32 +218,21 @@ impl RgbImage {
     /// format. Files read from a data set go through the lenient
     /// [`Self::from_png`] instead.
     pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Self, ImageError> {
-        if bytes.starts_with(PNG_SIGNATURE) {
-            let colour = png::Decoder::new(Cursor::new(bytes))
-                .read_info()
-                .map_err(|e| ImageError::Png(e.to_string()))?
-                .info()
-                .color_type;
-            if matches!(
-                colour,
-                png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha
-            ) {
-                return Err(ImageError::NotColour {
-                    format: "PNG",
-                    colour: format!("{colour:?}"),
-                });
+        let (mut dec, info) = match Header::read(bytes)? {
+            Header::Png { colour, .. } => {
+                if matches!(
+                    colour,
+                    png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha
+                ) {
+                    return Err(ImageError::NotColour {
+                        format: "PNG",
+                        colour: format!("{colour:?}"),
+                    });
+                }
+                return Self::from_png(bytes, max_pixels);
             }
-            return Self::from_png(bytes, max_pixels);
-        }
-        if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
-            return Err(ImageError::UnknownFormat);
-        }
-        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
-        dec.read_info()
-            .map_err(|e| ImageError::Jpeg(e.to_string()))?;
-        let info = dec
-            .info()
-            .ok_or_else(|| ImageError::Jpeg("no header".into()))?;
+            Header::Jpeg { decoder, info } => (decoder, info),
+        };
         if info.pixel_format != jpeg_decoder::PixelFormat::RGB24 {
             return Err(ImageError::NotColour {
                 format: "JPEG",
@@ -273,6 +249,52 @@ impl RgbImage {
         }
         let pixels = dec.decode().map_err(|e| ImageError::Jpeg(e.to_string()))?;
         RgbImage::new(width, height, pixels)
+    }
+}
+
+/// What a PNG's or JPEG's header says, read without decoding pixels.
+enum Header<'a> {
+    Png {
+        width: u32,
+        height: u32,
+        colour: png::ColorType,
+    },
+    Jpeg {
+        // Boxed: the decoder's state is a few kB, the PNG variant a few
+        // bytes.
+        decoder: Box<jpeg_decoder::Decoder<Cursor<&'a [u8]>>>,
+        info: jpeg_decoder::ImageInfo,
+    },
+}
+
+impl<'a> Header<'a> {
+    /// The format by its signature, then its header.
+    fn read(bytes: &'a [u8]) -> Result<Self, ImageError> {
+        if bytes.starts_with(PNG_SIGNATURE) {
+            let reader = png::Decoder::new(Cursor::new(bytes))
+                .read_info()
+                .map_err(|e| ImageError::Png(e.to_string()))?;
+            let info = reader.info();
+            return Ok(Header::Png {
+                width: info.width,
+                height: info.height,
+                colour: info.color_type,
+            });
+        }
+        if !bytes.starts_with(&[0xff, 0xd8, 0xff]) {
+            return Err(ImageError::UnknownFormat);
+        }
+        let mut decoder = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+        decoder
+            .read_info()
+            .map_err(|e| ImageError::Jpeg(e.to_string()))?;
+        let info = decoder
+            .info()
+            .ok_or_else(|| ImageError::Jpeg("no header".into()))?;
+        Ok(Header::Jpeg {
+            decoder: Box::new(decoder),
+            info,
+        })
     }
 }
 

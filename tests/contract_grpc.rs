@@ -445,3 +445,42 @@ async fn past_the_call_limit_calls_are_shed_and_health_still_answers() -> anyhow
         .is_ok());
     server.shutdown().await
 }
+
+/// A goal whose expected answer, behind the work queued ahead of it, comes
+/// after the call's deadline is refused at once with RESOURCE_EXHAUSTED,
+/// not failed at the deadline; one with time enough is served.
+#[tokio::test]
+async fn goals_that_would_miss_their_deadline_are_shed_at_once() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    // Times the batcher's row-steps.
+    client.predict_tactile_goal(goal_request(16)).await?;
+    let mut ahead = Vec::new();
+    for _ in 0..4 {
+        let mut c = client.clone();
+        ahead.push(tokio::spawn(async move {
+            c.predict_tactile_goal(goal_request(16)).await
+        }));
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    let mut hurried = tonic::Request::new(goal_request(16));
+    hurried.set_timeout(std::time::Duration::from_millis(300));
+    let t0 = std::time::Instant::now();
+    let refused = client.predict_tactile_goal(hurried).await;
+    let took = t0.elapsed();
+    assert_refused(
+        refused,
+        Code::ResourceExhausted,
+        "goal queue: this goal would be ready in about",
+    );
+    assert!(
+        took < std::time::Duration::from_millis(250),
+        "refused after {took:?}, not at once"
+    );
+    let mut patient = tonic::Request::new(goal_request(1));
+    patient.set_timeout(std::time::Duration::from_secs(30));
+    assert!(client.predict_tactile_goal(patient).await.is_ok());
+    for call in ahead {
+        assert!(call.await?.is_ok(), "the queued goals are answered");
+    }
+    server.shutdown().await
+}

@@ -218,6 +218,30 @@ impl RgbImage {
     /// format. Files read from a data set go through the lenient
     /// [`Self::from_png`] instead.
     pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Self, ImageError> {
+        Self::decode_at_least(bytes, max_pixels, None)
+    }
+
+    /// [`Self::decode`] for an image that will be shrunk to `width ×
+    /// height`: a JPEG is decoded by the scaled inverse DCT at the smallest
+    /// of 1/8, 1/4, 1/2 and 1 that still covers that size on both axes
+    /// (each 8 × 8 block reduced to 1, 2 or 4 pixels square, its
+    /// coefficients' low frequencies: an area average), which skips most
+    /// of the decoding work. A PNG is decoded whole. The result is at
+    /// least `width × height` unless the image is smaller.
+    pub fn decode_for(
+        bytes: &[u8],
+        max_pixels: u64,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, ImageError> {
+        Self::decode_at_least(bytes, max_pixels, Some((width, height)))
+    }
+
+    fn decode_at_least(
+        bytes: &[u8],
+        max_pixels: u64,
+        target: Option<(u32, u32)>,
+    ) -> Result<Self, ImageError> {
         let (mut dec, info) = match Header::read(bytes)? {
             Header::Png { colour, .. } => {
                 if matches!(
@@ -247,8 +271,25 @@ impl RgbImage {
                 limit: max_pixels,
             });
         }
+        let (mut out_w, mut out_h) = (width, height);
+        if let Some((tw, th)) = target {
+            // The decoder picks the smallest scale at which *either* axis
+            // reaches the request; asking for exactly the scaled size of
+            // the smallest scale that covers both keeps both covered.
+            let scaled = |len: u32, num: u32| (len * num).div_ceil(8);
+            if let Some(num) = [1u32, 2, 4]
+                .into_iter()
+                .find(|&n| scaled(width, n) >= tw && scaled(height, n) >= th)
+            {
+                let (w, h) = (scaled(width, num), scaled(height, num));
+                let (sw, sh) = dec
+                    .scale(w as u16, h as u16)
+                    .map_err(|e| ImageError::Jpeg(e.to_string()))?;
+                (out_w, out_h) = (u32::from(sw), u32::from(sh));
+            }
+        }
         let pixels = dec.decode().map_err(|e| ImageError::Jpeg(e.to_string()))?;
-        RgbImage::new(width, height, pixels)
+        RgbImage::new(out_w, out_h, pixels)
     }
 }
 
@@ -524,5 +565,50 @@ mod tests {
         assert!(err.to_string().starts_with("JPEG decode failed"), "{err}");
         let err = RgbImage::decode(b"GIF89a....", 1 << 20).expect_err("unknown");
         assert!(matches!(err, ImageError::UnknownFormat), "{err}");
+    }
+
+    /// A JPEG decoded for a small target by the scaled IDCT covers the
+    /// target on both axes and, shrunk to it, matches the whole decode
+    /// shrunk the same way within a few levels.
+    #[test]
+    fn a_jpeg_decoded_for_a_small_target_matches_the_whole_decode() {
+        let (w, h) = (400u32, 700u32);
+        let data: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = ((i % w) as f64, (i / w) as f64);
+                let r = ((x - 200.0).powi(2) + (y - 350.0).powi(2)).sqrt();
+                let v = 110.0 + 60.0 * (-r * r / 9000.0).exp();
+                [v as u8, (220.0 - v) as u8, (v * 0.5) as u8]
+            })
+            .collect();
+        let jpeg = jpeg_of(jpeg_encoder::ColorType::Rgb, w as u16, h as u16, &data);
+        for (tw, th) in [(32, 56), (100, 175), (60, 60), (400, 700)] {
+            let small = RgbImage::decode_for(&jpeg, 1 << 20, tw, th).expect("scaled");
+            assert!(
+                small.width >= tw && small.height >= th,
+                "{}x{} for {tw}x{th}",
+                small.width,
+                small.height
+            );
+            let whole = RgbImage::decode(&jpeg, 1 << 20).expect("whole");
+            let (a, b) = (
+                small.resize(tw, th).expect("resize"),
+                whole.resize(tw, th).expect("resize"),
+            );
+            let diffs: Vec<i32> = a
+                .data
+                .iter()
+                .zip(&b.data)
+                .map(|(x, y)| (i32::from(*x) - i32::from(*y)).abs())
+                .collect();
+            let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+            assert!(
+                mean < 1.0 && diffs.iter().all(|&d| d <= 6),
+                "{tw}x{th}: mean {mean}, max {:?}",
+                diffs.iter().max()
+            );
+        }
+        let scaled = RgbImage::decode_for(&jpeg, 1 << 20, 32, 56).expect("scaled");
+        assert_eq!((scaled.width, scaled.height), (50, 88), "1/8 of 400 × 700");
     }
 }

@@ -107,7 +107,11 @@ where
 /// digits and a unit, H M S m u n); `None` when absent or malformed, as
 /// tonic treats it.
 pub fn parse_grpc_timeout(value: Option<&http::HeaderValue>) -> Option<Duration> {
-    let text = value?.to_str().ok()?;
+    parse_grpc_timeout_str(value?.to_str().ok()?)
+}
+
+/// [`parse_grpc_timeout`] of the header's text.
+pub fn parse_grpc_timeout_str(text: &str) -> Option<Duration> {
     if text.len() < 2 || text.len() > 9 {
         return None;
     }

@@ -117,7 +117,8 @@ impl ImageLimits {
                     .map_err(|e| bad(e.to_string()))?
             }
             pb::image::Data::Encoded(bytes) => {
-                RgbImage::decode(bytes, self.max_pixels).map_err(|e| bad(e.to_string()))?
+                RgbImage::decode_for(bytes, self.max_pixels, width, height)
+                    .map_err(|e| bad(e.to_string()))?
             }
         };
         decoded

@@ -129,7 +129,9 @@ impl From<SessionError> for Status {
 impl From<GoalError> for Status {
     fn from(e: GoalError) -> Self {
         match e {
-            GoalError::QueueFull(_) => Status::resource_exhausted(e.to_string()),
+            GoalError::QueueFull(_) | GoalError::WouldMissDeadline { .. } => {
+                Status::resource_exhausted(e.to_string())
+            }
             GoalError::Stopped => Status::unavailable(e.to_string()),
             GoalError::Failed(_) => Status::internal(e.to_string()),
         }
@@ -197,6 +199,14 @@ impl Phytac for PhytacService {
             ));
         };
         let arrival = goal.arrival();
+        let started = std::time::Instant::now();
+        // The caller's deadline, for the batcher's admission (the server's
+        // own timeout is the deadline layer's).
+        let deadline = request
+            .metadata()
+            .get("grpc-timeout")
+            .and_then(|v| v.to_str().ok())
+            .and_then(crate::deadline::parse_grpc_timeout_str);
         let call = CallSession::of(&request).cloned();
         let req = request.into_inner();
         let (w, h) = {
@@ -209,7 +219,14 @@ impl Phytac for PhytacService {
             tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits, &images))
                 .await
                 .map_err(|e| Status::internal(format!("decoding task failed: {e}")))??;
-        let out = goal.predict(arrival, checked.input, checked.steps).await?;
+        let out = goal
+            .predict(
+                arrival,
+                checked.input,
+                checked.steps,
+                deadline.map(|d| d.saturating_sub(started.elapsed())),
+            )
+            .await?;
         let shape = goal.model().config.latent_shape();
         let session_id = match checked.session {
             Some(options) => self.sessions.open(

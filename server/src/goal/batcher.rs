@@ -18,7 +18,7 @@
 //! another step count wait for the next batch.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -57,6 +57,57 @@ pub enum GoalError {
     /// the caller's input: inputs are checked before they are queued).
     #[error("goal prediction failed: {0}")]
     Failed(String),
+    /// The work queued ahead would end the call's deadline before its
+    /// goal: refused at once instead of failing at the deadline.
+    #[error("goal queue: this goal would be ready in about {expected_ms:.0} ms, past the call's deadline in {deadline_ms:.0} ms; retry later or with a longer deadline")]
+    WouldMissDeadline {
+        /// Expected time to the answer, ms.
+        expected_ms: f64,
+        /// Time left to the call's deadline, ms.
+        deadline_ms: f64,
+    },
+}
+
+/// What the batcher has to do, in U-Net row-steps (draws × DDIM steps),
+/// and what one row-step has cost: the expected wait of a new request.
+#[derive(Debug, Default)]
+struct Backlog {
+    /// Row-steps of accepted requests not yet running.
+    waiting: AtomicU64,
+    /// Row-steps of the running batch.
+    running: AtomicU64,
+    /// Seconds per row-step, a moving average over batches (f64 bits; 0
+    /// until the first batch).
+    seconds_per_unit: AtomicU64,
+}
+
+impl Backlog {
+    fn cost(&self) -> f64 {
+        f64::from_bits(self.seconds_per_unit.load(Ordering::Relaxed))
+    }
+
+    /// Seconds until a request of `units` would be answered, as things
+    /// stand. 0 before the first batch has been timed.
+    fn expected_s(&self, units: u64) -> f64 {
+        let ahead = self.waiting.load(Ordering::Relaxed) + self.running.load(Ordering::Relaxed);
+        (ahead + units) as f64 * self.cost()
+    }
+
+    /// A batch of `units` took `elapsed`.
+    fn record(&self, units: u64, elapsed: Duration) {
+        if units == 0 {
+            return;
+        }
+        let sample = elapsed.as_secs_f64() / units as f64;
+        let old = self.cost();
+        let new = if old == 0.0 {
+            sample
+        } else {
+            0.7 * old + 0.3 * sample
+        };
+        self.seconds_per_unit
+            .store(new.to_bits(), Ordering::Relaxed);
+    }
 }
 
 struct Job {
@@ -71,6 +122,11 @@ impl Job {
     /// U-Net rows the job takes in a batch.
     fn rows(&self) -> usize {
         self.input.draws()
+    }
+
+    /// U-Net row-steps the job costs.
+    fn units(&self) -> u64 {
+        (self.rows() * self.steps.max(1)) as u64
     }
 }
 
@@ -97,6 +153,7 @@ pub struct GoalBatcher {
     queue: usize,
     arrivals: Arc<AtomicUsize>,
     metrics: Arc<Metrics>,
+    backlog: Arc<Backlog>,
 }
 
 impl GoalBatcher {
@@ -106,12 +163,14 @@ impl GoalBatcher {
         let model = Arc::new(model);
         let (tx, rx) = mpsc::channel(cfg.queue.max(1));
         let arrivals = Arc::new(AtomicUsize::new(0));
+        let backlog = Arc::new(Backlog::default());
         tokio::spawn(run_batcher(
             model.clone(),
             rx,
             cfg,
             arrivals.clone(),
             metrics.clone(),
+            backlog.clone(),
         ));
         Self {
             model,
@@ -119,6 +178,7 @@ impl GoalBatcher {
             queue: cfg.queue,
             arrivals,
             metrics,
+            backlog,
         }
     }
 
@@ -134,25 +194,40 @@ impl GoalBatcher {
         &self.model
     }
 
-    /// Queues one request, counted since `arrival`, and waits for its goal.
+    /// Queues one request, counted since `arrival`, and waits for its
+    /// goal. With `deadline` (the time the call has left), a request whose
+    /// expected answer comes later, by the work queued ahead of it and
+    /// what the last batches cost, is refused at once
+    /// ([`GoalError::WouldMissDeadline`]).
     pub async fn predict(
         &self,
         arrival: Arrival,
         input: GoalInput,
         steps: usize,
+        deadline: Option<Duration>,
     ) -> Result<GoalOutput, GoalError> {
         let (reply, rx) = oneshot::channel();
-        self.tx
-            .try_send(Job {
-                input,
-                steps,
-                reply,
-                arrival: Some(arrival),
-            })
-            .map_err(|e| match e {
-                mpsc::error::TrySendError::Full(_) => GoalError::QueueFull(self.queue),
-                mpsc::error::TrySendError::Closed(_) => GoalError::Stopped,
-            })?;
+        let job = Job {
+            input,
+            steps,
+            reply,
+            arrival: Some(arrival),
+        };
+        let units = job.units();
+        if let Some(deadline) = deadline {
+            let expected = self.backlog.expected_s(units);
+            if expected > deadline.as_secs_f64() {
+                return Err(GoalError::WouldMissDeadline {
+                    expected_ms: expected * 1e3,
+                    deadline_ms: deadline.as_secs_f64() * 1e3,
+                });
+            }
+        }
+        self.tx.try_send(job).map_err(|e| match e {
+            mpsc::error::TrySendError::Full(_) => GoalError::QueueFull(self.queue),
+            mpsc::error::TrySendError::Closed(_) => GoalError::Stopped,
+        })?;
+        self.backlog.waiting.fetch_add(units, Ordering::Relaxed);
         self.metrics.goal_queue_add(1);
         rx.await.map_err(|_| GoalError::Stopped)?
     }
@@ -223,6 +298,7 @@ async fn run_batcher(
     cfg: BatchConfig,
     arrivals: Arc<AtomicUsize>,
     metrics: Arc<Metrics>,
+    backlog: Arc<Backlog>,
 ) {
     let mut pending: VecDeque<Job> = VecDeque::new();
     loop {
@@ -236,6 +312,8 @@ async fn run_batcher(
         let steps = first.steps;
         let mut batch = gather(first, &mut rx, &mut pending, &cfg, &arrivals).await;
         metrics.goal_queue_add(-(batch.len() as i64));
+        let units: u64 = batch.iter().map(Job::units).sum();
+        backlog.waiting.fetch_sub(units, Ordering::Relaxed);
         // Callers that gave up (deadline, disconnect) cost nothing.
         batch.retain(|j| !j.reply.is_closed());
         if batch.is_empty() {
@@ -246,7 +324,13 @@ async fn run_batcher(
         let size = inputs.len();
         let t0 = std::time::Instant::now();
         let rows: usize = batch.iter().map(Job::rows).sum();
+        let running: u64 = batch.iter().map(Job::units).sum();
+        backlog.running.store(running, Ordering::Relaxed);
         let result = tokio::task::spawn_blocking(move || m.predict(&inputs, steps)).await;
+        backlog.running.store(0, Ordering::Relaxed);
+        if matches!(result, Ok(Ok(_))) {
+            backlog.record(running, t0.elapsed());
+        }
         metrics.record_goal_batch(rows, t0.elapsed());
         tracing::debug!(
             size,
@@ -543,9 +627,9 @@ mod tests {
         let mut arrivals = arrivals.into_iter();
         let mut next = || arrivals.next().expect("three arrivals");
         let (good_a, bad, good_b) = tokio::join!(
-            batcher.predict(next(), input(50.0, 1), 1),
-            batcher.predict(next(), input(0.0, 2), 1),
-            batcher.predict(next(), input(80.0, 3), 1),
+            batcher.predict(next(), input(50.0, 1), 1, None),
+            batcher.predict(next(), input(0.0, 2), 1, None),
+            batcher.predict(next(), input(80.0, 3), 1, None),
         );
         assert!(good_a.is_ok(), "{:?}", good_a.err());
         assert!(good_b.is_ok(), "{:?}", good_b.err());

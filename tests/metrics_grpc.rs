@@ -32,6 +32,17 @@ async fn scrape(addr: std::net::SocketAddr) -> anyhow::Result<(String, String)> 
     Ok((content_type, body.to_string()))
 }
 
+/// A default server with its metrics on a loopback port, and that port.
+async fn server_with_metrics() -> anyhow::Result<(InProcessServer, std::net::SocketAddr)> {
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.metrics_listen = Some(([127, 0, 0, 1], 0).into());
+    let server = InProcessServer::start(config).await?;
+    let metrics = server
+        .metrics_addr()
+        .ok_or_else(|| anyhow::anyhow!("no metrics address"))?;
+    Ok((server, metrics))
+}
+
 /// The value of the series `name{labels}` (labels as written, in order).
 fn sample(text: &str, series: &str) -> Option<f64> {
     text.lines()
@@ -49,12 +60,7 @@ fn calls(text: &str, method: &str, code: &str) -> f64 {
 
 #[tokio::test]
 async fn metrics_count_what_the_clients_did() -> anyhow::Result<()> {
-    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
-    config.metrics_listen = Some(([127, 0, 0, 1], 0).into());
-    let server = InProcessServer::start(config).await?;
-    let metrics = server
-        .metrics_addr()
-        .ok_or_else(|| anyhow::anyhow!("no metrics address"))?;
+    let (server, metrics) = server_with_metrics().await?;
     let mut client = PhytacClient::connect(server.url()).await?;
 
     let good_rank = phytac_client::rank::mesh_request(
@@ -194,12 +200,7 @@ async fn metrics_count_what_the_clients_did() -> anyhow::Result<()> {
 #[tokio::test]
 async fn metrics_scraped_during_a_load_run_agree_with_its_report() -> anyhow::Result<()> {
     use phytac_client::load::{self, Encoding, FrameSource, LoadConfig};
-    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
-    config.metrics_listen = Some(([127, 0, 0, 1], 0).into());
-    let server = InProcessServer::start(config).await?;
-    let metrics = server
-        .metrics_addr()
-        .ok_or_else(|| anyhow::anyhow!("no metrics address"))?;
+    let (server, metrics) = server_with_metrics().await?;
     let channel = tonic::transport::Channel::from_shared(server.url())?
         .connect()
         .await?;

@@ -23,9 +23,8 @@ use tower::{Layer, Service};
 /// DEADLINE_EXCEEDED: tonic's transport starts its own timer for the same
 /// header (CANCELLED) a moment before this layer's, tokio's timer rounds
 /// both up to the next millisecond, and the answer still has to reach a
-/// caller whose own timer started before the request left it. With 2 ms,
-/// answers sent 13 ms into a 15 ms call reached a loopback client at 14–15
-/// ms on a busy 2-core machine, some after its timer.
+/// caller whose own timer started before the request left it (2 ms was
+/// measured too little on a busy machine: docs/experiments.md, stop 36).
 pub const CLIENT_DEADLINE_MARGIN: Duration = Duration::from_millis(5);
 
 /// Wraps a service with call deadlines; see the module docs.

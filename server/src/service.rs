@@ -35,6 +35,8 @@ pub struct PhytacService {
     metrics: Arc<Metrics>,
     resume_key: Option<ResumeKey>,
     images: ImageLimits,
+    /// The control weights' identity that resume tokens bind, hashed once.
+    control_weights_id: Arc<str>,
 }
 
 impl Default for PhytacService {
@@ -58,6 +60,12 @@ impl PhytacService {
         sessions: Arc<SessionStore>,
         limits: GoalLimits,
     ) -> Self {
+        let control_weights_id = Arc::from(
+            control
+                .as_deref()
+                .map(|c| crate::servo::resume::weights_id(&c.files))
+                .unwrap_or_default(),
+        );
         let max_samples = limits.max_samples.max(1);
         let max_steps = limits.max_steps.clamp(1, 1000);
         Self {
@@ -74,6 +82,7 @@ impl PhytacService {
             metrics: Arc::new(Metrics::new()),
             resume_key: None,
             images: ImageLimits::default(),
+            control_weights_id,
         }
     }
 
@@ -263,7 +272,7 @@ impl Phytac for PhytacService {
             ));
         };
         let ctx = ServoContext {
-            weights_id: Arc::from(crate::servo::resume::weights_id(&control.files)),
+            weights_id: self.control_weights_id.clone(),
             control,
             sessions: self.sessions.clone(),
             metrics: self.metrics.clone(),

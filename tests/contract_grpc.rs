@@ -192,30 +192,41 @@ async fn an_over_size_servo_frame_is_resource_exhausted_and_the_session_goes_on(
     server.shutdown().await
 }
 
-/// One unary gRPC call over plain HTTP/2 with a `grpc-timeout` header
-/// and no timer of the client's own (tonic's client keeps one, which under
-/// load can fire before the server's answer arrives and report CANCELLED
-/// on the client's side): the gRPC status and message the server sent.
-async fn unary_with_deadline(
+/// One gRPC call over plain HTTP/2 with a `grpc-timeout` header and no
+/// timer of the client's own (tonic's client keeps one, which under load
+/// can fire before the server's answer arrives and report CANCELLED on the
+/// client's side): the gRPC status and message the server sent. With
+/// `message` (encoded) the request body is that one message; without, the request
+/// stream stays open and sends nothing.
+async fn call_with_deadline(
     addr: std::net::SocketAddr,
     path: &str,
-    message: &impl prost::Message,
+    message: Option<Vec<u8>>,
     grpc_timeout: &str,
 ) -> anyhow::Result<(i32, String)> {
-    use http_body_util::BodyExt;
-    let encoded = message.encode_to_vec();
-    let mut frame = Vec::with_capacity(5 + encoded.len());
-    frame.push(0);
-    frame.extend_from_slice(&u32::try_from(encoded.len())?.to_be_bytes());
-    frame.extend_from_slice(&encoded);
+    use http_body_util::{combinators::BoxBody, BodyExt};
+    type Body = BoxBody<bytes::Bytes, std::convert::Infallible>;
+    let body: Body = match message {
+        Some(encoded) => {
+            let mut frame = Vec::with_capacity(5 + encoded.len());
+            frame.push(0);
+            frame.extend_from_slice(&u32::try_from(encoded.len())?.to_be_bytes());
+            frame.extend_from_slice(&encoded);
+            http_body_util::Full::new(bytes::Bytes::from(frame)).boxed()
+        }
+        None => http_body_util::StreamBody::new(tokio_stream::pending::<
+            Result<http_body::Frame<bytes::Bytes>, std::convert::Infallible>,
+        >())
+        .boxed(),
+    };
     let client = hyper_util::client::legacy::Client::builder(hyper_util::rt::TokioExecutor::new())
         .http2_only(true)
-        .build_http::<http_body_util::Full<bytes::Bytes>>();
+        .build_http::<Body>();
     let request = tonic::codegen::http::Request::post(format!("http://{addr}{path}"))
         .header("content-type", "application/grpc")
         .header("te", "trailers")
         .header("grpc-timeout", grpc_timeout)
-        .body(http_body_util::Full::new(bytes::Bytes::from(frame)))?;
+        .body(body)?;
     let response = client.request(request).await?;
     let status_of = |h: &tonic::codegen::http::HeaderMap| {
         tonic::Status::from_header_map(h).map(|s| (s.code() as i32, s.message().to_string()))
@@ -232,24 +243,38 @@ async fn unary_with_deadline(
 
 /// Class 4: a call whose deadline passes is DEADLINE_EXCEEDED, every
 /// time, whether the caller's deadline or the server's own timeout runs
-/// out first (never CANCELLED, which means the caller gave up).
+/// out first (never CANCELLED, which means the caller gave up). A goal the
+/// server foresees missing its deadline may be refused before it instead
+/// (RESOURCE_EXHAUSTED), never CANCELLED either.
 #[tokio::test]
 async fn expired_calls_are_deadline_exceeded_whoever_set_the_deadline() -> anyhow::Result<()> {
     let (server, mut client) = server_and_client().await?;
     for _ in 0..10 {
+        // A ServoStep stream that never sends its ServoStart: nothing
+        // foresees its end, the deadline ends it.
+        let (code, message) =
+            call_with_deadline(server.addr(), "/phytac.v1.Phytac/ServoStep", None, "50m").await?;
+        assert_eq!(Code::from_i32(code), Code::DeadlineExceeded, "{message}");
+        assert!(
+            message.starts_with("/phytac.v1.Phytac/ServoStep: the call's deadline of 45 ms"),
+            "{message}"
+        );
+    }
+    for _ in 0..10 {
         // Sixteen draws take several times 50 ms.
-        let (code, message) = unary_with_deadline(
+        let (code, message) = call_with_deadline(
             server.addr(),
             "/phytac.v1.Phytac/PredictTactileGoal",
-            &goal_request(16),
+            Some(prost::Message::encode_to_vec(&goal_request(16))),
             "50m",
         )
         .await?;
-        assert_eq!(Code::from_i32(code), Code::DeadlineExceeded, "{message}");
         assert!(
-            message
-                .starts_with("/phytac.v1.Phytac/PredictTactileGoal: the call's deadline of 45 ms"),
-            "{message}"
+            matches!(
+                Code::from_i32(code),
+                Code::DeadlineExceeded | Code::ResourceExhausted
+            ),
+            "{code}: {message}"
         );
     }
     let answered = client.predict_tactile_goal(goal_request(1)).await?;

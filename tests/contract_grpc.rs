@@ -261,7 +261,7 @@ async fn expired_calls_are_deadline_exceeded_whoever_set_the_deadline() -> anyho
         );
     }
     for _ in 0..10 {
-        // Sixteen draws take several times 50 ms.
+        // Sixteen draws take far longer than 50 ms (docs/benchmarks.md).
         let (code, message) = call_with_deadline(
             server.addr(),
             "/phytac.v1.Phytac/PredictTactileGoal",

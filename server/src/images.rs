@@ -15,8 +15,9 @@ use tonic::Status;
 pub const MAX_IMAGE_PIXELS: u64 = 2048 * 1024;
 
 /// Default budget of pixels being decoded at once across all calls
-/// (`--decode-pixel-budget`): 32 Mpx, about 320 MB at the decoders' peak
-/// of some 10 bytes a pixel, 115 native frames.
+/// (`--decode-pixel-budget`): 32 Mpx, 115 native 400 × 700 frames; the
+/// decoders hold several bytes a pixel at their peak, so this bounds
+/// decoding memory to a few hundred MB, well inside a 2 GiB pod.
 pub const DECODE_PIXEL_BUDGET: u64 = 32 * 1024 * 1024;
 
 /// What images may cost: a cap per image and a budget of pixels being

@@ -97,7 +97,7 @@ pub struct Command {
 }
 
 /// A session's controller state. O(n³) per frame for the Riccati solve
-/// (n = latent size, about 10 µs at n = 8). Serializable whole, for a
+/// (n = latent size; docs/benchmarks.md has its time). Serializable whole, for a
 /// session's resume token.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Controller {

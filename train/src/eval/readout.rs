@@ -91,7 +91,7 @@ fn query_pairs(
 /// [`GoalReadout`] overall and per category, for the query of each test
 /// trajectory that `query` names, predicting with `steps` DDIM steps,
 /// `samples` draws per goal and seed = pair index. Cost: one goal per test
-/// trajectory (about 0.1 s each on two cores at the defaults), four E_p
+/// trajectory (a goal's time: docs/benchmarks.md), four E_p
 /// passes, and for [`ReadoutQuery::ForceFraction`] one E_p pass over every
 /// closing frame.
 pub fn goal_readout(

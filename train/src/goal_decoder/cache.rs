@@ -174,8 +174,7 @@ fn shuffle(v: &mut [usize], rng: &mut ChaCha8Rng) {
 /// them (`steps` DDIM steps, the mean of `samples` draws, each pair
 /// seeded by its index), beside the true goals' and first contacts'
 /// latents. Cost: one [`PhyLdm::predict`] per pair, in batches of
-/// `batch` U-Net rows; at the defaults (16 draws, 2 steps) about 90 ms a
-/// pair on two cores.
+/// `batch` U-Net rows (a goal's time at the defaults: docs/benchmarks.md).
 pub fn predict_goals(
     model: &PhyLdm,
     set: &TensorSet,

@@ -133,6 +133,7 @@ impl Stream {
             step,
             image,
             feedback_mm: 40.0,
+            ..Default::default()
         };
         self.tx
             .send(pb::ServoRequest {

@@ -118,6 +118,7 @@ async fn metrics_count_what_the_clients_did() -> anyhow::Result<()> {
                 step,
                 image: image(5.0 + step as f64),
                 feedback_mm: 40.0,
+                ..Default::default()
             })),
         })
         .await?;

@@ -42,6 +42,7 @@ fn frame(step: u64, image: Option<pb::Image>, feedback_mm: f64) -> pb::ServoRequ
             step,
             image,
             feedback_mm,
+            ..Default::default()
         })),
     }
 }
@@ -482,6 +483,71 @@ async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() ->
         Code::InvalidArgument,
         "start.options.max_step_mm",
     );
+    let lift_options: Vec<(pb::ServoOptions, &str)> = vec![
+        (
+            pb::ServoOptions {
+                lift_policy: 7,
+                ..Default::default()
+            },
+            "start.options.lift_policy",
+        ),
+        (
+            pb::ServoOptions {
+                lift_margin: Some(1.5),
+                ..Default::default()
+            },
+            "start.options.lift_margin",
+        ),
+        (
+            pb::ServoOptions {
+                tighten_ratio: Some(0.0),
+                ..Default::default()
+            },
+            "start.options.tighten_ratio",
+        ),
+        (
+            pb::ServoOptions {
+                max_force_ratio: Some(1.5),
+                max_lift_force_ratio: Some(1.2),
+                ..Default::default()
+            },
+            "start.options.max_lift_force_ratio",
+        ),
+        (
+            pb::ServoOptions {
+                max_tightenings: Some(21),
+                ..Default::default()
+            },
+            "start.options.max_tightenings",
+        ),
+        (
+            pb::ServoOptions {
+                pad: Some(pb::PadGeometry {
+                    width_mm: 20.0,
+                    height_mm: f64::NAN,
+                }),
+                ..Default::default()
+            },
+            "start.options.pad.height_mm",
+        ),
+    ];
+    for (options, needle) in lift_options {
+        expect_open(
+            open(
+                &mut client,
+                pb::ServoRequest {
+                    msg: Some(Msg::Start(pb::ServoStart {
+                        goal: frame_image(20.0),
+                        options: Some(options),
+                        ..Default::default()
+                    })),
+                },
+            )
+            .await,
+            Code::InvalidArgument,
+            needle,
+        );
+    }
 
     // Bad frames: each ends its stream; the session then continues.
     let mut s = open(&mut client, start_with_goal()).await?;
@@ -629,6 +695,205 @@ async fn the_demo_writes_its_frames_goal_and_plot() -> anyhow::Result<()> {
     assert_eq!((r.images[1].width, r.images[1].height), (32, 56));
     assert_eq!((r.images[0].width, r.images[0].height), (100, 175));
     let _ = std::fs::remove_dir_all(&out);
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+/// A 100 × 175 frame with a disc imprint of radius 25 px moved `up_px`
+/// toward the fingertip (up the image): the lift's shear, as the pad sees
+/// it.
+fn moved_imprint(up_px: f64) -> Option<pb::Image> {
+    let (w, h) = (100usize, 175usize);
+    let mut d = vec![110u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let r = (x as f64 - 50.0).hypot(y as f64 - (88.0 - up_px));
+            // A soft rim, so that a sub-pixel move shows.
+            let v = (25.0 - r).clamp(0.0, 2.0) / 2.0;
+            d[(y * w + x) * 3] = (110.0 + 60.0 * v) as u8;
+            d[(y * w + x) * 3 + 2] = (110.0 - 40.0 * v) as u8;
+        }
+    }
+    Some(pb::Image {
+        data: Some(Data::Raw(pb::RawImage {
+            width: w as u32,
+            height: h as u32,
+            channels: 3,
+            data: d,
+        })),
+    })
+}
+
+fn lift_frame(step: u64, up_px: f64, accel: f64, phase: pb::GraspPhase) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Frame(pb::TactileFrame {
+            step,
+            image: moved_imprint(up_px),
+            feedback_mm: 40.0,
+            phase: phase as i32,
+            accel_mps2: accel,
+        })),
+    }
+}
+
+fn start_lift_session(policy: pb::LiftPolicy, lift_margin: Option<f64>) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Start(pb::ServoStart {
+            goal: moved_imprint(0.0),
+            options: Some(pb::ServoOptions {
+                lift_policy: policy as i32,
+                lift_margin,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })),
+    }
+}
+
+/// Streams the goal's own frame after step `last` until HOLD; returns the
+/// last step sent.
+async fn hold(s: &mut Stream, last: u64) -> anyhow::Result<u64> {
+    let mut step = last;
+    loop {
+        step += 1;
+        anyhow::ensure!(step < last + 20, "no HOLD");
+        let c = s
+            .send(lift_frame(step, 0.0, 0.0, pb::GraspPhase::Closing))
+            .await?;
+        if c.mode() == pb::ServoMode::Hold {
+            return Ok(step);
+        }
+    }
+}
+
+#[tokio::test]
+async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow::Result<()> {
+    use pb::GraspPhase::{Closing, Lifting};
+    let (server, mut client) = server_and_client().await?;
+    let expect = |r: Result<pb::ServoCommand, tonic::Status>, needle: &str| {
+        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
+        assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
+        assert!(e.message().contains(needle), "{needle}: {}", e.message());
+    };
+    // No anticipatory margin: the detector alone.
+    let mut s = open(
+        &mut client,
+        start_lift_session(pb::LiftPolicy::SlipAware, Some(0.0)),
+    )
+    .await?;
+    let first = s.send(lift_frame(1, 0.0, 0.0, Closing)).await?;
+    let id = first.session_id.clone();
+    // Bad lift input before HOLD: each ends the stream, the session goes on.
+    let bad: Vec<(pb::ServoRequest, &str)> = vec![
+        (
+            lift_frame(2, 0.0, 0.0, Lifting),
+            "frame.phase: LIFTING before",
+        ),
+        (lift_frame(2, 0.0, f64::NAN, Closing), "frame.accel_mps2"),
+        (lift_frame(2, 0.0, 1e9, Closing), "frame.accel_mps2"),
+        (
+            pb::ServoRequest {
+                msg: Some(Msg::Frame(pb::TactileFrame {
+                    step: 2,
+                    image: moved_imprint(0.0),
+                    feedback_mm: 40.0,
+                    phase: 9,
+                    accel_mps2: 0.0,
+                })),
+            },
+            "frame.phase: unknown value 9",
+        ),
+    ];
+    for (msg, needle) in bad {
+        expect(s.send(msg).await, needle);
+        s = open(&mut client, start_session(&id)).await?;
+    }
+    // The frame is the goal: D ≈ 0, HOLD after τ = 5 frames.
+    let mut step = hold(&mut s, 1).await?;
+    // The lift: the imprint moves with the load, elastically (0.2 px per
+    // m/s² of g + a), then slides 3 px a frame at a constant load.
+    let accels = [0.5, 1.0, 1.5, 2.0, 2.0, 2.0, 2.0];
+    let mut up = 0.0;
+    let mut answers = Vec::new();
+    for (k, &a) in accels.iter().enumerate() {
+        up = 0.2 * (9.81 + a) + if k >= 4 { 3.0 * (k - 3) as f64 } else { 0.0 };
+        step += 1;
+        answers.push(s.send(lift_frame(step, up, a, Lifting)).await?);
+    }
+    for c in &answers[..4] {
+        assert_eq!(c.mode(), pb::ServoMode::Hold, "elastic: {c:?}");
+        assert_eq!(c.delta_u_mm, 0.0);
+    }
+    let slip = answers[2].slip.as_ref().expect("a slip estimate");
+    // 100 px across 20 mm: 0.2 mm a pixel, up the image is the pad's +y.
+    let want = 0.2 * 0.2 * (9.81 + 1.5);
+    assert!(
+        (slip.shift_y_mm - want).abs() < 0.1 && slip.shift_x_mm.abs() < 0.1,
+        "shift ({:.3}, {:.3}) mm, moved (0, {want:.3})",
+        slip.shift_x_mm,
+        slip.shift_y_mm
+    );
+    let tightened = answers[4..]
+        .iter()
+        .find(|c| c.mode() == pb::ServoMode::Tighten)
+        .expect("the slide is tightened");
+    assert!(tightened.delta_u_mm < 0.0 && tightened.delta_u_mm >= -0.4 - 1e-9);
+    assert!(tightened.reason.contains("slip"), "{}", tightened.reason);
+    assert!(
+        answers[4].mode() == pb::ServoMode::Tighten,
+        "seen at the first sliding frame"
+    );
+    // Back to CLOSING is refused; the session keeps its lift.
+    step += 1;
+    expect(
+        s.send(lift_frame(step, up, 0.0, Closing)).await,
+        "frame.phase: CLOSING after LIFTING",
+    );
+    s = open(&mut client, start_session(&id)).await?;
+    let go_on = s.send(lift_frame(step, up, 0.0, Lifting)).await?;
+    assert_eq!(go_on.step, step);
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+
+    // The paper's blind lift: the same slide is answered HOLD, Δu = 0.
+    // The default margin: the lift's first frame tightens before any slip.
+    let mut s = open(
+        &mut client,
+        start_lift_session(pb::LiftPolicy::SlipAware, None),
+    )
+    .await?;
+    let step = hold(&mut s, 0).await?;
+    let c = s.send(lift_frame(step + 1, 2.0, 0.5, Lifting)).await?;
+    assert_eq!(c.mode(), pb::ServoMode::Tighten);
+    assert!(c.reason.starts_with("anticipatory"), "{}", c.reason);
+    assert!(c.delta_u_mm < 0.0);
+    let id = c.session_id;
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+
+    let mut s = open(&mut client, start_lift_session(pb::LiftPolicy::Blind, None)).await?;
+    let mut step = hold(&mut s, 0).await?;
+    for k in 0..6 {
+        step += 1;
+        let c = s
+            .send(lift_frame(step, 2.0 + 3.0 * k as f64, 2.0, Lifting))
+            .await?;
+        assert_eq!(c.mode(), pb::ServoMode::Hold);
+        assert_eq!(c.delta_u_mm, 0.0);
+        assert!(c.slip.is_none());
+    }
+    let id = s
+        .send(lift_frame(step + 1, 20.0, 2.0, Lifting))
+        .await?
+        .session_id;
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

@@ -22,6 +22,7 @@ fn mode_name(m: pb::ServoMode) -> &'static str {
         pb::ServoMode::Servo => "SERVO",
         pb::ServoMode::Hold => "HOLD",
         pb::ServoMode::Abort => "ABORT",
+        pb::ServoMode::Tighten => "TIGHTEN",
         pb::ServoMode::Unspecified => "?",
     }
 }
@@ -86,8 +87,45 @@ pub async fn demo(
             mode_name(f.mode)
         );
     }
+    if !r.lift.is_empty() {
+        println!(
+            "lift: {:>4} {:>8} {:>8} {:>9} {:>9} {:>7} {:>6}  answer",
+            "frame", "a (m/s²)", "load (N)", "shift (mm)", "slide (mm)", "stick", "F (N)"
+        );
+        for (k, (f, mode)) in r.lift.iter().enumerate() {
+            println!(
+                "      {:>4} {:>8.2} {:>8.3} {:>9.3} {:>9.3} {:>6.0}% {:>6.3}  {}{}",
+                k + 1,
+                f.accel,
+                f.load_n,
+                f.shift_mm,
+                f.slide_mm,
+                100.0 * f.stick_fraction,
+                f.force_n,
+                mode.as_ref().map_or("—", |m| mode_name(m.mode)),
+                if f.dropped { " (dropped)" } else { "" }
+            );
+        }
+        let mut tightened = false;
+        for (k, (_, answer)) in r.lift.iter().enumerate() {
+            if let Some(a) = answer.as_ref().filter(|a| a.mode == pb::ServoMode::Tighten) {
+                println!(
+                    "tightened at lift frame {} by {:.3} mm: {}",
+                    k + 1,
+                    -a.delta_u_mm,
+                    a.reason
+                );
+                tightened = true;
+            }
+        }
+        if !tightened {
+            println!("no tightening in the lift");
+        }
+    }
     println!(
-        "final force {:.3} N = {:.2}·F_slip (F_slip {:.3} N under a lift); HOLD after {}; ended {}{}",
+        "before the lift {:.3} N = {:.2}·F_slip; after it {:.3} N = {:.2}·F_slip (F_slip {:.3} N under the lift's peak); HOLD after {}; ended {}{}",
+        r.hold_force_n,
+        r.hold_force_n / r.slip_force_n,
         r.final_force_n,
         r.force_ratio(),
         r.slip_force_n,
@@ -171,6 +209,12 @@ pub struct EvalSummary {
     pub force_optimal: usize,
     /// ABORTs.
     pub aborts: usize,
+    /// Tightenings in all.
+    pub tightenings: u32,
+    /// Grasps tightened whose lift would have held without it.
+    pub false_tightenings: usize,
+    /// Grasps that reached the object's damage force.
+    pub damaged: usize,
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {
@@ -210,6 +254,12 @@ pub fn summarize(results: &[&EpisodeResult]) -> EvalSummary {
             .iter()
             .filter(|r| r.end_mode == pb::ServoMode::Abort)
             .count(),
+        tightenings: results.iter().map(|r| r.tightenings).sum(),
+        false_tightenings: results
+            .iter()
+            .filter(|r| r.would_have_held == Some(true))
+            .count(),
+        damaged: results.iter().filter(|r| r.damaged).count(),
     }
 }
 
@@ -220,7 +270,7 @@ fn pct(n: usize, d: usize) -> String {
 /// The summary table, one row per category and one for all.
 pub fn summary_table(results: &[EpisodeResult]) -> String {
     let mut md = String::from(
-        "| category | grasps | HOLD ≤ 80 frames | median frames to HOLD | F in [1.0, 1.3]·F_slip | median F/F_slip | SuG | StG | FOSG | ABORT |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| category | grasps | HOLD ≤ 80 frames | median frames to HOLD | F in [1.0, 1.3]·F_slip | median F/F_slip | SuG | StG | FOSG | damaged | ABORT | tightenings per grasp | false tightenings |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     let rows = Category::ALL
         .iter()
@@ -237,7 +287,7 @@ pub fn summary_table(results: &[EpisodeResult]) -> String {
         let s = summarize(&sel);
         let _ = writeln!(
             md,
-            "| {cat} | {} | {} | {} | {} | {:.2} | {} | {} | {} | {} |",
+            "| {cat} | {} | {} | {} | {} | {:.2} | {} | {} | {} | {} | {} | {:.2} | {} |",
             s.grasps,
             pct(s.held, s.grasps),
             s.median_frames_to_hold
@@ -247,7 +297,10 @@ pub fn summary_table(results: &[EpisodeResult]) -> String {
             pct(s.success, s.grasps),
             pct(s.stable, s.grasps),
             pct(s.force_optimal, s.grasps),
-            s.aborts
+            s.damaged,
+            s.aborts,
+            f64::from(s.tightenings) / s.grasps.max(1) as f64,
+            s.false_tightenings
         );
     }
     md
@@ -362,6 +415,27 @@ pub async fn servo_eval(
                 "error_vector": r.frames.iter().map(|f| &f.error_vector).collect::<Vec<_>>(),
                 "delta_u_mm": r.frames.iter().map(|f| f.delta_u_mm).collect::<Vec<_>>(),
                 "feedback_mm": r.frames.iter().map(|f| f.feedback_mm).collect::<Vec<_>>(),
+                "hold_force_n": r.hold_force_n,
+                "tightenings": r.tightenings,
+                "would_have_held": r.would_have_held,
+                "damaged": r.damaged,
+                "lift": r.lift.iter().map(|(f, a)| serde_json::json!({
+                    "accel": f.accel,
+                    "load_n": f.load_n,
+                    "force_n": f.force_n,
+                    "shift_mm": f.shift_mm,
+                    "slide_mm": f.slide_mm,
+                    "twist_deg": f.twist_deg,
+                    "stick": f.stick_fraction,
+                    "dropped": f.dropped,
+                    "mode": a.as_ref().map(|a| mode_name(a.mode)),
+                    "reason": a.as_ref().map(|a| a.reason.clone()),
+                    "delta_u_mm": a.as_ref().map(|a| a.delta_u_mm),
+                    "seen_shift_mm": a.as_ref().and_then(|a| a.slip.as_ref()).map(|s| s.shift_x_mm.hypot(s.shift_y_mm)),
+                    "seen_unexplained_mm": a.as_ref().and_then(|a| a.slip.as_ref()).map(|s| s.unexplained_mm),
+                    "seen_compliance": a.as_ref().and_then(|a| a.slip.as_ref()).map(|s| s.compliance_ratio),
+                    "seen_twist_deg": a.as_ref().and_then(|a| a.slip.as_ref()).map(|s| s.twist_deg),
+                })).collect::<Vec<_>>(),
             })
         })
         .collect();

@@ -3,11 +3,13 @@
 //! view, **RankGrasps** re-ranks them, the gripper closes to first contact,
 //! **PredictTactileGoal** predicts the force-optimal imprint and opens a
 //! session, **ServoStep** drives the gripper at 40 Hz frame by frame until
-//! HOLD, the fingers settle, and the object is lifted.
+//! HOLD, the fingers settle, and the object is lifted frame by frame on the
+//! same stream: the server watches the lift's frames for slip and answers
+//! tightenings (or, with the blind lift, holds the opening).
 //!
 //! The simulator is the judge: the true slip force under the lift, the
-//! final normal force and the lift's verdicts come from its physics, never
-//! from anything the server says.
+//! final normal force and the lift's slide, rotation and drop come from its
+//! physics ([`crate::sim::lift`]), never from anything the server says.
 
 use std::sync::Arc;
 
@@ -23,10 +25,35 @@ use tonic::transport::Channel;
 
 use crate::sim::{
     contact::GraspContact,
-    grasp_physics::{self, Load, Outcome, Verdict},
+    grasp_physics::{self, Load, Outcome},
+    lift::{lift_profile, render_lift, LiftFrame, LiftGeometry, LiftParams, LiftState, Traction},
     sensor::{render, SensorNoise, SensorParams},
     trial::{draw_trial, Gripper, GripperParams, Scene, TrialPlan},
 };
+
+/// The lift's trajectory: the arm's acceleration ramps to the trial's
+/// peak, holds, ramps back and coasts ([`lift_profile`]), in frames.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiftPlan {
+    /// Frames of each ramp (up and down).
+    pub ramp: u32,
+    /// Frames at the peak.
+    pub hold: u32,
+    /// Frames at constant speed after.
+    pub coast: u32,
+}
+
+impl Default for LiftPlan {
+    fn default() -> Self {
+        // 0.4 s in all: 100 ms up, 100 ms at the peak, 100 ms down,
+        // 100 ms at speed.
+        Self {
+            ramp: 4,
+            hold: 4,
+            coast: 4,
+        }
+    }
+}
 
 /// Where the servo's goal image comes from.
 #[derive(Debug, Clone)]
@@ -62,8 +89,17 @@ pub struct EpisodeConfig {
     pub max_servo_frames: u32,
     /// Frames streamed after HOLD while the fingers settle, before lifting.
     pub settle_frames: u32,
-    /// Lift frames (half accelerating, half at constant speed).
-    pub lift_frames: u32,
+    /// The lift's trajectory.
+    pub lift: LiftPlan,
+    /// What the server does through the lift.
+    pub lift_policy: pb::LiftPolicy,
+    /// The simulator's slip and drop judgement.
+    pub lift_physics: LiftParams,
+    /// ServoOptions.lift_margin asked of the server (`None`: its default).
+    pub lift_margin: Option<f64>,
+    /// W_p's δ asked of RankGrasps (the paper's other weights kept);
+    /// `None`: the server's default. δ = 1 ranks by the planner's S alone.
+    pub rank_delta: Option<f64>,
     /// DDIM steps of the goal; `None` leaves them to the server's default.
     pub ddim_steps: Option<u32>,
     /// Draws averaged into the predicted goal; `None` leaves it to the
@@ -94,7 +130,11 @@ impl Default for EpisodeConfig {
             contact_force_n: 0.02,
             max_servo_frames: 80,
             settle_frames: 8,
-            lift_frames: 8,
+            lift: LiftPlan::default(),
+            lift_policy: pb::LiftPolicy::SlipAware,
+            lift_physics: LiftParams::default(),
+            lift_margin: None,
+            rank_delta: None,
             ddim_steps: None,
             goal_samples: None,
             goal: GoalSource::Predicted,
@@ -104,6 +144,35 @@ impl Default for EpisodeConfig {
             record_frames: false,
         }
     }
+}
+
+impl EpisodeConfig {
+    /// The servo session's options: the server's defaults but for the
+    /// lift policy.
+    pub fn servo_options(&self) -> pb::ServoOptions {
+        pb::ServoOptions {
+            lift_policy: self.lift_policy as i32,
+            lift_margin: self.lift_margin,
+            pad: Some(pb::PadGeometry {
+                width_mm: self.sensor.pad_width,
+                height_mm: self.sensor.pad_height,
+            }),
+            ..Default::default()
+        }
+    }
+}
+
+/// The server's answer to a lift frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiftAnswer {
+    /// Mode answered.
+    pub mode: pb::ServoMode,
+    /// Δu answered, mm.
+    pub delta_u_mm: f64,
+    /// Why, for TIGHTEN and ABORT.
+    pub reason: String,
+    /// The slip detector's reading.
+    pub slip: Option<pb::SlipEstimate>,
 }
 
 /// One servo frame as the client saw it.
@@ -141,7 +210,21 @@ pub struct EpisodeResult {
     /// True slip force under the lift, N.
     pub slip_force_n: f64,
     /// Normal force after the servo and settling, before the lift, N.
+    pub hold_force_n: f64,
+    /// Normal force at the end of the lift (after any tightening), N.
     pub final_force_n: f64,
+    /// Every lift frame as the simulator judged it, with the server's
+    /// answer to it (none when the lift ran without the server).
+    pub lift: Vec<(LiftFrame, Option<LiftAnswer>)>,
+    /// Tightenings the server answered in the lift.
+    pub tightenings: u32,
+    /// The lift frame (from 1) of the first tightening, and its reason.
+    pub first_tightening: Option<(u32, String)>,
+    /// With tightenings: whether the same lift without them would have
+    /// held (a false tightening).
+    pub would_have_held: Option<bool>,
+    /// The force reached the object's damage force.
+    pub damaged: bool,
     /// Servo frames until the first HOLD.
     pub frames_to_hold: Option<u32>,
     /// The mode the servo ended in, and its reason when ABORT.
@@ -217,7 +300,28 @@ struct Rig<'a> {
     sensor: &'a SensorParams,
 }
 
-impl Rig<'_> {
+impl<'a> Rig<'a> {
+    /// The rig of one trial, the gripper open 1.5 mm wider than the
+    /// object, and the trial's true slip closure and force under the
+    /// lift's peak (`None` when no closure holds).
+    fn for_trial(
+        scene: &Scene,
+        cfg: &'a EpisodeConfig,
+        plan: &TrialPlan,
+        seed: u64,
+    ) -> (Self, Option<(f64, f64)>) {
+        let contact = scene.contact(&plan.actual, &cfg.sensor);
+        let load = scene.load(&plan.actual, plan.friction);
+        let slip = grasp_physics::slip_force(&contact, &load, plan.lift_accel, 15.0);
+        let rig = Rig {
+            gripper: Gripper::new(cfg.gripper, contact.object_width + 1.5),
+            contact,
+            noise: SensorNoise::new(&cfg.sensor, seed),
+            sensor: &cfg.sensor,
+        };
+        (rig, slip)
+    }
+
     /// Advances one tick; returns the left pad's frame and the true force.
     fn tick(&mut self) -> (RgbImage, f64) {
         let balance = self.gripper.step(&self.contact);
@@ -253,22 +357,110 @@ impl Rig<'_> {
         Ok((first_contact, frames))
     }
 
-    /// Lifts at the final command, `lift_accel` for the first half of
-    /// `cfg.lift_frames` and at rest after; the simulator's verdict per
-    /// frame.
-    fn lift(&mut self, cfg: &EpisodeConfig, load: &Load, lift_accel: f64) -> Vec<Verdict> {
-        (0..cfg.lift_frames)
-            .map(|i| {
-                let accel = if i < cfg.lift_frames / 2 {
-                    lift_accel
-                } else {
-                    0.0
-                };
-                let b = self.gripper.step(&self.contact);
-                grasp_physics::verdict(&self.contact, load, b.closure, accel)
-            })
-            .collect()
+    /// The lift, frame by frame: the arm follows `accel`, the simulator
+    /// judges slip and drop, each frame is rendered and, with `stream`,
+    /// sent as a LIFTING frame whose answer moves the gripper (a tightening)
+    /// or ends the grasp (ABORT: the robot lets go).
+    async fn lift(
+        &mut self,
+        load: &Load,
+        accel: &[f64],
+        mut physics: LiftState,
+        mut stream: Option<(&mut ServoStream, &mut u64)>,
+    ) -> anyhow::Result<LiftRun> {
+        let mut run = LiftRun {
+            frames: Vec::new(),
+            tightenings: 0,
+            first_tightening: None,
+            max_force_n: 0.0,
+            aborted: false,
+            state: physics,
+            last_image: None,
+        };
+        for (k, &a) in accel.iter().enumerate() {
+            let balance = self.gripper.step(&self.contact);
+            let (frame, poses) =
+                physics.step(&self.contact, &balance, load, a, self.gripper.params.tick_s);
+            run.max_force_n = run.max_force_n.max(balance.force);
+            let cop = Traction::new(&self.contact, &balance).left_cop();
+            let image = render_lift(
+                self.sensor,
+                &self.contact.left.gel_indentation(balance.delta_left),
+                cop,
+                &poses,
+                frame.dropped,
+                &mut self.noise,
+            );
+            let mut mode = None;
+            if let Some((stream, step)) = stream.as_mut() {
+                **step += 1;
+                let cmd = stream
+                    .frame(pb::TactileFrame {
+                        step: **step,
+                        image: raw(&image),
+                        feedback_mm: self.gripper.feedback,
+                        phase: pb::GraspPhase::Lifting as i32,
+                        accel_mps2: a,
+                    })
+                    .await?;
+                let m = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
+                mode = Some(LiftAnswer {
+                    mode: m,
+                    delta_u_mm: cmd.delta_u_mm,
+                    reason: cmd.reason.clone(),
+                    slip: cmd.slip,
+                });
+                match m {
+                    pb::ServoMode::Tighten => {
+                        run.tightenings += 1;
+                        run.first_tightening
+                            .get_or_insert((k as u32 + 1, cmd.reason.clone()));
+                        self.gripper.command += cmd.delta_u_mm;
+                    }
+                    pb::ServoMode::Abort => run.aborted = true,
+                    _ => self.gripper.command += cmd.delta_u_mm,
+                }
+            }
+            run.frames.push((frame, mode));
+            run.last_image = Some(image);
+            if frame.dropped || run.aborted {
+                break;
+            }
+        }
+        run.state = physics;
+        Ok(run)
     }
+}
+
+/// What a lift left.
+struct LiftRun {
+    frames: Vec<(LiftFrame, Option<LiftAnswer>)>,
+    tightenings: u32,
+    first_tightening: Option<(u32, String)>,
+    max_force_n: f64,
+    /// The server answered ABORT: the robot opened the gripper.
+    aborted: bool,
+    state: LiftState,
+    last_image: Option<RgbImage>,
+}
+
+/// The same lift with the gripper left alone: would it have held? Physics
+/// only (no frames rendered or sent).
+fn lift_untouched(
+    contact: &GraspContact,
+    mut gripper: Gripper,
+    load: &Load,
+    accel: &[f64],
+    mut physics: LiftState,
+) -> bool {
+    for &a in accel {
+        let balance = gripper.step(contact);
+        let (frame, _) = physics.step(contact, &balance, load, a, gripper.params.tick_s);
+        if frame.dropped {
+            break;
+        }
+    }
+    physics.stable()
 }
 
 /// Runs one grasp of `scene`. `rng` draws the planner's candidates, the
@@ -291,16 +483,8 @@ pub async fn run_episode(
 ) -> anyhow::Result<EpisodeResult> {
     let ranked = rank(client, scene, cfg, rng).await?;
     let plan = ranked.plan;
-    let contact = scene.contact(&plan.actual, &cfg.sensor);
-    let load = scene.load(&plan.actual, plan.friction);
-    let slip = grasp_physics::slip_force(&contact, &load, plan.lift_accel, 15.0);
+    let (mut rig, slip) = Rig::for_trial(scene, cfg, &plan, seed);
     let slip_force_n = slip.map_or(f64::INFINITY, |(_, f)| f);
-    let mut rig = Rig {
-        gripper: Gripper::new(cfg.gripper, contact.object_width + 1.5),
-        contact,
-        noise: SensorNoise::new(&cfg.sensor, seed),
-        sensor: &cfg.sensor,
-    };
 
     let (first_contact, approach_frames) = rig.approach(cfg, scene)?;
     let query = GoalQuery {
@@ -313,18 +497,26 @@ pub async fn run_episode(
     let t_goal = std::time::Instant::now();
     let (start, goal_image) = goal(client, &query, &rig, &first_contact, slip).await?;
     let goal_ms = t_goal.elapsed().as_secs_f64() * 1e3;
-    let servo = servo(client, &mut rig, start, &query).await?;
+    let (servo, stream) = servo(client, &mut rig, start, &query).await?;
 
-    let final_force_n = rig.contact.balance(rig.closure()).force;
-    let lift = rig.lift(cfg, &load, plan.lift_accel);
-    let outcome = if servo.end_mode == pb::ServoMode::Abort {
-        Outcome {
-            success: false,
-            stable: false,
-            force_optimal: false,
-        }
+    // A session that reached HOLD lifts with the server watching; one that
+    // ran out of frames lifts anyway (what a robot does at its timeout),
+    // without it; ABORT lifts nothing.
+    let mut stream = stream;
+    let mut last_step = servo.last_step;
+    let lifts = servo.end_mode != pb::ServoMode::Abort;
+    let watched = match stream.as_mut() {
+        Some(s) if servo.frames_to_hold.is_some() => Some((s, &mut last_step)),
+        _ => None,
+    };
+    let judged = lift_and_judge(&mut rig, scene, cfg, &plan, slip_force_n, lifts, watched).await?;
+    if let Some(s) = stream {
+        s.close(client).await?;
+    }
+    let (end_mode, reason) = if judged.aborted {
+        (pb::ServoMode::Abort, "aborted in the lift".to_string())
     } else {
-        Outcome::classify(&lift, final_force_n, slip_force_n)
+        (servo.end_mode, servo.reason)
     };
     Ok(EpisodeResult {
         object: scene.spec.name.clone(),
@@ -332,21 +524,203 @@ pub async fn run_episode(
         chosen: ranked.chosen,
         lever_arm_mm: ranked.lever_arm_mm,
         slip_force_n,
-        final_force_n,
+        hold_force_n: judged.hold_force_n,
+        final_force_n: judged.final_force_n,
+        lift: judged.frames,
+        tightenings: judged.tightenings,
+        first_tightening: judged.first_tightening,
+        would_have_held: judged.would_have_held,
+        damaged: judged.damaged,
         frames_to_hold: servo.frames_to_hold,
-        end_mode: servo.end_mode,
-        reason: servo.reason,
+        end_mode,
+        reason,
         frames: servo.frames,
-        outcome,
+        outcome: judged.outcome,
         approach_frames,
         images: [
             first_contact,
             servo.refreshed_goal.unwrap_or(goal_image),
-            servo.frame,
+            judged.last_image.unwrap_or(servo.frame),
         ],
         frame_images: servo.frame_images,
         goal_ms,
         refreshed: servo.refreshed,
+    })
+}
+
+/// What the lift and the simulator's judgement of it leave.
+struct Judged {
+    hold_force_n: f64,
+    final_force_n: f64,
+    frames: Vec<(LiftFrame, Option<LiftAnswer>)>,
+    tightenings: u32,
+    first_tightening: Option<(u32, String)>,
+    would_have_held: Option<bool>,
+    damaged: bool,
+    outcome: Outcome,
+    last_image: Option<RgbImage>,
+    /// The server answered ABORT in the lift.
+    aborted: bool,
+}
+
+/// Lifts the grasp in hand along the trial's lift (when `lifts`; an
+/// aborted grasp lifts nothing), with the server watching on `watched`,
+/// and judges it: SuG (not dropped, not let go), StG (no slide or turn past
+/// the simulator's limits), FOSG (stable, undamaged, final force at most
+/// 1.3·F_slip), and for a tightened lift whether it would have held
+/// untouched.
+async fn lift_and_judge(
+    rig: &mut Rig<'_>,
+    scene: &Scene,
+    cfg: &EpisodeConfig,
+    plan: &TrialPlan,
+    slip_force_n: f64,
+    lifts: bool,
+    watched: Option<(&mut ServoStream, &mut u64)>,
+) -> anyhow::Result<Judged> {
+    let load = scene.load(&plan.actual, plan.friction);
+    let hold_force_n = rig.contact.balance(rig.closure()).force;
+    let accel = lift_profile(
+        plan.lift_accel,
+        cfg.lift.ramp,
+        cfg.lift.hold,
+        cfg.lift.coast,
+    );
+    let physics = LiftState::new(
+        cfg.lift_physics,
+        LiftGeometry::new(&plan.actual, &scene.spec.center_of_mass),
+    );
+    let gripper_at_lift = rig.gripper;
+    let lift = if lifts {
+        Some(rig.lift(&load, &accel, physics, watched).await?)
+    } else {
+        None
+    };
+    let final_force_n = rig.contact.balance(rig.closure()).force;
+    let Some(l) = lift else {
+        return Ok(Judged {
+            hold_force_n,
+            final_force_n,
+            frames: Vec::new(),
+            tightenings: 0,
+            first_tightening: None,
+            would_have_held: None,
+            damaged: false,
+            outcome: Outcome {
+                success: false,
+                stable: false,
+                force_optimal: false,
+            },
+            last_image: None,
+            aborted: false,
+        });
+    };
+    let success = !l.aborted && !l.state.dropped();
+    let stable = success && l.state.stable();
+    let damaged = l.max_force_n.max(hold_force_n) >= scene.spec.damage_force;
+    let would_have_held = (l.tightenings > 0)
+        .then(|| lift_untouched(&rig.contact, gripper_at_lift, &load, &accel, physics));
+    Ok(Judged {
+        hold_force_n,
+        final_force_n,
+        frames: l.frames,
+        tightenings: l.tightenings,
+        first_tightening: l.first_tightening,
+        would_have_held,
+        damaged,
+        outcome: Outcome {
+            success,
+            stable,
+            force_optimal: stable && !damaged && final_force_n <= 1.3 * slip_force_n,
+        },
+        last_image: l.last_image,
+        aborted: l.aborted,
+    })
+}
+
+/// The grasp experiment's baselines: the planner's top candidate by its
+/// score S, closed without tactile feedback, lifted without a server.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Baseline {
+    /// Close to first contact, then a fixed squeeze of this many mm (the
+    /// paper's GraspNet row).
+    PlannerOnly {
+        /// The squeeze past first contact, mm.
+        squeeze_mm: f64,
+    },
+    /// Close to one constant grip force, N (a force-controlled gripper).
+    FixedForce {
+        /// The force, N.
+        force_n: f64,
+    },
+}
+
+/// Frames a baseline's gripper settles after its last command, before the
+/// lift: five of its 60 ms time constants.
+const BASELINE_SETTLE_FRAMES: u32 = 12;
+
+/// One grasp of `scene` by a baseline, on the same trial `run_episode`
+/// draws from the same `rng` (candidates, friction, lift) and `seed`
+/// (sensor noise). No server is called.
+pub async fn run_baseline(
+    scene: &Scene,
+    cfg: &EpisodeConfig,
+    rng: &mut ChaCha8Rng,
+    seed: u64,
+    baseline: Baseline,
+) -> anyhow::Result<EpisodeResult> {
+    let plans = draw_candidates(scene, cfg, rng)?;
+    let (chosen, plan) = plans
+        .iter()
+        .copied()
+        .enumerate()
+        .max_by(|a, b| a.1.planned.score.total_cmp(&b.1.planned.score))
+        .context("the planner found no grasp")?;
+    let (mut rig, slip) = Rig::for_trial(scene, cfg, &plan, seed);
+    let slip_force_n = slip.map_or(f64::INFINITY, |(_, f)| f);
+    let (first_contact, approach_frames) = rig.approach(cfg, scene)?;
+    match baseline {
+        Baseline::PlannerOnly { squeeze_mm } => rig.gripper.command -= squeeze_mm,
+        Baseline::FixedForce { force_n } => {
+            // The command whose servo force balances `force_n` at the
+            // closure that gives it.
+            let f = force_n.min(rig.gripper.params.force_limit);
+            let closure = rig.contact.closure_for_force(f);
+            rig.gripper.command =
+                rig.contact.object_width - closure - f / rig.gripper.params.servo_stiffness;
+        }
+    }
+    for _ in 0..BASELINE_SETTLE_FRAMES {
+        rig.gripper.step(&rig.contact);
+    }
+    let judged = lift_and_judge(&mut rig, scene, cfg, &plan, slip_force_n, true, None).await?;
+    let last = judged
+        .last_image
+        .clone()
+        .unwrap_or_else(|| first_contact.clone());
+    Ok(EpisodeResult {
+        object: scene.spec.name.clone(),
+        category: scene.spec.category.folder().to_string(),
+        chosen,
+        lever_arm_mm: scene.load(&plan.actual, plan.friction).lever_arm,
+        slip_force_n,
+        hold_force_n: judged.hold_force_n,
+        final_force_n: judged.final_force_n,
+        lift: judged.frames,
+        tightenings: 0,
+        first_tightening: None,
+        would_have_held: None,
+        damaged: judged.damaged,
+        frames_to_hold: None,
+        end_mode: pb::ServoMode::Unspecified,
+        reason: String::new(),
+        frames: Vec::new(),
+        outcome: judged.outcome,
+        approach_frames,
+        images: [first_contact.clone(), first_contact, last],
+        frame_images: Vec::new(),
+        goal_ms: 0.0,
+        refreshed: None,
     })
 }
 
@@ -363,13 +737,14 @@ struct Ranked {
     lever_arm_mm: f64,
 }
 
-/// The planner's candidates from a noisy view, re-ranked by RankGrasps.
-async fn rank(
-    client: &mut PhytacClient<Channel>,
+/// The planner's `cfg.candidates` top-down candidates of one trial. The
+/// trial's friction and lift are one draw (the first candidate's), shared
+/// by every candidate: what differs between them is the pose alone.
+pub fn draw_candidates(
     scene: &Scene,
     cfg: &EpisodeConfig,
     rng: &mut ChaCha8Rng,
-) -> anyhow::Result<Ranked> {
+) -> anyhow::Result<Vec<TrialPlan>> {
     let mut plans: Vec<TrialPlan> = Vec::new();
     for _ in 0..cfg.candidates.max(1) * 8 {
         if plans.len() == cfg.candidates.max(1) {
@@ -379,9 +754,28 @@ async fn rank(
             plans.push(p);
         }
     }
-    if plans.is_empty() {
+    let Some(first) = plans.first().copied() else {
         bail!("{}: the planner found no grasp", scene.spec.name);
+    };
+    for p in &mut plans {
+        p.friction = first.friction;
+        p.lift_accel = first.lift_accel;
     }
+    Ok(plans)
+}
+
+/// The planner's candidates from a noisy view, re-ranked by RankGrasps.
+async fn rank(
+    client: &mut PhytacClient<Channel>,
+    scene: &Scene,
+    cfg: &EpisodeConfig,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<Ranked> {
+    let plans = draw_candidates(scene, cfg, rng)?;
+    let weights = cfg.rank_delta.map(|delta| pb::RankingWeights {
+        delta: Some(delta),
+        ..Default::default()
+    });
     let ranked = client
         .rank_grasps(pb::RankGraspsRequest {
             object: Some(pb::ObjectGeometry {
@@ -399,6 +793,7 @@ async fn rank(
                 width_mm: cfg.sensor.pad_width,
                 height_mm: cfg.sensor.pad_height,
             }),
+            weights,
             patch: Some(pb::PatchOptions {
                 depth_band_mm: phytac_geometry::DEFAULT_DEPTH_BAND_MM,
                 image_width: cfg.sensor.width,
@@ -486,6 +881,7 @@ async fn goal(
     Ok((
         pb::ServoStart {
             goal: raw(&img),
+            options: Some(cfg.servo_options()),
             ..Default::default()
         },
         img,
@@ -506,17 +902,20 @@ struct ServoRun {
     /// The frame in hand: the one being answered, and after the stream
     /// closed the last one taken.
     frame: RgbImage,
+    /// The last step index sent.
+    last_step: u64,
 }
 
 /// ServoStep, lock-step: each frame's answer moves the gripper before the
 /// next frame is taken (the real loop at 40 Hz does the same within a
 /// tick), until HOLD has settled, ABORT, or the frame budget is spent.
+/// Returns the stream still open, for the lift (none after ABORT).
 async fn servo(
     client: &mut PhytacClient<Channel>,
     rig: &mut Rig<'_>,
     start: pb::ServoStart,
     query: &GoalQuery<'_>,
-) -> anyhow::Result<ServoRun> {
+) -> anyhow::Result<(ServoRun, Option<ServoStream>)> {
     let cfg = query.cfg;
     let mut stream = ServoStream::open(client, start).await?;
     let (frame, mut force) = rig.tick();
@@ -529,6 +928,7 @@ async fn servo(
         refreshed_goal: None,
         frame_images: Vec::new(),
         frame,
+        last_step: 0,
     };
     let mut settled = 0;
     let mut step = 0u64;
@@ -543,6 +943,8 @@ async fn servo(
                 step,
                 image: raw(&run.frame),
                 feedback_mm,
+                phase: pb::GraspPhase::Closing as i32,
+                ..Default::default()
             })
             .await?;
         let mode = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
@@ -599,8 +1001,12 @@ async fn servo(
         }
         (run.frame, force) = rig.tick();
     }
-    stream.close(client).await?;
-    Ok(run)
+    run.last_step = step;
+    if run.end_mode == pb::ServoMode::Abort {
+        stream.close(client).await?;
+        return Ok((run, None));
+    }
+    Ok((run, Some(stream)))
 }
 
 /// What PredictTactileGoal is asked about one grasp, whatever the frame.
@@ -633,6 +1039,7 @@ impl GoalQuery<'_> {
                 samples: self.cfg.goal_samples,
                 seed: self.seed,
                 open_session: true,
+                session_options: Some(self.cfg.servo_options()),
                 ..Default::default()
             })
             .await

@@ -1,6 +1,7 @@
 //! The phytac client side: the simulated gripper and tactile sensor
 //! ([`sim`]), data-set generation, the closed-loop Phy-Tac grasp
-//! ([`episode`]) with its demo and evaluation ([`demo`]), meshes, built-in
+//! ([`episode`]) with its demo and evaluation ([`demo`]), the grasp
+//! experiment against the baselines ([`experiment`]), meshes, built-in
 //! shapes, and an in-process server for one-command use.
 //!
 //! The binary `phytac-client` only parses arguments and calls this library.
@@ -8,6 +9,7 @@
 pub mod commands;
 pub mod demo;
 pub mod episode;
+pub mod experiment;
 pub mod inproc;
 pub mod load;
 pub mod mesh;

@@ -375,6 +375,7 @@ async fn servo_session(
                 step,
                 image: Some(image),
                 feedback_mm: 40.0,
+                ..Default::default()
             };
             if tx
                 .send(pb::ServoRequest {

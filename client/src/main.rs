@@ -80,6 +80,29 @@ enum Command {
         #[arg(long, default_value = "out/servo_eval")]
         out: PathBuf,
     },
+    /// The grasp experiment: planner only, fixed force, Phy-Tac with the
+    /// paper's blind lift and with the slip-aware lift, and the true goal,
+    /// on the same trials; SuG / StG / FOSG per category, bar charts, and
+    /// what the ranking is worth (docs/grasp_experiment.md).
+    GraspExperiment {
+        /// Attempts per category and method.
+        #[arg(long, default_value_t = 50)]
+        attempts: usize,
+        /// (a)'s squeeze past first contact, mm.
+        #[arg(long, default_value_t = 0.5)]
+        squeeze_mm: f64,
+        /// Also run (c) and (d) with δ = 1 (the planner's order).
+        #[arg(long)]
+        delta_ablation: bool,
+        /// Also run (d) without the lift's anticipatory margin.
+        #[arg(long)]
+        margin_ablation: bool,
+        #[command(flatten)]
+        episode: EpisodeArgs,
+        /// Output folder.
+        #[arg(long, default_value = "out/grasp_experiment")]
+        out: PathBuf,
+    },
     /// Generate the simulated physics-conditioned data set (docs/simulator.md, "The data set").
     Dataset {
         /// Output folder.
@@ -247,6 +270,21 @@ struct EpisodeArgs {
     /// Tactile image size, WxH (native 400x700).
     #[arg(long, default_value = "100x175", value_parser = parse_resolution)]
     resolution: (u32, u32),
+    /// The lift: `slip-aware` (the server watches the lift's frames and
+    /// tightens on slip) or `blind` (the paper's: the opening is kept).
+    #[arg(long, value_enum, default_value_t = LiftArg::SlipAware)]
+    lift: LiftArg,
+    /// ServoOptions.lift_margin: grip force added at the lift's first
+    /// frame, as a fraction (default: the server's).
+    #[arg(long)]
+    lift_margin: Option<f64>,
+}
+
+/// The lift policy asked of the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LiftArg {
+    SlipAware,
+    Blind,
 }
 
 impl EpisodeArgs {
@@ -272,6 +310,11 @@ impl EpisodeArgs {
             refresh_goal_below: self.refresh_goal_below,
             pass_lever_arm: !self.no_lever_arm,
             goal,
+            lift_margin: self.lift_margin,
+            lift_policy: match self.lift {
+                LiftArg::SlipAware => phytac_proto::v1::LiftPolicy::SlipAware,
+                LiftArg::Blind => phytac_proto::v1::LiftPolicy::Blind,
+            },
             ..d
         })
     }
@@ -458,6 +501,24 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 &out,
             )
             .await?;
+        }
+        Command::GraspExperiment {
+            attempts,
+            squeeze_mm,
+            delta_ablation,
+            margin_ablation,
+            episode,
+            out,
+        } => {
+            let cfg = phytac_client::experiment::ExperimentConfig {
+                attempts,
+                seed: episode.seed,
+                episode: episode.config()?,
+                squeeze_mm,
+                delta_ablation,
+                margin_ablation,
+            };
+            phytac_client::experiment::run_experiment(&mut client, &cfg, &out).await?;
         }
         Command::Load(args) => {
             let mut channels = Vec::new();

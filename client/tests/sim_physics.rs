@@ -328,3 +328,220 @@ fn knurling_shows_its_spatial_frequency_and_a_smooth_surface_does_not() {
         sorted[sorted.len() / 2]
     );
 }
+
+// ---------------------------------------------------------------- the lift
+
+mod lift {
+    use super::*;
+    use phytac_client::sim::lift::{
+        render_lift, ImprintPose, LiftGeometry, LiftParams, LiftState, Traction, SHEAR_RATIO,
+    };
+
+    /// A rigid sphere of radius 20 mm between the pads, closed 1 mm (each
+    /// pad 0.5 mm), native resolution, μ = 0.5.
+    fn sphere_grasp() -> (Scene, GraspContact, SensorParams) {
+        let sensor = SensorParams::native();
+        let (scene, contact) = contact_of(
+            object("Sphere", sphere(20.0), Relief::Smooth, RIGID),
+            &sensor,
+            Point3::origin(),
+        );
+        (scene, contact, sensor)
+    }
+
+    fn load(mass_kg: f64, friction: f64, lever_arm: f64) -> Load {
+        Load {
+            mass_kg,
+            friction,
+            lever_arm,
+            damage_force: f64::INFINITY,
+        }
+    }
+
+    /// No slip geometry: gravity along +y of the left pad (the approach
+    /// axis −z is the pad's +y), no lever arm.
+    fn straight_down() -> LiftGeometry {
+        LiftGeometry {
+            down: (0.0, 1.0),
+            twist_sign: 0.0,
+        }
+    }
+
+    #[test]
+    fn no_load_no_shear() {
+        let (_, contact, _) = sphere_grasp();
+        let b = contact.balance(1.0);
+        let t = Traction::new(&contact, &b);
+        assert_eq!(t.shift_for(0.0, 0.5), Some(0.0));
+        assert_eq!(t.force_at_shift(0.0, 0.5), 0.0);
+        let mut state = LiftState::new(LiftParams::default(), straight_down());
+        let (frame, poses) = state.step(&contact, &b, &load(0.0, 0.5, 0.0), 2.0, 0.025);
+        assert_eq!(frame.shift_mm, 0.0);
+        assert!(!frame.slipping && !frame.dropped);
+        assert_eq!(poses, vec![ImprintPose::default()]);
+    }
+
+    /// The tangential force of a Winkler sphere patch under a rigid shift u,
+    /// in closed form (docs/simulator.md): with s = k_t·u/(μ·k) ≤ δ,
+    /// Q = π·R·μ·k·(2·s·δ − s²) per pad; μ·P = π·R·μ·k·δ² at s = δ.
+    fn winkler_sphere_q(r: f64, delta: f64, k: f64, mu: f64, u: f64) -> f64 {
+        let s = (SHEAR_RATIO * k * u / (mu * k)).min(delta);
+        std::f64::consts::PI * r * mu * k * (2.0 * s * delta - s * s)
+    }
+
+    #[test]
+    fn a_sphere_patch_shears_as_the_winkler_partial_slip_closed_form() {
+        let (_, contact, sensor) = sphere_grasp();
+        let (r, mu, k) = (20.0, 0.5, sensor.gel_stiffness());
+        let b = contact.balance(1.0);
+        let delta = b.delta_left;
+        assert!((delta - 0.5).abs() < 1e-6, "symmetric split: {delta}");
+        let t = Traction::new(&contact, &b);
+        // Initial tangential stiffness k_t·A, A = 2πRδ per pad.
+        let u0 = 1e-4;
+        let stiffness = t.force_at_shift(u0, mu) / u0;
+        let want = 2.0 * SHEAR_RATIO * k * 2.0 * std::f64::consts::PI * r * delta;
+        assert!(
+            (stiffness / want - 1.0).abs() < 0.03,
+            "stiffness {stiffness:.4} N/mm, closed form {want:.4}"
+        );
+        // Compliance through partial slip up to the full-slip shift.
+        let full = mu * delta / SHEAR_RATIO;
+        for frac in [0.1, 0.3, 0.5, 0.7, 0.9] {
+            let u = frac * full;
+            let q = t.force_at_shift(u, mu);
+            let want = 2.0 * winkler_sphere_q(r, delta, k, mu, u);
+            assert!(
+                (q / want - 1.0).abs() < 0.03,
+                "u = {u:.3} mm: Q = {q:.4} N, closed form {want:.4}"
+            );
+        }
+        // And the stick zone shrinks from the edge as the load rises.
+        let sticks: Vec<f64> = [0.2, 0.5, 0.8]
+            .iter()
+            .map(|f| t.stick_fraction(f * full, mu))
+            .collect();
+        assert!(sticks[0] > sticks[1] && sticks[1] > sticks[2], "{sticks:?}");
+        // Closed form: the stick radius c² = 2R(δ − s), area fraction 1 − s/δ.
+        assert!((sticks[1] - 0.5).abs() < 0.03, "{sticks:?}");
+    }
+
+    /// The load M·(g + a) that puts a grasp at `ratio` of its friction limit.
+    fn accel_for(limit: f64, mass_kg: f64, ratio: f64) -> f64 {
+        ratio * limit / mass_kg - G
+    }
+
+    #[test]
+    fn gross_slip_starts_at_the_coulomb_limit() {
+        let (_, contact, _) = sphere_grasp();
+        let b = contact.balance(1.0);
+        let mu = 0.5;
+        // μ·P of both pads against 2·μ·F_n.
+        let limit = Traction::new(&contact, &b).force_limit(mu);
+        assert!((limit / (2.0 * mu * b.force) - 1.0).abs() < 1e-9);
+        let mass = 0.1 * limit / G; // weight alone a tenth of the limit
+        for (ratio, slips) in [(0.98, false), (1.02, true)] {
+            let mut state = LiftState::new(LiftParams::default(), straight_down());
+            let accel = accel_for(limit, mass, ratio);
+            let l = load(mass, mu, 0.0);
+            let frames: Vec<_> = (0..8)
+                .map(|_| state.step(&contact, &b, &l, accel, 0.025).0)
+                .collect();
+            assert_eq!(
+                frames.iter().any(|f| f.slipping),
+                slips,
+                "load at {ratio} of μP: {frames:?}"
+            );
+            if slips {
+                // The slide accelerates against kinetic friction (0.8 μ) and
+                // ends in a drop.
+                assert!(frames.last().is_some_and(|f| f.dropped), "{frames:?}");
+            } else {
+                assert_eq!(state.max_slide_mm(), 0.0);
+                assert!(state.stable());
+            }
+        }
+    }
+
+    #[test]
+    fn torque_past_the_torsion_limit_turns_the_object() {
+        let (_, contact, _) = sphere_grasp();
+        let b = contact.balance(1.0);
+        let mu = 0.5;
+        let t = Traction::new(&contact, &b);
+        let arm = 10.0;
+        // Light enough that friction carries the weight easily; the moment
+        // W·arm against the torsion limit.
+        let moment_limit = t.moment_limit(mu);
+        let geometry = LiftGeometry {
+            down: (0.0, 1.0),
+            twist_sign: 1.0,
+        };
+        for (ratio, turns) in [(0.97, false), (1.03, true)] {
+            let mass = ratio * moment_limit / arm / G;
+            assert!(mass * G < 0.5 * t.force_limit(mu), "translation holds");
+            let mut state = LiftState::new(LiftParams::default(), geometry);
+            let frames: Vec<_> = (0..6)
+                .map(|_| state.step(&contact, &b, &load(mass, mu, arm), 0.0, 0.025).0)
+                .collect();
+            assert_eq!(frames.iter().any(|f| f.turning), turns, "{frames:?}");
+            assert!(frames.iter().all(|f| !f.slipping));
+            if turns {
+                assert!(state.max_twist_deg() > 2.0 && !state.stable());
+            } else {
+                assert_eq!(state.max_twist_deg(), 0.0);
+            }
+        }
+    }
+
+    /// The intensity-weighted centroid of the imprint, pixels (col, row).
+    fn centroid(img: &[u8], background: &[f64; 3], width: usize) -> (f64, f64) {
+        let (mut w, mut x, mut y) = (0.0, 0.0, 0.0);
+        for (i, px) in img.chunks(3).enumerate() {
+            let m: f64 = px
+                .iter()
+                .zip(background)
+                .map(|(&v, b)| (f64::from(v) - b).abs())
+                .sum();
+            w += m;
+            x += m * (i % width) as f64;
+            y += m * (i / width) as f64;
+        }
+        (x / w, y / w)
+    }
+
+    #[test]
+    fn a_lift_frame_shows_the_imprint_moved_by_the_gel_shear() {
+        let (_, contact, sensor) = sphere_grasp();
+        let sensor = SensorParams {
+            noise_sigma: 0.0,
+            residual_sigma: 0.0,
+            ..sensor
+        };
+        let b = contact.balance(1.0);
+        let mu = 0.5;
+        let limit = Traction::new(&contact, &b).force_limit(mu);
+        let mass = 0.5 * limit / G;
+        let mut state = LiftState::new(LiftParams::default(), straight_down());
+        let (frame, poses) = state.step(&contact, &b, &load(mass, mu, 0.0), 0.0, 0.025);
+        assert!(!frame.slipping && frame.shift_mm > 0.0);
+        let indentation = contact.left.gel_indentation(b.delta_left);
+        let mut noise = SensorNoise::new(&sensor, 1);
+        let hold = render(&sensor, &indentation, &mut noise);
+        let cop = Traction::new(&contact, &b).left_cop();
+        let lifted = render_lift(&sensor, &indentation, cop, &poses, false, &mut noise);
+        let w = sensor.width as usize;
+        let (c0, r0) = centroid(&hold.data, &sensor.background, w);
+        let (c1, r1) = centroid(&lifted.data, &sensor.background, w);
+        // Gravity along the pad's +y, which runs up the image (rows count
+        // down): the imprint moves up by shift / pixel height.
+        let want_rows = -frame.shift_mm / sensor.pixel_height();
+        assert!(want_rows.abs() > 2.0, "a visible shift: {want_rows:.2} px");
+        assert!(
+            (r1 - r0 - want_rows).abs() < 0.05 * want_rows.abs() + 0.1,
+            "rows moved {:.2}, predicted {want_rows:.2}",
+            r1 - r0
+        );
+        assert!((c1 - c0).abs() < 0.1, "no sideways motion: {:.3}", c1 - c0);
+    }
+}

@@ -9,6 +9,7 @@
 //! Every crate of the workspace that touches pixels uses this one: the
 //! networks, the grasp geometry, the data set, the simulator and the service.
 
+pub mod bars;
 pub mod plot;
 
 use std::io::Cursor;

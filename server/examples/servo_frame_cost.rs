@@ -1,6 +1,7 @@
 //! Where one ServoStep frame's CPU time goes, in process: image check and
 //! resize, E_p (candle's network and the fast inference path), and the
-//! controller (RLS + Riccati). Prints medians in µs.
+//! controller (RLS + Riccati) while closing, and the slip watch (image
+//! registration) while lifting. Prints medians in µs.
 //!
 //! `cargo run --release -p phytac-server --example servo_frame_cost`
 
@@ -9,7 +10,7 @@ use std::time::Instant;
 use candle_core::Device;
 use phytac_models::control::ControlModel;
 use phytac_proto::v1 as pb;
-use phytac_server::servo::state::ServoState;
+use phytac_server::servo::state::{FrameInput, GraspPhase, ServoState};
 use phytac_server::servo::SessionOptions;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -25,19 +26,30 @@ fn main() -> anyhow::Result<()> {
         model.config.image_height as u32,
     );
     for (fw, fh, reference) in [(100u32, 175u32, true), (100, 175, false), (400, 700, false)] {
+        // A round imprint on the grey: the slip watch registers it.
+        let mut data = vec![110u8; (fw * fh * 3) as usize];
+        for y in 0..fh {
+            for x in 0..fw {
+                let r =
+                    (f64::from(x) - f64::from(fw) / 2.0).hypot(f64::from(y) - f64::from(fh) / 2.0);
+                let v = 110.0 + 80.0 * (-(r / (0.15 * f64::from(fw))).powi(2)).exp();
+                data[((y * fw + x) * 3) as usize] = v as u8;
+            }
+        }
         let img = pb::Image {
             data: Some(pb::image::Data::Raw(pb::RawImage {
                 width: fw,
                 height: fh,
                 channels: 3,
-                data: vec![110; (fw * fh * 3) as usize],
+                data,
             })),
         };
         let images = phytac_server::images::ImageLimits::default();
         let goal = images.decode(Some(&img), "g", w, h)?;
         let z_goal = model.encode(&[&goal])?.remove(0);
         let mut state = ServoState::new(&model, z_goal, &SessionOptions::default())?;
-        let (mut t_img, mut t_enc, mut t_ctl) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut t_img, mut t_enc, mut t_ctl, mut t_lift) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for step in 1..=2000u64 {
             let t0 = Instant::now();
             let x = images.decode(Some(&img), "f", w, h)?;
@@ -48,18 +60,38 @@ fn main() -> anyhow::Result<()> {
                 model.encode(&[&x])?.remove(0)
             };
             let t2 = Instant::now();
-            let _ = state.frame(&model, &z, 40.0 - step as f64 * 1e-4, step);
+            // The first half closes (the goal is this frame: HOLD after
+            // τ frames), the second lifts.
+            let lifting = step > 1000;
+            let input = FrameInput {
+                latent: &z,
+                image: &x,
+                feedback_mm: 40.0 - step as f64 * 1e-4,
+                step,
+                phase: if lifting {
+                    GraspPhase::Lifting
+                } else {
+                    GraspPhase::Closing
+                },
+                accel_mps2: if lifting { 2.0 } else { 0.0 },
+            };
+            state.frame(&model, input)?;
             let t3 = Instant::now();
             t_img.push((t1 - t0).as_secs_f64() * 1e6);
             t_enc.push((t2 - t1).as_secs_f64() * 1e6);
-            t_ctl.push((t3 - t2).as_secs_f64() * 1e6);
+            if lifting {
+                t_lift.push((t3 - t2).as_secs_f64() * 1e6);
+            } else {
+                t_ctl.push((t3 - t2).as_secs_f64() * 1e6);
+            }
         }
         println!(
-            "{fw}×{fh} ({}): image check + resize {:.0} µs, E_p {:.0} µs, controller {:.0} µs (medians of 2000)",
+            "{fw}×{fh} ({}): image check + resize {:.0} µs, E_p {:.0} µs, controller {:.0} µs closing, {:.0} µs lifting (medians of 2000 / 1000 / 1000)",
             if reference { "E_p by candle" } else { "E_p by the fast path" },
             median(t_img),
             median(t_enc),
-            median(t_ctl)
+            median(t_ctl),
+            median(t_lift)
         );
     }
     Ok(())

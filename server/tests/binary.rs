@@ -337,6 +337,7 @@ async fn servo_frames(
                 step,
                 image: imprint(IMPRINT_START_PX + step as f64),
                 feedback_mm: 40.0 - 0.2 * step as f64,
+                ..Default::default()
             })),
         })
         .await?;

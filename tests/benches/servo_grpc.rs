@@ -1,8 +1,9 @@
 //! ServoStep over real gRPC on loopback with the shipped weights: per-frame
 //! latency (frame sent → command received: image decode and resize, E_p,
 //! controller, transport) with 1 and with 64 sessions each streaming at
-//! 40 Hz, for 100×175 frames and native 400×700 frames. Prints the median,
-//! p90, p99 and max in ms, and the frames answered per second.
+//! 40 Hz, for 100×175 frames and native 400×700 frames, and with half the
+//! sessions lifting (their frames registered by the slip watch). Prints the
+//! median, p90, p99 and max in ms, and the frames answered per second.
 //!
 //! Run: `cargo bench -p phytac-e2e --bench servo_grpc` (`-- quick` for 1 s
 //! per case instead of 4 s).
@@ -39,15 +40,47 @@ fn image(w: u32, h: u32, k: u32) -> pb::Image {
     }
 }
 
+/// A `w × h` frame with a soft round imprint moved `up` px up the image:
+/// the lift's shear.
+fn lifted(w: u32, h: u32, up: f64) -> pb::Image {
+    let (wu, hu) = (w as usize, h as usize);
+    let r = 0.2 * w as f64;
+    let mut d = vec![110u8; wu * hu * 3];
+    for y in 0..hu {
+        for x in 0..wu {
+            let dist = (x as f64 - w as f64 / 2.0).hypot(y as f64 - (h as f64 / 2.0 - up));
+            let v = ((r - dist) / 3.0).clamp(0.0, 1.0);
+            d[(y * wu + x) * 3] = (110.0 + 60.0 * v) as u8;
+            d[(y * wu + x) * 3 + 2] = (110.0 - 40.0 * v) as u8;
+        }
+    }
+    pb::Image {
+        data: Some(Data::Raw(pb::RawImage {
+            width: w,
+            height: h,
+            channels: 3,
+            data: d,
+        })),
+    }
+}
+
 /// One session streaming `frames` at 40 Hz; returns each frame's latency.
+/// A lifting session's goal is its first frame: it holds after τ frames
+/// and streams the rest as LIFTING frames.
 async fn session(
     mut client: PhytacClient<Channel>,
     frames: Vec<pb::Image>,
     duration: Duration,
+    lifting: bool,
 ) -> anyhow::Result<Vec<f64>> {
     let (tx, rx) = mpsc::channel(4);
-    tx.send(pb::ServoRequest {
-        msg: Some(Msg::Start(pb::ServoStart {
+    let start = if lifting {
+        pb::ServoStart {
+            goal: frames.first().cloned(),
+            ..Default::default()
+        }
+    } else {
+        pb::ServoStart {
             goal: frames.last().cloned(),
             // Never abort or hold: every frame exercises the full law.
             options: Some(pb::ServoOptions {
@@ -55,7 +88,10 @@ async fn session(
                 ..Default::default()
             }),
             ..Default::default()
-        })),
+        }
+    };
+    tx.send(pb::ServoRequest {
+        msg: Some(Msg::Start(start)),
     })
     .await?;
     let mut answers = client
@@ -71,13 +107,25 @@ async fn session(
     while t0.elapsed() < duration {
         tick.tick().await;
         step += 1;
-        let img = frames[(step as usize) % frames.len()].clone();
+        // Closing frames until HOLD (τ = 5), then the lift.
+        let lift_now = lifting && step > 8;
+        let img = if lifting && !lift_now {
+            frames[0].clone()
+        } else {
+            frames[(step as usize) % frames.len()].clone()
+        };
         let t = Instant::now();
         tx.send(pb::ServoRequest {
             msg: Some(Msg::Frame(pb::TactileFrame {
                 step,
                 image: Some(img),
                 feedback_mm: 40.0,
+                phase: if lift_now {
+                    pb::GraspPhase::Lifting as i32
+                } else {
+                    pb::GraspPhase::Closing as i32
+                },
+                accel_mps2: if lift_now { 2.0 } else { 0.0 },
             })),
         })
         .await?;
@@ -120,12 +168,25 @@ async fn run() -> anyhow::Result<()> {
         "{:>10} {:>9} {:>8} {:>8} {:>8} {:>8} {:>10}",
         "frame", "sessions", "median", "p90", "p99", "max", "frames/s"
     );
-    for (w, h) in [(100u32, 175u32), (400, 700)] {
+    for (w, h, lifting) in [(100u32, 175u32, false), (400, 700, false), (100, 175, true)] {
         let frames: Vec<pb::Image> = (0..50).map(|k| image(w, h, k)).collect();
+        // The lift's imprint sways with the load, a pixel and a half.
+        let lift_frames: Vec<pb::Image> = (0..50)
+            .map(|k| lifted(w, h, 1.5 * (f64::from(k) * 0.25).sin().abs()))
+            .collect();
         for n in [1usize, 64] {
             let t = Instant::now();
+            // With `lifting`, every other session lifts (one of one).
             let tasks: Vec<_> = (0..n)
-                .map(|_| tokio::spawn(session(client.clone(), frames.clone(), duration)))
+                .map(|i| {
+                    let lifts = lifting && i % 2 == 0;
+                    let f = if lifts {
+                        lift_frames.clone()
+                    } else {
+                        frames.clone()
+                    };
+                    tokio::spawn(session(client.clone(), f, duration, lifts))
+                })
                 .collect();
             let mut all = Vec::new();
             for task in tasks {
@@ -135,7 +196,7 @@ async fn run() -> anyhow::Result<()> {
             all.sort_by(f64::total_cmp);
             println!(
                 "{:>10} {:>9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>10.0}",
-                format!("{w}×{h}"),
+                format!("{w}×{h}{}", if lifting { " lift" } else { "" }),
                 n,
                 quantile(&all, 0.5),
                 quantile(&all, 0.9),

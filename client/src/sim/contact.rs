@@ -149,6 +149,42 @@ impl PadContact {
         (moment * self.pixel_area, (cx, cy))
     }
 
+    /// The contact patch at advance δ: pressure (N/mm²) and pad
+    /// coordinates (mm) of every pixel in contact. O(pixels).
+    pub fn patch(&self, delta: f64) -> Vec<PatchPoint> {
+        self.gap
+            .iter()
+            .enumerate()
+            .filter(|(_, &g)| g < delta)
+            .map(|(i, &g)| {
+                let (x, y) = self.pixel_xy(i);
+                PatchPoint {
+                    pressure: self.k_eff * (delta - g),
+                    x,
+                    y,
+                }
+            })
+            .collect()
+    }
+
+    /// The contact's effective normal Winkler modulus (gel and object in
+    /// series), N/mm³.
+    pub fn stiffness(&self) -> f64 {
+        self.k_eff
+    }
+
+    /// Area of one pixel, mm².
+    pub fn pixel_area(&self) -> f64 {
+        self.pixel_area
+    }
+
+    /// The share of a closure (normal or tangential) the gel takes, the
+    /// rest going into the object's own compliance: `k_eff / k_gel`, 1 for
+    /// a rigid object.
+    pub fn gel_share(&self) -> f64 {
+        self.k_eff / self.k_gel
+    }
+
     /// The gel's deepest indentation at advance δ, mm (0 out of contact):
     /// what the imprint's brightest point shows, whatever the object's own
     /// compliance took.
@@ -184,6 +220,17 @@ impl PadContact {
             0.5 * self.pad_h - (row + 0.5) * self.pixel_h,
         )
     }
+}
+
+/// One pixel of a contact patch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PatchPoint {
+    /// Normal pressure, N/mm².
+    pub pressure: f64,
+    /// Pad x, mm.
+    pub x: f64,
+    /// Pad y, mm.
+    pub y: f64,
 }
 
 /// Both pads of a grasp.

@@ -240,7 +240,7 @@ pub fn draw_trial(scene: &Scene, rng: &mut impl Rng) -> Option<TrialPlan> {
         planned_closing,
         -Vector3::z(),
         actual.width,
-        1.0,
+        planner_score(scene, &planned_center, &planned_closing),
     )
     .ok()?;
     let friction = scene.spec.friction * (0.1 * noise(rng, 1.0)).exp();
@@ -250,6 +250,26 @@ pub fn draw_trial(scene: &Scene, rng: &mut impl Rng) -> Option<TrialPlan> {
         friction,
         lift_accel: 1.0 + 2.0 * rng.random::<f64>(),
     })
+}
+
+/// The planner's score S of a top-down pose it planned, in [0, 1]: a
+/// stand-in for a learned grasp quality (the paper's GraspNet), which
+/// rates grasps through the middle of what it sees above those near an
+/// edge. Here: 1 through the centroid of the object's surface sample,
+/// falling linearly to 0.5 at a quarter of the object's half-width off it,
+/// across the closing axis. Deterministic in the planned pose, so it
+/// draws nothing from the trial's random stream. O(vertices).
+pub fn planner_score(scene: &Scene, center: &Point3<f64>, closing: &Vector3<f64>) -> f64 {
+    let centroid = scene.cloud.centroid();
+    let side = Vector3::z().cross(closing);
+    let side = if side.norm() > 1e-9 {
+        side.normalize()
+    } else {
+        return 1.0;
+    };
+    let half = scene.half_extent(&centroid, &side).max(1e-6);
+    let offset = (center - centroid).dot(&side).abs();
+    (1.0 - 0.5 * offset / (0.25 * half)).clamp(0.0, 1.0)
 }
 
 /// Protocol phases.

@@ -19,6 +19,8 @@ pub enum Mode {
     Hold,
     /// A safety bound tripped: open the gripper.
     Abort(String),
+    /// Lifting, slip seen: close by a bounded step, for this reason.
+    Tighten(String),
 }
 
 /// Bounds and hold logic.
@@ -47,6 +49,12 @@ pub struct ControllerConfig {
     pub divergence_factor: f64,
     /// Frames before the divergence check applies.
     pub divergence_frames: u64,
+    /// A servo in contact whose |Δu| stays below this, mm, for
+    /// `settle_frames` frames in a row has settled where the goal's
+    /// nearest reachable imprint is: HOLD there, as it would in the band.
+    pub settle_step_mm: f64,
+    /// Frames of that stillness before HOLD (0: never; only the band).
+    pub settle_frames: u32,
     /// Estimated normal force at or above which the servo no longer
     /// closes, N (infinite: no limit). Sessions set it from the goal.
     pub force_limit_n: f64,
@@ -77,6 +85,8 @@ impl Default for ControllerConfig {
             contact_loss_frames: 3,
             divergence_factor: 3.0,
             divergence_frames: 20,
+            settle_step_mm: 0.02,
+            settle_frames: 10,
             force_limit_n: f64::INFINITY,
             q: 1.0,
             r: 0.1,
@@ -110,7 +120,13 @@ pub struct Controller {
     frames_without_contact: u32,
     first_error: Option<f64>,
     in_band: u32,
+    /// Frames in a row the servo has barely moved, in contact.
+    still: u32,
+    /// D at a HOLD reached by settling (0 for one reached in the band):
+    /// HOLD releases once D rises δ_in above it.
+    hold_level: f64,
     mode: Mode,
+    held: bool,
     frames: u64,
     /// Frames on which the Riccati solve failed and the last gain was kept.
     pub gain_fallbacks: u64,
@@ -143,7 +159,10 @@ impl Controller {
             frames_without_contact: 0,
             first_error: None,
             in_band: 0,
+            still: 0,
+            hold_level: 0.0,
             mode: Mode::Servo,
+            held: false,
             frames: 0,
             gain_fallbacks: 0,
         })
@@ -162,6 +181,75 @@ impl Controller {
     /// The gripper opening at the first frame in contact, once seen.
     pub fn contact_opening_mm(&self) -> Option<f64> {
         self.contact_opening_mm
+    }
+
+    /// The bounds this controller runs with.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+
+    /// Whether the servo has reached HOLD at least once.
+    pub fn has_held(&self) -> bool {
+        self.held
+    }
+
+    /// One lift frame. The LQR no longer acts: the opening is kept
+    /// (HOLD) unless `tighten` asks to close by that many mm, for its
+    /// reason, within the closure bound past first contact and below
+    /// `force_limit_n` (at either bound a slip is ABORT: the grasp cannot
+    /// be tightened further); `lost` is ABORT with its reason. Contact lost
+    /// is ABORT, as while closing. Once ABORT, every later frame answers
+    /// ABORT with Δu = 0.
+    pub fn lift_step(
+        &mut self,
+        feedback_mm: f64,
+        force_n: f64,
+        error: f64,
+        tighten: Option<(f64, String)>,
+        lost: Option<String>,
+        force_limit_n: f64,
+    ) -> Command {
+        self.frames += 1;
+        self.prev = None;
+        if let Mode::Abort(_) = self.mode {
+            return self.answer(0.0, error);
+        }
+        let start = self.start_opening_mm.unwrap_or(feedback_mm);
+        if let Some(reason) = self.contact_fault(start, feedback_mm, force_n) {
+            self.mode = Mode::Abort(format!("during the lift: {reason}"));
+            return self.answer(0.0, error);
+        }
+        if let Some(reason) = lost {
+            self.mode = Mode::Abort(reason);
+            return self.answer(0.0, error);
+        }
+        let Some((step_mm, reason)) = tighten else {
+            self.mode = Mode::Hold;
+            return self.answer(0.0, error);
+        };
+        let mut du = -step_mm.abs();
+        if let Some(contact) = self.contact_opening_mm {
+            let allowed = feedback_mm - (contact - self.config.max_closure_mm);
+            du = du.max(-allowed.max(0.0));
+        }
+        if force_n >= force_limit_n || du > -1e-6 {
+            self.mode = Mode::Abort(format!(
+                "{reason}; cannot tighten: {}",
+                if force_n >= force_limit_n {
+                    format!(
+                        "estimated force {force_n:.2} N at the lift's limit {force_limit_n:.2} N"
+                    )
+                } else {
+                    format!(
+                        "closure bound of {:.2} mm reached",
+                        self.config.max_closure_mm
+                    )
+                }
+            ));
+            return self.answer(0.0, error);
+        }
+        self.mode = Mode::Tighten(reason);
+        self.answer(du, error)
     }
 
     /// One frame: the normalised latent error `e`, the gripper's opening
@@ -210,10 +298,18 @@ impl Controller {
         } else {
             self.in_band = 0;
         }
+        let release = (self.config.release_factor * self.config.hold_threshold)
+            .max(self.hold_level + self.config.hold_threshold);
         match self.mode {
-            Mode::Servo if self.in_band >= self.config.hold_window => self.mode = Mode::Hold,
-            Mode::Hold if d > self.config.release_factor * self.config.hold_threshold => {
-                self.mode = Mode::Servo
+            Mode::Servo if self.in_band >= self.config.hold_window => {
+                self.mode = Mode::Hold;
+                self.held = true;
+                self.hold_level = 0.0;
+            }
+            Mode::Hold if d > release => {
+                self.mode = Mode::Servo;
+                self.hold_level = 0.0;
+                self.still = 0;
             }
             _ => {}
         }
@@ -243,6 +339,21 @@ impl Controller {
                 }
                 du = du.max(-allowed.max(0.0));
             }
+        }
+        if self.mode == Mode::Servo && contact.is_some() && du.abs() < self.config.settle_step_mm {
+            self.still += 1;
+        } else {
+            self.still = 0;
+        }
+        if self.config.settle_frames > 0 && self.still >= self.config.settle_frames {
+            // Settled short of the band: the nearest imprint this contact
+            // reaches. Holding there is what the servo would do anyway,
+            // and it lets the lift begin.
+            self.mode = Mode::Hold;
+            self.held = true;
+            self.hold_level = d;
+            self.still = 0;
+            du = 0.0;
         }
         self.prev = Some((e.clone(), du));
         self.answer(du, d)
@@ -362,10 +473,15 @@ mod tests {
         let e0 = DVector::from_vec(vec![-1.0, -0.4, 0.5]);
         let bv = b.column(0).into_owned();
         let nearest = &e0 - &bv * (bv.dot(&e0) / bv.norm_squared());
-        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+        // Without the settling rule it never holds: D stays above δ_in.
+        let band_only = ControllerConfig {
+            settle_frames: 0,
+            ..ControllerConfig::default()
+        };
+        let mut ctrl = Controller::new(&a, &b, band_only, RlsConfig::default())
             .expect("the discounted gain exists");
         let cmds = run(&mut ctrl, e0.clone(), &a, &b, 200);
-        let mut e = e0;
+        let mut e = e0.clone();
         for c in &cmds {
             e += &b * DVector::from_element(1, c.delta_u_mm);
         }
@@ -376,6 +492,30 @@ mod tests {
         let last = cmds.last().expect("commands");
         assert!((last.error - nearest.norm()).abs() < 1e-3);
         assert_eq!(last.mode, Mode::Servo, "D = {} > δ_in: no HOLD", last.error);
+
+        // With it (the default), the servo holds once it has settled there:
+        // D within a few hundredths of the nearest reachable error, and
+        // still for good.
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("the discounted gain exists");
+        let cmds = run(&mut ctrl, e0, &a, &b, 200);
+        let hold = cmds
+            .iter()
+            .position(|c| c.mode == Mode::Hold)
+            .expect("settles into HOLD");
+        assert!(
+            (cmds[hold].error - nearest.norm()).abs() < 0.05,
+            "HOLD at D = {}, nearest {}",
+            cmds[hold].error,
+            nearest.norm()
+        );
+        assert!(cmds[hold - 9..hold]
+            .iter()
+            .all(|c| c.delta_u_mm.abs() < 0.02));
+        assert!(cmds[hold..]
+            .iter()
+            .all(|c| c.mode == Mode::Hold && c.delta_u_mm == 0.0));
+        assert!(ctrl.has_held());
 
         // Undiscounted, the same plant has no stabilising gain, and says so.
         let undiscounted = ControllerConfig {

@@ -8,6 +8,8 @@
 //! - [`controller`], [`lqr`], [`rls`]: the numerics: the per-session law,
 //!   the Riccati solver and gain, and online identification of the error
 //!   dynamics by recursive least squares;
+//! - [`slip`]: incipient-slip detection through the lift (image
+//!   registration against the frame before it);
 //! - [`resume`]: signed resume tokens, so that any replica continues a
 //!   session;
 //! - [`wire`]: servo options from the wire.
@@ -18,6 +20,7 @@ mod options;
 pub mod resume;
 pub mod rls;
 pub mod sessions;
+pub mod slip;
 pub mod state;
 pub mod stream;
 pub mod wire;

@@ -3,11 +3,44 @@
 //! each frame with E_p and hands its latent here.
 
 use nalgebra::DVector;
+use phytac_image::RgbImage;
 use phytac_models::control::ControlModel;
 
-use super::controller::{Command, Controller, ControllerConfig, ControllerError};
+use super::controller::{Command, Controller, ControllerConfig, ControllerError, Mode};
 use super::rls::RlsConfig;
+use super::slip::{LiftPolicy, LiftWatch, SlipConfig, SlipReading, SlipVerdict};
 use super::SessionOptions;
+
+/// Where the grasp is, as the robot reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GraspPhase {
+    /// Closing toward the goal, or holding before the lift.
+    #[default]
+    Closing,
+    /// The arm is lifting the object.
+    Lifting,
+}
+
+/// Largest |arm acceleration| a frame may report, m/s².
+pub const MAX_ACCEL_MPS2: f64 = 100.0;
+
+/// One frame as the service hands it over: its E_p latent, the frame at
+/// the encoder's resolution, and what the robot reports with it.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput<'a> {
+    /// z = E_p(x).
+    pub latent: &'a [f64],
+    /// The frame, at the control encoder's resolution.
+    pub image: &'a RgbImage,
+    /// Opening feedback, mm.
+    pub feedback_mm: f64,
+    /// Step index.
+    pub step: u64,
+    /// The grasp's phase.
+    pub phase: GraspPhase,
+    /// The arm's vertical acceleration, m/s² (read while lifting).
+    pub accel_mps2: f64,
+}
 
 /// Why a frame was refused. A refused frame changes no state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -23,6 +56,15 @@ pub enum FrameError {
     /// The feedback is NaN or infinite.
     #[error("frame.feedback_mm: {0} is not finite")]
     Feedback(f64),
+    /// The acceleration is NaN, infinite or out of range.
+    #[error("frame.accel_mps2: {0} (must be finite and within ±100 m/s²)")]
+    Accel(f64),
+    /// A lift frame before the servo ever reached HOLD.
+    #[error("frame.phase: LIFTING before the servo reached HOLD (lift once it answers HOLD)")]
+    LiftBeforeHold,
+    /// The phase went back from lifting to closing.
+    #[error("frame.phase: CLOSING after LIFTING (a session's lift does not go back; open a new session to grasp again)")]
+    PhaseBack,
     /// The latent has the wrong size (a bug, not a caller error).
     #[error("latent of size {got}, the control encoder gives {want}")]
     Latent {
@@ -41,6 +83,10 @@ pub struct ServoState {
     goal: Vec<f64>,
     controller: Controller,
     last_step: Option<u64>,
+    lift: LiftWatch,
+    lift_policy: LiftPolicy,
+    slip: SlipConfig,
+    lift_force_limit_n: f64,
 }
 
 /// One frame's answer with what the service reports beside it.
@@ -52,6 +98,8 @@ pub struct FrameAnswer {
     pub force_n: f64,
     /// e = diag(1/S_scale)(z − z_g), whose norm is `command.error`.
     pub error_vector: Vec<f64>,
+    /// The slip detector's reading, on lift frames of a slip-aware session.
+    pub slip: Option<SlipReading>,
 }
 
 impl ServoState {
@@ -62,12 +110,13 @@ impl ServoState {
         goal_latent: Vec<f64>,
         options: &SessionOptions,
     ) -> Result<Self, ControllerError> {
+        let goal_force = model.force_n(&goal_latent);
         let config = ControllerConfig {
             hold_threshold: options.hold_threshold,
             hold_window: options.hold_window,
             max_step_mm: options.max_step_mm,
             max_closure_mm: options.max_closure_mm,
-            force_limit_n: options.max_force_ratio * model.force_n(&goal_latent),
+            force_limit_n: options.max_force_ratio * goal_force,
             ..ControllerConfig::default()
         };
         let controller = Controller::new(
@@ -80,15 +129,23 @@ impl ServoState {
             goal: goal_latent,
             controller,
             last_step: None,
+            lift: LiftWatch::default(),
+            lift_policy: options.lift_policy,
+            slip: options.slip,
+            lift_force_limit_n: options.max_lift_force_ratio * goal_force,
         })
     }
 
-    /// A state from its parts (a resumed or test session).
+    /// A state from its parts (a test session), with the default lift.
     pub fn from_parts(goal: Vec<f64>, controller: Controller, last_step: Option<u64>) -> Self {
         Self {
             goal,
             controller,
             last_step,
+            lift: LiftWatch::default(),
+            lift_policy: LiftPolicy::default(),
+            slip: SlipConfig::default(),
+            lift_force_limit_n: f64::INFINITY,
         }
     }
 
@@ -107,14 +164,18 @@ impl ServoState {
         &self.controller
     }
 
-    /// Serves one frame whose latent is `z` = E_p(x_c).
+    /// Serves one frame. A refused frame changes no state.
     pub fn frame(
         &mut self,
         model: &ControlModel,
-        z: &[f64],
-        feedback_mm: f64,
-        step: u64,
+        input: FrameInput<'_>,
     ) -> Result<FrameAnswer, FrameError> {
+        let FrameInput {
+            latent: z,
+            feedback_mm,
+            step,
+            ..
+        } = input;
         if let Some(last) = self.last_step {
             if step <= last {
                 return Err(FrameError::OutOfOrder { step, last });
@@ -122,6 +183,16 @@ impl ServoState {
         }
         if !feedback_mm.is_finite() {
             return Err(FrameError::Feedback(feedback_mm));
+        }
+        if !(input.accel_mps2.is_finite() && input.accel_mps2.abs() <= MAX_ACCEL_MPS2) {
+            return Err(FrameError::Accel(input.accel_mps2));
+        }
+        match input.phase {
+            GraspPhase::Lifting if !self.lift.lifting() && !self.controller.has_held() => {
+                return Err(FrameError::LiftBeforeHold)
+            }
+            GraspPhase::Closing if self.lift.lifting() => return Err(FrameError::PhaseBack),
+            _ => {}
         }
         let m = model.config.latent_dim;
         if z.len() != m || self.goal.len() != m {
@@ -133,11 +204,87 @@ impl ServoState {
         self.last_step = Some(step);
         let e: DVector<f64> = model.error(z, &self.goal);
         let force_n = model.force_n(z);
-        let command = self.controller.step(&e, feedback_mm, force_n);
+        let (command, slip) = match input.phase {
+            GraspPhase::Closing => {
+                let command = self.controller.step(&e, feedback_mm, force_n);
+                let in_contact = self.controller.contact_opening_mm().is_some();
+                self.lift
+                    .closing_frame(input.image, feedback_mm, force_n, in_contact);
+                (command, None)
+            }
+            GraspPhase::Lifting => self.lift_frame(&input, e.norm(), force_n),
+        };
         Ok(FrameAnswer {
             command,
             force_n,
             error_vector: e.as_slice().to_vec(),
+            slip,
         })
+    }
+
+    /// A lift frame: keep the opening, or tighten on slip (slip-aware).
+    fn lift_frame(
+        &mut self,
+        input: &FrameInput<'_>,
+        error: f64,
+        force_n: f64,
+    ) -> (Command, Option<SlipReading>) {
+        let limit = self.lift_force_limit_n;
+        if self.lift_policy == LiftPolicy::Blind {
+            // The lift still begins, so that the phase cannot go back.
+            self.lift.begin_blind();
+            let command =
+                self.controller
+                    .lift_step(input.feedback_mm, force_n, error, None, None, limit);
+            return (command, None);
+        }
+        let first = !self.lift.lifting();
+        let (reading, verdict) = self
+            .lift
+            .lift_frame(input.image, input.accel_mps2, &self.slip);
+        let margin = self.slip.lift_margin;
+        let (tighten, lost, anticipated) = match verdict {
+            SlipVerdict::Holds if first && margin > 0.0 => (
+                Some((
+                    self.tighten_step_mm(force_n, margin),
+                    format!(
+                        "anticipatory: grip raised {:.0} % for the lift",
+                        100.0 * margin
+                    ),
+                )),
+                None,
+                true,
+            ),
+            SlipVerdict::Holds => (None, None, false),
+            SlipVerdict::Tighten(why) => (
+                Some((self.tighten_step_mm(force_n, self.slip.tighten_ratio), why)),
+                None,
+                false,
+            ),
+            SlipVerdict::Lost(why) => (None, Some(why), false),
+        };
+        let command =
+            self.controller
+                .lift_step(input.feedback_mm, force_n, error, tighten, lost, limit);
+        if matches!(command.mode, Mode::Tighten(_)) {
+            if anticipated {
+                self.lift.anticipated(&self.slip);
+            } else {
+                self.lift.tightened(&self.slip);
+            }
+        }
+        (command, Some(reading))
+    }
+
+    /// One tightening's closing step, mm: the closure that adds `ratio`
+    /// of the frame's force at the force-per-closure slope the closing
+    /// frames showed, within [0.02, 2·max_step_mm]; one `max_step_mm` when
+    /// the slope could not be read.
+    fn tighten_step_mm(&self, force_n: f64, ratio: f64) -> f64 {
+        let most = 2.0 * self.controller.config().max_step_mm;
+        match self.lift.force_slope() {
+            Some(slope) => (ratio * force_n.max(0.0) / slope).clamp(0.02, most),
+            None => self.controller.config().max_step_mm,
+        }
     }
 }

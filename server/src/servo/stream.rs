@@ -18,7 +18,7 @@ use tonic::{Status, Streaming};
 use super::controller::Mode;
 use super::resume::{self, Payload, ResumeError, ResumeKey};
 use super::sessions::{Goal, SessionError, SessionStore};
-use super::state::{FrameError, ServoState};
+use super::state::{FrameError, FrameInput, GraspPhase, ServoState};
 use super::SessionOptions;
 use crate::calls::CallSession;
 use crate::images::ImageLimits;
@@ -309,7 +309,19 @@ async fn serve_frame(
         control.config.image_width as u32,
         control.config.image_height as u32,
     );
-    let (step, feedback_mm, image) = (frame.step, frame.feedback_mm, frame.image);
+    let phase = match pb::GraspPhase::try_from(frame.phase) {
+        Ok(pb::GraspPhase::Unspecified | pb::GraspPhase::Closing) => GraspPhase::Closing,
+        Ok(pb::GraspPhase::Lifting) => GraspPhase::Lifting,
+        Err(_) => {
+            attached.servo = Some(state);
+            return Err(Status::invalid_argument(format!(
+                "frame.phase: unknown value {} (CLOSING 1, LIFTING 2)",
+                frame.phase
+            )));
+        }
+    };
+    let (step, feedback_mm, accel_mps2, image) =
+        (frame.step, frame.feedback_mm, frame.accel_mps2, frame.image);
     let t0 = std::time::Instant::now();
     let (state, answer) = tokio::task::spawn_blocking(move || {
         let mut state = state;
@@ -319,7 +331,15 @@ async fn serve_frame(
                 .encode(&[&image])
                 .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;
             let z = z.into_iter().next().unwrap_or_default();
-            Ok::<_, Status>(state.frame(&control, &z, feedback_mm, step)?)
+            let input = FrameInput {
+                latent: &z,
+                image: &image,
+                feedback_mm,
+                step,
+                phase,
+                accel_mps2,
+            };
+            Ok::<_, Status>(state.frame(&control, input)?)
         })();
         (state, answer)
     })
@@ -348,7 +368,18 @@ async fn serve_frame(
         Mode::Servo => (pb::ServoMode::Servo, String::new()),
         Mode::Hold => (pb::ServoMode::Hold, String::new()),
         Mode::Abort(r) => (pb::ServoMode::Abort, r.clone()),
+        Mode::Tighten(r) => (pb::ServoMode::Tighten, r.clone()),
     };
+    let tightenings = answer.slip.map(|r| r.tightenings);
+    let slip = answer.slip.map(|r| pb::SlipEstimate {
+        shift_x_mm: r.shift_mm.0,
+        // Image y runs down; the pad's y, toward the fingertip, up.
+        shift_y_mm: -r.shift_mm.1,
+        twist_deg: -r.twist_rad.to_degrees(),
+        unexplained_mm: r.unexplained_mm,
+        compliance_ratio: r.compliance_ratio,
+        tightenings: tightenings.unwrap_or(0),
+    });
     Ok(pb::ServoCommand {
         step,
         delta_u_mm: answer.command.delta_u_mm,
@@ -359,5 +390,6 @@ async fn serve_frame(
         estimated_force_n: answer.force_n,
         error_vector: answer.error_vector,
         resume_token,
+        slip,
     })
 }

@@ -4,6 +4,7 @@
 use phytac_proto::v1 as pb;
 use tonic::Status;
 
+use super::slip::{LiftPolicy, SlipConfig};
 use super::SessionOptions;
 
 /// Session options from the wire, defaults for unset fields.
@@ -31,19 +32,94 @@ pub fn session_options(
             )))
         }
     };
+    let max_force_ratio = match o.max_force_ratio {
+        None => d.max_force_ratio,
+        Some(x) if x.is_finite() && x >= 1.0 => x,
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.max_force_ratio: {x} (must be finite and >= 1)"
+            )))
+        }
+    };
+    let lift_policy = match pb::LiftPolicy::try_from(o.lift_policy) {
+        Ok(pb::LiftPolicy::Unspecified | pb::LiftPolicy::SlipAware) => LiftPolicy::SlipAware,
+        Ok(pb::LiftPolicy::Blind) => LiftPolicy::Blind,
+        Err(_) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.lift_policy: unknown value {} (SLIP_AWARE 1, BLIND 2)",
+                o.lift_policy
+            )))
+        }
+    };
+    let max_lift_force_ratio = match o.max_lift_force_ratio {
+        None => d.max_lift_force_ratio.max(max_force_ratio),
+        Some(x) if x.is_finite() && x >= max_force_ratio => x,
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.max_lift_force_ratio: {x} (must be finite and >= max_force_ratio {max_force_ratio})"
+            )))
+        }
+    };
+    let slip_default = SlipConfig::default();
+    let tighten_ratio = match o.tighten_ratio {
+        None => slip_default.tighten_ratio,
+        Some(x) if x.is_finite() && x > 0.0 && x <= 1.0 => x,
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.tighten_ratio: {x} (must be in (0, 1])"
+            )))
+        }
+    };
+    let lift_margin = match o.lift_margin {
+        None => slip_default.lift_margin,
+        Some(x) if x.is_finite() && (0.0..=1.0).contains(&x) => x,
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.lift_margin: {x} (must be in [0, 1])"
+            )))
+        }
+    };
+    let max_tightenings = match o.max_tightenings {
+        None => slip_default.max_tightenings,
+        Some(n) if n <= 20 => n,
+        Some(n) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.max_tightenings: {n} (must be 0..=20)"
+            )))
+        }
+    };
+    let pad_mm = match &o.pad {
+        None => slip_default.pad_mm,
+        Some(p) => {
+            let side = |v: f64, name: &str| {
+                if v.is_finite() && v > 0.0 && v <= 500.0 {
+                    Ok(v)
+                } else {
+                    Err(Status::invalid_argument(format!(
+                        "{field}.pad.{name}: {v} (must be in (0, 500] mm)"
+                    )))
+                }
+            };
+            (
+                side(p.width_mm, "width_mm")?,
+                side(p.height_mm, "height_mm")?,
+            )
+        }
+    };
     Ok(SessionOptions {
         hold_threshold: positive(o.hold_threshold, "hold_threshold", d.hold_threshold)?,
         hold_window,
         max_step_mm: positive(o.max_step_mm, "max_step_mm", d.max_step_mm)?,
         max_closure_mm: positive(o.max_closure_mm, "max_closure_mm", d.max_closure_mm)?,
-        max_force_ratio: match o.max_force_ratio {
-            None => d.max_force_ratio,
-            Some(x) if x.is_finite() && x >= 1.0 => x,
-            Some(x) => {
-                return Err(Status::invalid_argument(format!(
-                    "{field}.max_force_ratio: {x} (must be finite and >= 1)"
-                )))
-            }
+        max_force_ratio,
+        lift_policy,
+        max_lift_force_ratio,
+        slip: SlipConfig {
+            tighten_ratio,
+            max_tightenings,
+            lift_margin,
+            pad_mm,
+            ..slip_default
         },
     })
 }

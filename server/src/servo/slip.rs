@@ -1,0 +1,832 @@
+//! Incipient-slip detection through the lift (docs/method.md, "The lift"):
+//! the imprint's motion against the last frame before the lift, by image
+//! registration, judged against the load the robot says it applies.
+//!
+//! Why these signals. While the whole patch sticks, the imprint moves
+//! elastically with the load: its shift is proportional to `g + a`, at the
+//! contact's tangential compliance. As the load nears the friction limit,
+//! the patch's edge slips first, so the secant compliance (shift per unit
+//! load) rises above what it was at the start of the lift; at gross slip
+//! the shift grows with no rise in load at all. The detector therefore
+//! reports, per frame, the compliance ratio and the shift's growth beyond
+//! the elastic prediction, and the same for the rotation.
+//!
+//! Registration: a Gauss–Newton fit (inverse compositional, Baker &
+//! Matthews 2004) of a translation and a rotation about the imprint's
+//! centre, on the three colour channels at the control encoder's
+//! resolution, in pad millimetres. O(pixels · iterations) per frame: a few
+//! hundred µs at 32 × 56 (docs/benchmarks.md).
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, Vector3};
+use phytac_image::RgbImage;
+
+/// Standard gravity, m/s².
+pub const G: f64 = 9.81;
+
+/// What the servo does while the robot lifts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum LiftPolicy {
+    /// Detect slip and tighten.
+    #[default]
+    SlipAware,
+    /// Keep the opening whatever the frames show (the paper's lift).
+    Blind,
+}
+
+/// The detector's thresholds and the tightening law's bounds.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SlipConfig {
+    /// Shift growth in one frame beyond the elastic prediction that counts
+    /// as slip, mm. Several times the registration's noise on the
+    /// simulator's frames at 32 × 56 (docs/method.md).
+    pub drift_mm: f64,
+    /// Rotation growth in one frame beyond the elastic prediction that
+    /// counts as slip, degrees. Well above the rotation a round imprint's
+    /// fit shows where there is none.
+    pub twist_deg: f64,
+    /// Secant compliance over the lift's first that counts as incipient
+    /// slip. A Winkler sphere's patch's compliance is 1.38× its elastic
+    /// value at 80 % of the friction limit, 2× at the limit: a grasp held
+    /// with a 10 % margin stays below 1.35 through its lift.
+    pub compliance_ratio: f64,
+    /// Shift below which the compliance ratio is not read (noise), mm.
+    pub min_shift_mm: f64,
+    /// Frames after a tightening while the gripper follows it (its lag):
+    /// not judged; the reference is taken again after them.
+    pub refractory_frames: u32,
+    /// Unexplained shift over the lift at which the object is sliding out:
+    /// ABORT, mm.
+    pub abort_slide_mm: f64,
+    /// Force added per tightening, as a fraction of the estimated force.
+    pub tighten_ratio: f64,
+    /// Tightenings per lift.
+    pub max_tightenings: u32,
+    /// Force added at the lift's first frame, before any slip, as a
+    /// fraction of the estimated force (0: none): the anticipatory rise of
+    /// grip force with the coming load. 0.1 by default: on the simulator's
+    /// predicted-goal grasps it raised StG by 14 points for 7 of FOSG
+    /// (docs/grasp_experiment.md has the measured trade).
+    pub lift_margin: f64,
+    /// Pad width and height, mm: the frame's scale.
+    pub pad_mm: (f64, f64),
+}
+
+impl Default for SlipConfig {
+    fn default() -> Self {
+        Self {
+            drift_mm: 0.15,
+            twist_deg: 4.0,
+            compliance_ratio: 1.35,
+            min_shift_mm: 0.1,
+            refractory_frames: 2,
+            abort_slide_mm: 3.0,
+            tighten_ratio: 0.15,
+            max_tightenings: 4,
+            lift_margin: 0.1,
+            pad_mm: (20.0, 35.0),
+        }
+    }
+}
+
+/// The imprint's motion at one lift frame against the reference.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SlipReading {
+    /// Translation, mm, image axes (x right, y down).
+    pub shift_mm: (f64, f64),
+    /// Rotation, rad, in image axes (clockwise as the image shows it).
+    pub twist_rad: f64,
+    /// Shift growth this frame beyond the elastic prediction, mm.
+    pub unexplained_mm: f64,
+    /// Rotation growth this frame beyond the elastic prediction, rad.
+    pub unexplained_twist_rad: f64,
+    /// Secant compliance over the lift's first (1 until it can be read).
+    pub compliance_ratio: f64,
+    /// Tightenings so far in this lift.
+    pub tightenings: u32,
+}
+
+/// What the detector makes of a lift frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SlipVerdict {
+    /// Holding.
+    Holds,
+    /// Slip seen: tighten, for this reason.
+    Tighten(String),
+    /// A slip tightening has not stopped: ABORT, for this reason.
+    Lost(String),
+}
+
+/// The reference frame prepared for registration: its channels, their
+/// gradients, the fit's steepest-descent images and Hessian.
+#[derive(Debug, Clone)]
+pub struct Reference {
+    width: usize,
+    height: usize,
+    /// mm per pixel, x and y.
+    scale: (f64, f64),
+    channels: Vec<[f32; 3]>,
+    steepest: Vec<[[f64; 3]; 3]>,
+    hessian_inv: Matrix3<f64>,
+    center: (f64, f64),
+    /// Grey level per channel, and the imprint's summed departure from it.
+    grey: [f32; 3],
+    energy: f64,
+}
+
+impl Reference {
+    /// Prepares `image` as the reference; `None` when it shows no imprint
+    /// to register against (a flat frame). O(pixels).
+    pub fn new(image: &RgbImage, pad_mm: (f64, f64)) -> Option<Self> {
+        let (w, h) = (image.width as usize, image.height as usize);
+        if w < 3 || h < 3 || image.data.len() != w * h * 3 {
+            return None;
+        }
+        let scale = (pad_mm.0 / w as f64, pad_mm.1 / h as f64);
+        let channels: Vec<[f32; 3]> = image
+            .data
+            .chunks_exact(3)
+            .map(|p| [f32::from(p[0]), f32::from(p[1]), f32::from(p[2])])
+            .collect();
+        // The imprint's centre: the centroid of the departure from each
+        // channel's median (the difference image's grey level).
+        let median = |c: usize| {
+            let mut v: Vec<f32> = channels.iter().map(|p| p[c]).collect();
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        let med = [median(0), median(1), median(2)];
+        let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+        for (i, p) in channels.iter().enumerate() {
+            let m: f64 = (0..3).map(|c| f64::from((p[c] - med[c]).abs())).sum();
+            // Only the imprint: the background's slow residual would pull
+            // the centre toward the frame's middle.
+            let m = if m > IMPRINT_LEVELS { m } else { 0.0 };
+            let (x, y) = pixel_mm(i % w, i / w, scale);
+            sw += m;
+            sx += m * x;
+            sy += m * y;
+        }
+        if sw <= 0.0 {
+            return None;
+        }
+        let center = (sx / sw, sy / sw);
+        let energy = sw;
+        let at = |col: usize, row: usize, c: usize| f64::from(channels[row * w + col][c]);
+        let mut steepest = Vec::with_capacity(w * h);
+        let mut hessian = Matrix3::zeros();
+        for row in 0..h {
+            for col in 0..w {
+                let (xl, xr) = (col.saturating_sub(1), (col + 1).min(w - 1));
+                let (yu, yd) = (row.saturating_sub(1), (row + 1).min(h - 1));
+                let (x, y) = pixel_mm(col, row, scale);
+                let mut sd = [[0.0; 3]; 3];
+                for (c, s) in sd.iter_mut().enumerate() {
+                    let gx = (at(xr, row, c) - at(xl, row, c)) / ((xr - xl) as f64 * scale.0);
+                    let gy = (at(col, yd, c) - at(col, yu, c)) / ((yd - yu) as f64 * scale.1);
+                    *s = [gx, gy, -gx * (y - center.1) + gy * (x - center.0)];
+                    let v = Vector3::from(*s);
+                    hessian += v * v.transpose();
+                }
+                steepest.push(sd);
+            }
+        }
+        // A flat frame has no gradient to register against.
+        let trace = hessian.trace();
+        if !(trace.is_finite() && trace > 1e-6) {
+            return None;
+        }
+        let hessian_inv = hessian.try_inverse()?;
+        Some(Self {
+            width: w,
+            height: h,
+            scale,
+            channels,
+            steepest,
+            hessian_inv,
+            center,
+            grey: med,
+            energy,
+        })
+    }
+
+    /// The share of the reference's imprint `image` still shows (its
+    /// summed departure from the reference's grey level): near 0 once the
+    /// object has left the pad. O(pixels).
+    pub fn imprint_share(&self, image: &RgbImage) -> f64 {
+        let now: f64 = image
+            .data
+            .chunks_exact(3)
+            .map(|p| {
+                let m: f64 = (0..3)
+                    .map(|c| (f64::from(p[c]) - f64::from(self.grey[c])).abs())
+                    .sum();
+                if m > IMPRINT_LEVELS {
+                    m
+                } else {
+                    0.0
+                }
+            })
+            .sum();
+        now / self.energy.max(1e-9)
+    }
+
+    /// The translation (mm, image axes) and rotation (rad, image axes)
+    /// that carry the reference onto `image`, and the fit's residual (sum
+    /// of squared differences): Gauss–Newton from `guess` (the last
+    /// frame's motion). When that fit's residual is more than twice the
+    /// last frame's (`last_residual`; always on a first frame), the imprint
+    /// may have moved farther than Gauss–Newton sees (a slip): the fit is
+    /// also started from the best whole-pixel translation within
+    /// ±[`SEARCH_PX`] of the guess, which wins only by a clear margin
+    /// ([`SEARCH_WIN`]). O(pixels · 40), O(pixels · 121) with the search.
+    /// `None` for a frame of another size, or a fit that does not converge.
+    pub fn register(
+        &self,
+        image: &RgbImage,
+        guess: Motion,
+        last_residual: Option<f64>,
+    ) -> Option<(Motion, f64)> {
+        let (w, h) = (self.width, self.height);
+        if image.width as usize != w || image.height as usize != h || image.data.len() != w * h * 3
+        {
+            return None;
+        }
+        let from_guess = self.refine(
+            image,
+            Vector3::new(guess.shift_mm.0, guess.shift_mm.1, guess.twist_rad),
+        );
+        let steady = match (from_guess, last_residual) {
+            (Some((_, r)), Some(r0)) => r <= 2.0 * r0 + 1.0,
+            _ => false,
+        };
+        let (p, residual) = if steady {
+            from_guess?
+        } else {
+            let (gc, gr) = (
+                (guess.shift_mm.0 / self.scale.0).round() as i64,
+                (guess.shift_mm.1 / self.scale.1).round() as i64,
+            );
+            let (best, at_guess) = self.search(image, gc, gr);
+            let moved = best.0 < SEARCH_WIN * at_guess && (best.1, best.2) != (gc, gr);
+            let from_search = moved
+                .then(|| {
+                    self.refine(
+                        image,
+                        Vector3::new(
+                            best.1 as f64 * self.scale.0,
+                            best.2 as f64 * self.scale.1,
+                            guess.twist_rad,
+                        ),
+                    )
+                })
+                .flatten();
+            match (from_guess, from_search) {
+                (Some(a), Some(b)) => {
+                    if b.1 < SEARCH_WIN * a.1 {
+                        b
+                    } else {
+                        a
+                    }
+                }
+                (a, b) => a.or(b)?,
+            }
+        };
+        // W(x; p) carries a reference point to where the frame shows it:
+        // p is the imprint's motion.
+        Some((
+            Motion {
+                shift_mm: (p[0], p[1]),
+                twist_rad: p[2],
+            },
+            residual,
+        ))
+    }
+
+    /// The whole-pixel translation within ±[`SEARCH_PX`] of (gc, gr) that
+    /// matches best, rotation ignored: (its SSD, column, row), and the SSD
+    /// at (gc, gr). Every reference pixel is compared with the frame's
+    /// pixel the shift takes it to, clamped at the frame's edge, so each
+    /// shift scores the same pixels and none wins by pushing the imprint
+    /// out of the frame. O(pixels · 81).
+    fn search(&self, image: &RgbImage, gc: i64, gr: i64) -> ((f64, i64, i64), f64) {
+        let (w, h) = (self.width, self.height);
+        let mut best = (f64::INFINITY, gc, gr);
+        let mut at_guess = f64::INFINITY;
+        for dr in -SEARCH_PX..=SEARCH_PX {
+            for dc in -SEARCH_PX..=SEARCH_PX {
+                let (sc, sr) = (gc + dc, gr + dr);
+                let mut sum = 0.0;
+                for row in 0..h as i64 {
+                    let r2 = (row + sr).clamp(0, h as i64 - 1) as usize;
+                    for col in 0..w as i64 {
+                        let c2 = (col + sc).clamp(0, w as i64 - 1) as usize;
+                        let a = &self.channels[(row as usize) * w + col as usize];
+                        let b = &image.data[(r2 * w + c2) * 3..][..3];
+                        for c in 0..3 {
+                            let d = f64::from(b[c]) - f64::from(a[c]);
+                            sum += d * d;
+                        }
+                    }
+                }
+                if dc == 0 && dr == 0 {
+                    at_guess = sum;
+                }
+                if sum < best.0 {
+                    best = (sum, sc, sr);
+                }
+            }
+        }
+        (best, at_guess)
+    }
+
+    /// Gauss–Newton from `p`: at most 20 iterations of O(pixels). The
+    /// motion and its residual (sum of squared differences).
+    fn refine(&self, image: &RgbImage, mut p: Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
+        let (w, h) = (self.width, self.height);
+        let sample = |x: f64, y: f64, c: usize| -> f64 {
+            let fc = (x / self.scale.0 - 0.5).clamp(0.0, (w - 1) as f64);
+            let fr = (y / self.scale.1 - 0.5).clamp(0.0, (h - 1) as f64);
+            let (c0, r0) = (fc.floor() as usize, fr.floor() as usize);
+            let (c1, r1) = ((c0 + 1).min(w - 1), (r0 + 1).min(h - 1));
+            let (tx, ty) = (fc - c0 as f64, fr - r0 as f64);
+            let px = |col: usize, row: usize| f64::from(image.data[(row * w + col) * 3 + c]);
+            let top = px(c0, r0) * (1.0 - tx) + px(c1, r0) * tx;
+            let bottom = px(c0, r1) * (1.0 - tx) + px(c1, r1) * tx;
+            top * (1.0 - ty) + bottom * ty
+        };
+        let mut residual = f64::INFINITY;
+        for _ in 0..20 {
+            let (s, co) = p[2].sin_cos();
+            let mut b = Vector3::zeros();
+            let mut ssd = 0.0;
+            for row in 0..h {
+                for col in 0..w {
+                    let i = row * w + col;
+                    let (x, y) = pixel_mm(col, row, self.scale);
+                    let (rx, ry) = (x - self.center.0, y - self.center.1);
+                    let wx = self.center.0 + co * rx - s * ry + p[0];
+                    let wy = self.center.1 + s * rx + co * ry + p[1];
+                    for c in 0..3 {
+                        let err = sample(wx, wy, c) - f64::from(self.channels[i][c]);
+                        b += Vector3::from(self.steepest[i][c]) * err;
+                        ssd += err * err;
+                    }
+                }
+            }
+            residual = ssd;
+            let dp = self.hessian_inv * b;
+            p -= dp;
+            if !p.iter().all(|v| v.is_finite()) {
+                return None;
+            }
+            if dp[0].abs() < 1e-4 && dp[1].abs() < 1e-4 && dp[2].abs() < 1e-5 {
+                break;
+            }
+        }
+        Some((p, residual))
+    }
+}
+
+/// Whole pixels searched each way around the last frame's motion.
+pub const SEARCH_PX: i64 = 4;
+
+/// Summed departure from the grey level (three channels, 8-bit levels)
+/// above which a pixel belongs to the imprint.
+const IMPRINT_LEVELS: f64 = 12.0;
+
+/// A whole-pixel match elsewhere replaces the last frame's motion as the
+/// fit's start only when its mean squared difference is below this share
+/// of the start's: a threaded or knurled imprint matches itself one period
+/// away nearly as well.
+const SEARCH_WIN: f64 = 0.5;
+
+/// The imprint's rigid motion against a reference.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Motion {
+    /// Translation, mm, image axes (x right, y down).
+    pub shift_mm: (f64, f64),
+    /// Rotation, rad, image axes.
+    pub twist_rad: f64,
+}
+
+fn pixel_mm(col: usize, row: usize, scale: (f64, f64)) -> (f64, f64) {
+    ((col as f64 + 0.5) * scale.0, (row as f64 + 0.5) * scale.1)
+}
+
+/// One quantity the watch follows through the lift (the shift along the
+/// load, or the twist with the load's sense): its value against the lift's
+/// start, its elastic compliance, the last frame's value and load.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+struct Track {
+    /// Value the current reference carries (after a re-reference).
+    offset: f64,
+    /// Value per unit load (per m/s²) of the lift's first clear frame.
+    compliance: Option<f64>,
+    /// Last frame's value and load.
+    prev: Option<(f64, f64)>,
+}
+
+impl Track {
+    /// Takes this frame's `value` (against the lift's start) at `load`;
+    /// returns its growth beyond what the load explains. While the load
+    /// rises the value may grow at the compliance; while it falls it may
+    /// not grow at all (an unloading patch sticks again).
+    fn update(&mut self, value: f64, load: f64, clear: f64) -> f64 {
+        if self.compliance.is_none() && value >= clear {
+            self.compliance = Some(value / load);
+        }
+        let unexplained = match self.prev {
+            Some((v0, l0)) => {
+                let c = self
+                    .compliance
+                    .unwrap_or(if l0 > 0.0 { v0 / l0 } else { 0.0 });
+                (value - v0) - c * (load - l0).max(0.0)
+            }
+            None => 0.0,
+        };
+        self.prev = Some((value, load));
+        unexplained
+    }
+
+    /// The value the load explains now, from the last frame: what a new
+    /// reference carries.
+    fn carried(&self, load: f64) -> f64 {
+        match self.prev {
+            Some((v0, l0)) => {
+                let c = self
+                    .compliance
+                    .unwrap_or(if l0 > 0.0 { v0 / l0 } else { 0.0 });
+                v0 + c * (load - l0).max(0.0)
+            }
+            None => 0.0,
+        }
+    }
+
+    /// Re-references at `load`, carrying what the load explains.
+    fn rebase(&mut self, load: f64) {
+        self.offset = self.carried(load);
+        self.prev = Some((self.offset, load));
+    }
+}
+
+/// One session's lift watch: the reference, the elastic baseline, the
+/// tightenings, and the closing frames' force-per-closure slope that sizes
+/// a tightening.
+///
+/// The shift is read along the load's direction in the image (the first
+/// clear shift's) and the twist in the load's sense, so that an imprint
+/// growing as the grip tightens is not mistaken for motion. After a
+/// tightening the reference is taken again once the gripper has settled,
+/// carrying the shift and twist the load explains. The reference image is
+/// not serialized (a resume token carries no image): a lift resumed on
+/// another replica takes its first frame as the reference.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct LiftWatch {
+    #[serde(skip)]
+    last_closing: Option<RgbImage>,
+    #[serde(skip)]
+    reference: Option<Reference>,
+    #[serde(skip)]
+    guess: Motion,
+    #[serde(skip)]
+    last_residual: Option<f64>,
+    lifting: bool,
+    /// Unit direction of the load in the image (image axes).
+    direction: Option<(f64, f64)>,
+    /// Sense of the twist the load gives (±1).
+    twist_sense: Option<f64>,
+    shift: Track,
+    twist: Track,
+    tightenings: u32,
+    /// Frames left before the reference is taken again after a tightening.
+    settling: u32,
+    unexplained_total: f64,
+    /// (opening mm, force N) of the last closing frames in contact.
+    closing: VecDeque<(f64, f64)>,
+}
+
+impl PartialEq for LiftWatch {
+    fn eq(&self, other: &Self) -> bool {
+        // What a resume token carries.
+        self.lifting == other.lifting
+            && self.direction == other.direction
+            && self.twist_sense == other.twist_sense
+            && self.shift == other.shift
+            && self.twist == other.twist
+            && self.tightenings == other.tightenings
+            && self.settling == other.settling
+            && self.unexplained_total == other.unexplained_total
+            && self.closing == other.closing
+    }
+}
+
+/// Share of the reference's imprint below which the object has left the
+/// pad.
+const VANISHED_SHARE: f64 = 0.25;
+
+/// Twist that counts as clear (its sense is read from it), rad.
+const CLEAR_TWIST_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// Closing frames kept for the force-per-closure slope.
+const SLOPE_FRAMES: usize = 8;
+
+impl LiftWatch {
+    /// Whether the lift has begun.
+    pub fn lifting(&self) -> bool {
+        self.lifting
+    }
+
+    /// Records a closing frame: its image (the reference should the lift
+    /// begin next) and, in contact, its opening and estimated force.
+    pub fn closing_frame(
+        &mut self,
+        image: &RgbImage,
+        feedback_mm: f64,
+        force_n: f64,
+        in_contact: bool,
+    ) {
+        self.last_closing = Some(image.clone());
+        if in_contact {
+            if self.closing.len() == SLOPE_FRAMES {
+                self.closing.pop_front();
+            }
+            self.closing.push_back((feedback_mm, force_n));
+        }
+    }
+
+    /// Force gained per mm of closing over the last closing frames, N/mm
+    /// (least squares), when they moved enough to tell.
+    pub fn force_slope(&self) -> Option<f64> {
+        let n = self.closing.len() as f64;
+        if n < 3.0 {
+            return None;
+        }
+        let mx = self.closing.iter().map(|p| -p.0).sum::<f64>() / n;
+        let my = self.closing.iter().map(|p| p.1).sum::<f64>() / n;
+        let sxx: f64 = self.closing.iter().map(|p| (-p.0 - mx).powi(2)).sum();
+        let sxy: f64 = self.closing.iter().map(|p| (-p.0 - mx) * (p.1 - my)).sum();
+        (sxx > 1e-4).then(|| sxy / sxx).filter(|s| *s > 1e-3)
+    }
+
+    /// Marks the lift begun without watching it (the blind policy).
+    pub fn begin_blind(&mut self) {
+        self.lifting = true;
+        self.last_closing = None;
+    }
+
+    /// Tightenings in this lift.
+    pub fn tightenings(&self) -> u32 {
+        self.tightenings
+    }
+
+    /// Records that the lift's anticipatory tightening was answered: the
+    /// gripper follows it as it would a tightening, which it does not
+    /// count.
+    pub fn anticipated(&mut self, config: &SlipConfig) {
+        self.settling = config.refractory_frames + 1;
+    }
+
+    /// Records that a tightening was answered: the frames while the
+    /// gripper follows it are not judged, and the reference is taken
+    /// again after them.
+    pub fn tightened(&mut self, config: &SlipConfig) {
+        self.tightenings += 1;
+        // `refractory_frames` frames skipped, the next one the new
+        // reference.
+        self.settling = config.refractory_frames + 1;
+    }
+
+    /// One lift frame at arm acceleration `accel` m/s²: the reading and
+    /// the verdict. The first lift frame's reference is the last closing
+    /// frame (or, resumed, this one). O(pixels · (search + iterations)).
+    pub fn lift_frame(
+        &mut self,
+        image: &RgbImage,
+        accel: f64,
+        config: &SlipConfig,
+    ) -> (SlipReading, SlipVerdict) {
+        let load = (G + accel).max(1e-3);
+        if !self.lifting {
+            self.lifting = true;
+            self.reference = self
+                .last_closing
+                .take()
+                .and_then(|r| Reference::new(&r, config.pad_mm));
+            // Before the lift the pads carry no load and the imprint sits
+            // where the reference shows it.
+            self.shift.prev = Some((0.0, 0.0));
+            self.twist.prev = Some((0.0, 0.0));
+        }
+        let plain = |s: &Self| SlipReading {
+            compliance_ratio: 1.0,
+            tightenings: s.tightenings,
+            ..SlipReading::default()
+        };
+        let rebase = self.reference.is_none() || self.settling == 1;
+        self.settling = self.settling.saturating_sub(1);
+        if rebase {
+            // Resumed mid-lift, no imprint before the lift, or the gripper
+            // has followed a tightening and the imprint has its new shape:
+            // this frame is the reference, carrying what the load explains.
+            self.reference = Reference::new(image, config.pad_mm);
+            self.guess = Motion::default();
+            self.last_residual = None;
+            self.shift.rebase(load);
+            self.twist.rebase(load);
+            return (plain(self), SlipVerdict::Holds);
+        }
+        if self.settling > 0 {
+            return (plain(self), SlipVerdict::Holds);
+        }
+        if let Some(share) = self
+            .reference
+            .as_ref()
+            .map(|r| r.imprint_share(image))
+            .filter(|&s| s < VANISHED_SHARE)
+        {
+            return (
+                plain(self),
+                SlipVerdict::Lost(format!(
+                    "the imprint is gone ({:.0} % of the lift's start): the object has left the pad",
+                    100.0 * share
+                )),
+            );
+        }
+        let Some(motion) = self
+            .reference
+            .as_ref()
+            .and_then(|r| r.register(image, self.guess, self.last_residual))
+        else {
+            return (plain(self), SlipVerdict::Holds);
+        };
+        let (motion, residual) = motion;
+        self.guess = motion;
+        self.last_residual = Some(residual);
+        let (dx, dy) = motion.shift_mm;
+        let magnitude = dx.hypot(dy);
+        if self.direction.is_none() && magnitude >= config.min_shift_mm {
+            self.direction = Some((dx / magnitude, dy / magnitude));
+        }
+        if self.twist_sense.is_none() && motion.twist_rad.abs() >= CLEAR_TWIST_RAD {
+            self.twist_sense = Some(motion.twist_rad.signum());
+        }
+        let along = self.shift.offset
+            + self
+                .direction
+                .map_or(magnitude, |(ux, uy)| dx * ux + dy * uy);
+        let twist = self.twist.offset
+            + self
+                .twist_sense
+                .map_or(motion.twist_rad.abs(), |s| s * motion.twist_rad);
+        let unexplained = self.shift.update(along, load, config.min_shift_mm);
+        let unexplained_twist = self.twist.update(twist, load, CLEAR_TWIST_RAD);
+        let ratio = match self.shift.compliance {
+            Some(c) if self.tightenings == 0 && along >= config.min_shift_mm => along / load / c,
+            _ => 1.0,
+        };
+        self.unexplained_total += unexplained.max(0.0);
+        let reading = SlipReading {
+            shift_mm: (dx, dy),
+            twist_rad: motion.twist_rad,
+            unexplained_mm: unexplained,
+            unexplained_twist_rad: unexplained_twist,
+            compliance_ratio: ratio,
+            tightenings: self.tightenings,
+        };
+        if self.unexplained_total > config.abort_slide_mm {
+            let why = format!(
+                "gross slip: the imprint slid {:.1} mm beyond the load's elastic shift after {} tightenings",
+                self.unexplained_total, self.tightenings
+            );
+            return (reading, SlipVerdict::Lost(why));
+        }
+        let seen = if unexplained > config.drift_mm {
+            Some(format!(
+                "slip: the imprint moved {unexplained:.2} mm more than the load explains"
+            ))
+        } else if unexplained_twist.to_degrees() > config.twist_deg {
+            Some(format!(
+                "torsional slip: the imprint turned {:.1}° more than the load explains",
+                unexplained_twist.to_degrees()
+            ))
+        } else if ratio > config.compliance_ratio {
+            Some(format!(
+                "incipient slip: compliance {ratio:.2}× the lift's first frame"
+            ))
+        } else {
+            None
+        };
+        let verdict = match seen {
+            Some(why) if self.tightenings >= config.max_tightenings => {
+                SlipVerdict::Lost(format!("{why}, after {} tightenings", self.tightenings))
+            }
+            Some(why) => SlipVerdict::Tighten(why),
+            None => SlipVerdict::Holds,
+        };
+        (reading, verdict)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth blob at (cx, cy) px rotated by `theta`, elongated so that
+    /// rotation shows, on a grey background.
+    fn blob(w: u32, h: u32, cx: f64, cy: f64, theta: f64) -> RgbImage {
+        let mut data = Vec::with_capacity((w * h * 3) as usize);
+        let (s, c) = theta.sin_cos();
+        for row in 0..h {
+            for col in 0..w {
+                let (x, y) = (f64::from(col) + 0.5 - cx, f64::from(row) + 0.5 - cy);
+                let (u, v) = (c * x + s * y, -s * x + c * y);
+                let g = (-(u * u) / 18.0 - (v * v) / 4.0).exp();
+                for k in 0..3 {
+                    let gain = [90.0, -60.0, 40.0][k];
+                    data.push(
+                        (110.0 + gain * g * (1.0 + 0.3 * u / 4.0))
+                            .round()
+                            .clamp(0.0, 255.0) as u8,
+                    );
+                }
+            }
+        }
+        RgbImage::new(w, h, data).expect("image")
+    }
+
+    #[test]
+    fn registration_recovers_a_known_shift_and_turn() {
+        let pad = (20.0, 35.0);
+        let reference = Reference::new(&blob(32, 56, 16.0, 28.0, 0.0), pad).expect("imprint");
+        let scale = 20.0 / 32.0;
+        for (dx, dy, theta) in [
+            (0.0, 0.0, 0.0),
+            (1.3, -0.7, 0.0),
+            (0.0, 2.2, 0.05),
+            (-0.6, 0.4, -0.08),
+        ] {
+            let moved = blob(32, 56, 16.0 + dx, 28.0 + dy, theta);
+            let (m, _) = reference
+                .register(&moved, Motion::default(), None)
+                .expect("converges");
+            let ((sx, sy), t) = (m.shift_mm, m.twist_rad);
+            assert!(
+                (sx - dx * scale).abs() < 0.05 && (sy - dy * scale).abs() < 0.05,
+                "shift ({sx:.3}, {sy:.3}) mm, moved ({:.3}, {:.3})",
+                dx * scale,
+                dy * scale
+            );
+            assert!((t - theta).abs() < 0.01, "turn {t:.4}, moved {theta}");
+        }
+    }
+
+    #[test]
+    fn a_flat_frame_is_no_reference() {
+        let flat = RgbImage::new(32, 56, vec![110; 32 * 56 * 3]).expect("image");
+        assert!(Reference::new(&flat, (20.0, 35.0)).is_none());
+    }
+
+    /// The watch over a lift whose imprint follows `shifts` (px along y)
+    /// at loads `accels`.
+    fn watch_over(shifts: &[f64], accels: &[f64]) -> Vec<(SlipReading, SlipVerdict)> {
+        let config = SlipConfig::default();
+        let mut watch = LiftWatch::default();
+        watch.closing_frame(&blob(32, 56, 16.0, 28.0, 0.0), 50.0, 1.0, true);
+        shifts
+            .iter()
+            .zip(accels)
+            .map(|(&s, &a)| {
+                let out = watch.lift_frame(&blob(32, 56, 16.0, 28.0 - s, 0.0), a, &config);
+                if matches!(out.1, SlipVerdict::Tighten(_)) {
+                    watch.tightened(&config);
+                }
+                out
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_elastic_lift_holds_and_a_slide_is_seen() {
+        // Elastic: the shift follows the load (0.1 px per m/s² of g + a).
+        let accels = [0.5, 1.0, 1.5, 2.0, 2.0, 1.0, 0.0, 0.0];
+        let elastic: Vec<f64> = accels.iter().map(|a| 0.1 * (G + a)).collect();
+        let held = watch_over(&elastic, &accels);
+        assert!(
+            held.iter().all(|(_, v)| *v == SlipVerdict::Holds),
+            "{held:?}"
+        );
+        // The same lift, sliding from the fourth frame on.
+        let mut sliding = elastic.clone();
+        for (k, s) in sliding.iter_mut().enumerate().skip(3) {
+            *s += 0.4 * (k - 2) as f64;
+        }
+        let seen = watch_over(&sliding, &accels);
+        let first = seen
+            .iter()
+            .position(|(_, v)| matches!(v, SlipVerdict::Tighten(_)))
+            .expect("the slide is seen");
+        assert_eq!(first, 3, "{seen:?}");
+    }
+}

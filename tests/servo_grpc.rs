@@ -98,8 +98,9 @@ fn scene(name: &str) -> anyhow::Result<Scene> {
     Ok(Scene::new(spec)?)
 }
 
-/// Asserts that the grasp `r` reached HOLD within the 80 frames and ended
-/// with its force ratio F/F_slip inside `band`.
+/// Asserts that the grasp `r` reached HOLD within the 80 frames with its
+/// force ratio F/F_slip inside `band` before the lift (the servo's
+/// precision; the lift's anticipatory tightening adds to it after).
 fn assert_held_in_band(
     r: &phytac_client::episode::EpisodeResult,
     name: &str,
@@ -109,11 +110,11 @@ fn assert_held_in_band(
         .frames_to_hold
         .ok_or_else(|| anyhow::anyhow!("{name}: never reached HOLD: {:?}", r.reason))?;
     assert!(held <= 80, "{name}: HOLD after {held} frames");
+    let ratio = r.hold_force_n / r.slip_force_n;
     assert!(
-        band.contains(&r.force_ratio()),
-        "{name}: final force {:.3} N is {:.2}·F_slip",
-        r.final_force_n,
-        r.force_ratio()
+        band.contains(&ratio),
+        "{name}: force at HOLD {:.3} N is {ratio:.2}·F_slip",
+        r.hold_force_n,
     );
     Ok(())
 }
@@ -181,6 +182,10 @@ async fn the_true_goal_through_the_vae_is_held_on_a_fruit() -> anyhow::Result<()
         "the goal at the model's resolution"
     );
     assert_held_in_band(&r, "Apple through the VAE", 1.0..=1.3)?;
+    assert!(
+        r.outcome.stable,
+        "Apple through the VAE: not stable in the lift"
+    );
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

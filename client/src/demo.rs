@@ -366,8 +366,16 @@ pub async fn servo_eval(
     let steps = cfg
         .ddim_steps
         .map_or_else(|| "the server's default".to_string(), |n| n.to_string());
+    let lift = match cfg.lift_policy {
+        pb::LiftPolicy::Blind => "blind (the paper's)".to_string(),
+        _ => format!(
+            "slip-aware, anticipatory margin {}",
+            cfg.lift_margin
+                .map_or_else(|| "the server's default".to_string(), |m| format!("{m}"))
+        ),
+    };
     let mut md = format!(
-        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {steps} DDIM steps, seed {seed}; sensor {}×{}.\n\n",
+        "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {steps} DDIM steps, lift {lift}, seed {seed}; sensor {}×{}.\n\n",
         results.len(),
         failures.len(),
         cfg.sensor.width,

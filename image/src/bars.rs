@@ -61,21 +61,26 @@ impl Canvas {
         }
     }
 
-    /// `text` with its top-left at (x, y); characters the font lacks are
-    /// drawn as '?'.
+    /// `text` with its top-left at (x, y), 16 px a character; characters
+    /// the font lacks are drawn as '?'.
     fn text(&mut self, x: usize, y: usize, text: &str, c: [u8; 3]) {
+        self.text_at_scale(x, y, text, c, SCALE);
+    }
+
+    fn text_at_scale(&mut self, x: usize, y: usize, text: &str, c: [u8; 3], scale: usize) {
         for (i, ch) in text.chars().enumerate() {
             let glyph = font8x8::BASIC_FONTS
                 .get(ch)
                 .or_else(|| font8x8::LATIN_FONTS.get(ch))
+                .or_else(|| font8x8::GREEK_FONTS.get(ch))
                 .or_else(|| font8x8::BASIC_FONTS.get('?'))
                 .unwrap_or([0; 8]);
             for (row, bits) in glyph.iter().enumerate() {
                 for col in 0..8 {
                     if bits >> col & 1 == 1 {
-                        let px = x + (i * 8 + col) * SCALE;
-                        let py = y + row * SCALE;
-                        self.rect(px, py, px + SCALE, py + SCALE, c);
+                        let px = x + (i * 8 + col) * scale;
+                        let py = y + row * scale;
+                        self.rect(px, py, px + scale, py + scale, c);
                     }
                 }
             }
@@ -138,6 +143,16 @@ impl BarChart {
                         x + bar_w - 2,
                         top + plot_h,
                         COLOURS[k % COLOURS.len()],
+                    );
+                    // The value above its bar, in the font's own 8 px.
+                    let label = format!("{v:.0}");
+                    let lw = label.chars().count() * 8;
+                    cv.text_at_scale(
+                        (x + bar_w / 2).saturating_sub(lw / 2),
+                        y.saturating_sub(10),
+                        &label,
+                        black,
+                        1,
                     );
                 }
             }

@@ -127,7 +127,9 @@ pub struct Reference {
     /// mm per pixel, x and y.
     scale: (f64, f64),
     channels: Vec<[f32; 3]>,
-    steepest: Vec<[[f64; 3]; 3]>,
+    /// The pixels the fit reads (those whose gradient shows the imprint)
+    /// and their steepest-descent rows, one per channel.
+    active: Vec<(usize, [[f64; 3]; 3])>,
     hessian_inv: Matrix3<f64>,
     center: (f64, f64),
     /// Grey level per channel, and the imprint's summed departure from it.
@@ -174,7 +176,7 @@ impl Reference {
         let center = (sx / sw, sy / sw);
         let energy = sw;
         let at = |col: usize, row: usize, c: usize| f64::from(channels[row * w + col][c]);
-        let mut steepest = Vec::with_capacity(w * h);
+        let mut active = Vec::new();
         let mut hessian = Matrix3::zeros();
         for row in 0..h {
             for col in 0..w {
@@ -182,14 +184,24 @@ impl Reference {
                 let (yu, yd) = (row.saturating_sub(1), (row + 1).min(h - 1));
                 let (x, y) = pixel_mm(col, row, scale);
                 let mut sd = [[0.0; 3]; 3];
+                let mut steep = 0.0;
                 for (c, s) in sd.iter_mut().enumerate() {
-                    let gx = (at(xr, row, c) - at(xl, row, c)) / ((xr - xl) as f64 * scale.0);
-                    let gy = (at(col, yd, c) - at(col, yu, c)) / ((yd - yu) as f64 * scale.1);
+                    let dx = at(xr, row, c) - at(xl, row, c);
+                    let dy = at(col, yd, c) - at(col, yu, c);
+                    steep += dx.abs() + dy.abs();
+                    let gx = dx / ((xr - xl) as f64 * scale.0);
+                    let gy = dy / ((yd - yu) as f64 * scale.1);
                     *s = [gx, gy, -gx * (y - center.1) + gy * (x - center.0)];
-                    let v = Vector3::from(*s);
-                    hessian += v * v.transpose();
                 }
-                steepest.push(sd);
+                // The flat background carries no information on the
+                // motion, only noise: the fit skips it.
+                if steep >= ACTIVE_LEVELS {
+                    for s in &sd {
+                        let v = Vector3::from(*s);
+                        hessian += v * v.transpose();
+                    }
+                    active.push((row * w + col, sd));
+                }
             }
         }
         // A flat frame has no gradient to register against.
@@ -203,7 +215,7 @@ impl Reference {
             height: h,
             scale,
             channels,
-            steepest,
+            active,
             hessian_inv,
             center,
             grey: med,
@@ -240,7 +252,7 @@ impl Reference {
     /// may have moved farther than Gauss–Newton sees (a slip): the fit is
     /// also started from the best whole-pixel translation within
     /// ±[`SEARCH_PX`] of the guess, which wins only by a clear margin
-    /// ([`SEARCH_WIN`]). O(pixels · 40), O(pixels · 121) with the search.
+    /// ([`SEARCH_WIN`]). O(imprint pixels · 24), O(imprint pixels · 105) with the search.
     /// `None` for a frame of another size, or a fit that does not converge.
     pub fn register(
         &self,
@@ -309,7 +321,7 @@ impl Reference {
     /// at (gc, gr). Every reference pixel is compared with the frame's
     /// pixel the shift takes it to, clamped at the frame's edge, so each
     /// shift scores the same pixels and none wins by pushing the imprint
-    /// out of the frame. O(pixels · 81).
+    /// out of the frame. O(imprint pixels · 81).
     fn search(&self, image: &RgbImage, gc: i64, gr: i64) -> ((f64, i64, i64), f64) {
         let (w, h) = (self.width, self.height);
         let mut best = (f64::INFINITY, gc, gr);
@@ -318,16 +330,15 @@ impl Reference {
             for dc in -SEARCH_PX..=SEARCH_PX {
                 let (sc, sr) = (gc + dc, gr + dr);
                 let mut sum = 0.0;
-                for row in 0..h as i64 {
+                for (i, _) in &self.active {
+                    let (row, col) = ((i / w) as i64, (i % w) as i64);
                     let r2 = (row + sr).clamp(0, h as i64 - 1) as usize;
-                    for col in 0..w as i64 {
-                        let c2 = (col + sc).clamp(0, w as i64 - 1) as usize;
-                        let a = &self.channels[(row as usize) * w + col as usize];
-                        let b = &image.data[(r2 * w + c2) * 3..][..3];
-                        for c in 0..3 {
-                            let d = f64::from(b[c]) - f64::from(a[c]);
-                            sum += d * d;
-                        }
+                    let c2 = (col + sc).clamp(0, w as i64 - 1) as usize;
+                    let a = &self.channels[*i];
+                    let b = &image.data[(r2 * w + c2) * 3..][..3];
+                    for c in 0..3 {
+                        let d = f64::from(b[c]) - f64::from(a[c]);
+                        sum += d * d;
                     }
                 }
                 if dc == 0 && dr == 0 {
@@ -341,38 +352,47 @@ impl Reference {
         (best, at_guess)
     }
 
-    /// Gauss–Newton from `p`: at most 20 iterations of O(pixels). The
+    /// Gauss–Newton from `p`: at most [`MAX_ITERATIONS`] of O(imprint
+    /// pixels). The
     /// motion and its residual (sum of squared differences).
     fn refine(&self, image: &RgbImage, mut p: Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
         let (w, h) = (self.width, self.height);
-        let sample = |x: f64, y: f64, c: usize| -> f64 {
+        // The frame bilinearly at (x, y) mm, all three channels.
+        let sample = |x: f64, y: f64| -> [f64; 3] {
             let fc = (x / self.scale.0 - 0.5).clamp(0.0, (w - 1) as f64);
             let fr = (y / self.scale.1 - 0.5).clamp(0.0, (h - 1) as f64);
             let (c0, r0) = (fc.floor() as usize, fr.floor() as usize);
             let (c1, r1) = ((c0 + 1).min(w - 1), (r0 + 1).min(h - 1));
             let (tx, ty) = (fc - c0 as f64, fr - r0 as f64);
-            let px = |col: usize, row: usize| f64::from(image.data[(row * w + col) * 3 + c]);
-            let top = px(c0, r0) * (1.0 - tx) + px(c1, r0) * tx;
-            let bottom = px(c0, r1) * (1.0 - tx) + px(c1, r1) * tx;
-            top * (1.0 - ty) + bottom * ty
+            let weights = [
+                (r0 * w + c0, (1.0 - tx) * (1.0 - ty)),
+                (r0 * w + c1, tx * (1.0 - ty)),
+                (r1 * w + c0, (1.0 - tx) * ty),
+                (r1 * w + c1, tx * ty),
+            ];
+            let mut v = [0.0; 3];
+            for (k, wgt) in weights {
+                for (c, out) in v.iter_mut().enumerate() {
+                    *out += wgt * f64::from(image.data[k * 3 + c]);
+                }
+            }
+            v
         };
         let mut residual = f64::INFINITY;
-        for _ in 0..20 {
+        for _ in 0..MAX_ITERATIONS {
             let (s, co) = p[2].sin_cos();
             let mut b = Vector3::zeros();
             let mut ssd = 0.0;
-            for row in 0..h {
-                for col in 0..w {
-                    let i = row * w + col;
-                    let (x, y) = pixel_mm(col, row, self.scale);
-                    let (rx, ry) = (x - self.center.0, y - self.center.1);
-                    let wx = self.center.0 + co * rx - s * ry + p[0];
-                    let wy = self.center.1 + s * rx + co * ry + p[1];
-                    for c in 0..3 {
-                        let err = sample(wx, wy, c) - f64::from(self.channels[i][c]);
-                        b += Vector3::from(self.steepest[i][c]) * err;
-                        ssd += err * err;
-                    }
+            for (i, sd) in &self.active {
+                let (x, y) = pixel_mm(i % w, i / w, self.scale);
+                let (rx, ry) = (x - self.center.0, y - self.center.1);
+                let wx = self.center.0 + co * rx - s * ry + p[0];
+                let wy = self.center.1 + s * rx + co * ry + p[1];
+                let v = sample(wx, wy);
+                for c in 0..3 {
+                    let err = v[c] - f64::from(self.channels[*i][c]);
+                    b += Vector3::from(sd[c]) * err;
+                    ssd += err * err;
                 }
             }
             residual = ssd;
@@ -391,6 +411,14 @@ impl Reference {
 
 /// Whole pixels searched each way around the last frame's motion.
 pub const SEARCH_PX: i64 = 4;
+
+/// Summed gradient (three channels, both axes, 8-bit levels across two
+/// pixels) from which a pixel takes part in the fit: well above the
+/// sensor noise's (0.6 levels a pixel) and the background residual's.
+const ACTIVE_LEVELS: f64 = 6.0;
+
+/// Gauss–Newton iterations at most per start.
+const MAX_ITERATIONS: usize = 12;
 
 /// Summed departure from the grey level (three channels, 8-bit levels)
 /// above which a pixel belongs to the imprint.

@@ -26,7 +26,7 @@ use tonic::transport::Channel;
 use crate::sim::{
     contact::GraspContact,
     grasp_physics::{self, Load, Outcome},
-    lift::{lift_profile, render_lift, LiftFrame, LiftGeometry, LiftParams, LiftState, Traction},
+    lift::{lift_profile, render_lift, LiftFrame, LiftGeometry, LiftParams, LiftState},
     sensor::{render, SensorNoise, SensorParams},
     trial::{draw_trial, Gripper, GripperParams, Scene, TrialPlan},
 };
@@ -382,11 +382,10 @@ impl<'a> Rig<'a> {
             let (frame, poses) =
                 physics.step(&self.contact, &balance, load, a, self.gripper.params.tick_s);
             run.max_force_n = run.max_force_n.max(balance.force);
-            let cop = Traction::new(&self.contact, &balance).left_cop();
             let image = render_lift(
                 self.sensor,
                 &self.contact.left.gel_indentation(balance.delta_left),
-                cop,
+                frame.cop_mm,
                 &poses,
                 frame.dropped,
                 &mut self.noise,

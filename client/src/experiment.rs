@@ -16,7 +16,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tonic::transport::Channel;
 
-use crate::demo::summarize;
+use crate::demo::{summarize, EvalSummary};
 use crate::episode::{
     draw_candidates, run_baseline, run_episode, Baseline, EpisodeConfig, EpisodeResult, GoalSource,
 };
@@ -314,6 +314,9 @@ async fn ranking_worth(
     Ok(RankingWorth { shares, trials })
 }
 
+/// The count of grasps an outcome rate is made of.
+type Rate = fn(&EvalSummary) -> usize;
+
 fn pct(n: usize, d: usize) -> f64 {
     100.0 * n as f64 / d.max(1) as f64
 }
@@ -348,15 +351,25 @@ fn write_report(
         cfg.episode.lift_physics.stable_twist_deg,
     );
     md += "| method | category | attempts | SuG | StG | FOSG | median F/F_slip | damaged | tightenings per grasp | false tightenings |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    // Each method's summary per category (and over all), once.
+    let summaries: Vec<Vec<EvalSummary>> = runs
+        .iter()
+        .map(|run| {
+            cats.iter()
+                .map(|cat| {
+                    let sel: Vec<&EpisodeResult> = run
+                        .results
+                        .iter()
+                        .filter(|r| *cat == "all" || r.category == *cat)
+                        .collect();
+                    summarize(&sel)
+                })
+                .collect()
+        })
+        .collect();
     let mut json = Vec::new();
-    for run in runs {
-        for cat in &cats {
-            let sel: Vec<&EpisodeResult> = run
-                .results
-                .iter()
-                .filter(|r| *cat == "all" || r.category == *cat)
-                .collect();
-            let s = summarize(&sel);
+    for (run, per_cat) in runs.iter().zip(&summaries) {
+        for (cat, s) in cats.iter().zip(per_cat) {
             let _ = writeln!(
                 md,
                 "| {} | {cat} | {} | {:.0} % | {:.0} % | {:.0} % | {:.2} | {} | {:.2} | {} |",
@@ -387,7 +400,12 @@ fn write_report(
             let _ = writeln!(md, "\n- {}: not run: {f}", run.label);
         }
     }
-    for (metric, key) in [("SuG", "sug"), ("StG", "stg"), ("FOSG", "fosg")] {
+    let rates: [(&str, &str, Rate); 3] = [
+        ("SuG", "sug", |s| s.success),
+        ("StG", "stg", |s| s.stable),
+        ("FOSG", "fosg", |s| s.force_optimal),
+    ];
+    for (metric, key, count) in rates {
         let chart = BarChart {
             title: format!("{metric} by category and method"),
             y_label: "%".into(),
@@ -395,23 +413,12 @@ fn write_report(
             series: runs.iter().map(|r| r.label.clone()).collect(),
             groups: cats
                 .iter()
-                .map(|cat| BarGroup {
+                .enumerate()
+                .map(|(c, cat)| BarGroup {
                     label: (*cat).to_string(),
-                    values: runs
+                    values: summaries
                         .iter()
-                        .map(|r| {
-                            let sel: Vec<&EpisodeResult> = r
-                                .results
-                                .iter()
-                                .filter(|x| *cat == "all" || x.category == *cat)
-                                .collect();
-                            let s = summarize(&sel);
-                            match key {
-                                "sug" => pct(s.success, s.grasps),
-                                "stg" => pct(s.stable, s.grasps),
-                                _ => pct(s.force_optimal, s.grasps),
-                            }
-                        })
+                        .map(|per_cat| pct(count(&per_cat[c]), per_cat[c].grasps))
                         .collect(),
                 })
                 .collect(),

@@ -528,7 +528,7 @@ mod lift {
         let indentation = contact.left.gel_indentation(b.delta_left);
         let mut noise = SensorNoise::new(&sensor, 1);
         let hold = render(&sensor, &indentation, &mut noise);
-        let cop = Traction::new(&contact, &b).left_cop();
+        let cop = frame.cop_mm;
         let lifted = render_lift(&sensor, &indentation, cop, &poses, false, &mut noise);
         let w = sensor.width as usize;
         let (c0, r0) = centroid(&hold.data, &sensor.background, w);

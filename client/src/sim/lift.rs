@@ -295,6 +295,9 @@ pub struct LiftFrame {
     pub turning: bool,
     /// The object has been dropped.
     pub dropped: bool,
+    /// The left patch's centre of pressure, pad mm: what the imprint turns
+    /// about.
+    pub cop_mm: (f64, f64),
 }
 
 /// The lift's mechanical state between frames.
@@ -475,6 +478,7 @@ impl LiftState {
             slipping,
             turning,
             dropped: self.dropped,
+            cop_mm: traction.left_cop(),
         };
         (frame, poses)
     }
@@ -565,12 +569,18 @@ pub fn lift_at_closure(
     let balance = contact.balance(closure);
     let indentation = contact.left.gel_indentation(balance.delta_left);
     let rest = render(sensor, &indentation, noise);
-    let cop = Traction::new(contact, &balance).left_cop();
     let mut physics = physics;
     let mut frames = Vec::with_capacity(accel.len());
     for &a in accel {
         let (frame, poses) = physics.step(contact, &balance, load, a, dt);
-        let image = render_lift(sensor, &indentation, cop, &poses, frame.dropped, noise);
+        let image = render_lift(
+            sensor,
+            &indentation,
+            frame.cop_mm,
+            &poses,
+            frame.dropped,
+            noise,
+        );
         frames.push((frame, image));
     }
     (rest, frames)

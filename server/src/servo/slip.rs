@@ -14,8 +14,9 @@
 //! Registration: a Gauss–Newton fit (inverse compositional, Baker &
 //! Matthews 2004) of a translation and a rotation about the imprint's
 //! centre, on the three colour channels at the control encoder's
-//! resolution, in pad millimetres. O(pixels · iterations) per frame: a few
-//! hundred µs at 32 × 56 (docs/benchmarks.md).
+//! resolution, in pad millimetres, over the pixels whose gradient shows
+//! the imprint. O(imprint pixels · iterations) per frame; its share of a
+//! ServoStep frame is in docs/benchmarks.md.
 
 use std::collections::VecDeque;
 
@@ -65,8 +66,9 @@ pub struct SlipConfig {
     pub max_tightenings: u32,
     /// Force added at the lift's first frame, before any slip, as a
     /// fraction of the estimated force (0: none): the anticipatory rise of
-    /// grip force with the coming load. 0.1 by default: on the simulator's
-    /// predicted-goal grasps it raised StG by 14 points for 7 of FOSG
+    /// grip force with the coming load. 0.1 by default: it trades a
+    /// little FOSG for much StG on the shipped goal model's grasps, whose
+    /// force at HOLD spreads both ways around F_slip
     /// (docs/grasp_experiment.md has the measured trade).
     pub lift_margin: f64,
     /// Pad width and height, mm: the frame's scale.

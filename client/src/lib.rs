@@ -6,6 +6,7 @@
 //!
 //! The binary `phytac-client` only parses arguments and calls this library.
 
+pub mod calibrate;
 pub mod commands;
 pub mod demo;
 pub mod episode;

@@ -22,6 +22,18 @@ struct Cli {
     command: Command,
 }
 
+/// The sensor a data set is rendered with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum SensorChoice {
+    /// The original Lambert sensor.
+    Original,
+    /// Fitted to the real sample, randomised per trial over the fit's
+    /// spread.
+    Calibrated,
+    /// Fitted to the real sample, as fitted.
+    CalibratedFixed,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Rank grasps on a mesh file or a built-in shape and print every term.
@@ -138,6 +150,12 @@ enum Command {
         /// Worker threads (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// The sensor that renders the frames: `original` (the Lambert
+        /// model every data set before the fit used), `calibrated` (fitted
+        /// to the real sample, randomised per trial over the fit's spread)
+        /// or `calibrated-fixed` (the fit itself).
+        #[arg(long, value_enum, default_value_t = SensorChoice::Original)]
+        sensor: SensorChoice,
     },
     /// Many clients at once: N servo sessions streaming frames at a rate,
     /// M goal and K rank clients calling back to back; prints throughput,
@@ -145,6 +163,44 @@ enum Command {
     /// server's threads and RSS when it runs on this machine.
     Load(LoadArgs),
     /// Render a simulated screw frame beside a real frame of the sample.
+    /// Fit the simulated sensor (gel spread, optics, the real screw's
+    /// thread) to one real trial along its own gripper log, validate on a
+    /// held-out trial against the original sensor, and write the report,
+    /// the calibration and a figure.
+    FitSensor {
+        /// Output folder (sensor_fit.md, .json, .png).
+        #[arg(long, default_value = "out/sensor_fit")]
+        out: PathBuf,
+        /// The real sample.
+        #[arg(
+            long,
+            env = "PHYTAC_SAMPLE_DIR",
+            default_value = "../shared/data/phy-tac-sample"
+        )]
+        sample: PathBuf,
+        /// The trial fitted.
+        #[arg(long, default_value = "Tool/Screw1/1")]
+        fit_trial: String,
+        /// The trial held out.
+        #[arg(long, default_value = "Tool/Screw1/2")]
+        validate_trial: String,
+        /// Random starts.
+        #[arg(long, default_value_t = 8)]
+        restarts: usize,
+        /// Cost evaluations per start.
+        #[arg(long, default_value_t = 3000)]
+        evaluations: usize,
+        /// Every n-th frame is used.
+        #[arg(long, default_value_t = 12)]
+        stride: u32,
+        /// Seed of the starts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also write the calibration the simulator loads here (the
+        /// shipped one is client/src/calibrate/sensor_calibration.json).
+        #[arg(long)]
+        calibration_out: Option<PathBuf>,
+    },
     Compare {
         /// Output folder.
         #[arg(long, default_value = "out/compare")]
@@ -278,6 +334,12 @@ struct EpisodeArgs {
     /// frame, as a fraction (default: the server's).
     #[arg(long)]
     lift_margin: Option<f64>,
+    /// The sensor the servo's finger renders with: `original` (Lambert)
+    /// or `calibrated` (the fit to the real sample, the left pad's optics;
+    /// `calibrated-fixed` is the same here: episodes do not randomise).
+    /// Use the sensor the goal model was trained on.
+    #[arg(long, value_enum, default_value_t = SensorChoice::Original)]
+    sensor: SensorChoice,
 }
 
 /// The lift policy asked of the server.
@@ -299,12 +361,19 @@ impl EpisodeArgs {
             (None, true) => GoalSource::Oracle,
             (None, false) => GoalSource::Predicted,
         };
+        let base = phytac_client::sim::sensor::SensorParams {
+            width: self.resolution.0,
+            height: self.resolution.1,
+            ..d.sensor
+        };
+        let sensor = match self.sensor {
+            SensorChoice::Original => base,
+            SensorChoice::Calibrated | SensorChoice::CalibratedFixed => {
+                phytac_client::calibrate::shipped::SensorCalibration::shipped()?.sensor("L", &base)
+            }
+        };
         Ok(EpisodeConfig {
-            sensor: phytac_client::sim::sensor::SensorParams {
-                width: self.resolution.0,
-                height: self.resolution.1,
-                ..d.sensor
-            },
+            sensor,
             ddim_steps: self.steps,
             goal_samples: self.samples,
             refresh_goal_below: self.refresh_goal_below,
@@ -347,18 +416,61 @@ fn main() -> anyhow::Result<()> {
             mesh_scale,
             grasps,
             threads,
+            sensor,
         } => {
+            let sensor_model = match sensor {
+                SensorChoice::Original => phytac_client::sim::dataset::SensorModel::Fixed,
+                SensorChoice::Calibrated | SensorChoice::CalibratedFixed => {
+                    phytac_client::sim::dataset::SensorModel::Calibrated {
+                        calibration: Box::new(
+                            phytac_client::calibrate::shipped::SensorCalibration::shipped()?,
+                        ),
+                        randomise: sensor == SensorChoice::Calibrated,
+                    }
+                }
+            };
             let external = match (mesh, mass_g, material) {
                 (Some(path), Some(mass_g), Some(material)) => Some(
                     phytac_client::commands::external_object(&path, mesh_scale, mass_g, &material)?,
                 ),
                 _ => None,
             };
-            phytac_client::commands::dataset(
-                &out, seed, resolution, &objects, external, grasps, threads,
-            )
+            phytac_client::commands::dataset(phytac_client::commands::DatasetRequest {
+                out: &out,
+                seed,
+                resolution,
+                objects: &objects,
+                external,
+                grasps,
+                threads,
+                sensor_model,
+            })
         }
         Command::Compare { out, sample } => phytac_client::commands::compare(&out, &sample),
+        Command::FitSensor {
+            out,
+            sample,
+            fit_trial,
+            validate_trial,
+            restarts,
+            evaluations,
+            stride,
+            seed,
+            calibration_out,
+        } => phytac_client::commands::fit_sensor(
+            &phytac_client::calibrate::report::FitConfig {
+                sample,
+                fit_trial,
+                validate_trial,
+                stride,
+                restarts,
+                evaluations,
+                seed,
+                ..Default::default()
+            },
+            &out,
+            calibration_out.as_deref(),
+        ),
         command => tokio::runtime::Runtime::new()?.block_on(run_rpc(cli.server, command)),
     }
 }
@@ -561,7 +673,7 @@ async fn run_rpc(server: Option<String>, command: Command) -> anyhow::Result<()>
                 println!("report written to {}", path.display());
             }
         }
-        Command::Dataset { .. } | Command::Compare { .. } => {
+        Command::Dataset { .. } | Command::Compare { .. } | Command::FitSensor { .. } => {
             anyhow::bail!("this command runs locally, without a server")
         }
     }

@@ -23,6 +23,7 @@ fn tiny(out: &std::path::Path, seed: u64) -> phytac_client::sim::dataset::Datase
             height: 70,
             ..SensorParams::default()
         },
+        sensor_model: Default::default(),
         gripper: GripperParams::default(),
         stable_grasps: 6,
         threads: 2,

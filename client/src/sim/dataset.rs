@@ -36,12 +36,57 @@ pub struct DatasetConfig {
     pub seed: u64,
     /// Sensor (resolution included).
     pub sensor: SensorParams,
+    /// Which optics render the frames.
+    pub sensor_model: SensorModel,
     /// Gripper.
     pub gripper: GripperParams,
     /// Stable grasps wanted in all (spread evenly over the objects).
     pub stable_grasps: usize,
     /// Worker threads.
     pub threads: usize,
+}
+
+/// Which sensor renders a data set's frames.
+#[derive(Debug, Clone, Default)]
+pub enum SensorModel {
+    /// [`DatasetConfig::sensor`] as given, on both fingers: the original
+    /// Lambert sensor by default (`--sensor original`).
+    #[default]
+    Fixed,
+    /// The sensor fitted to the real sample, each finger with its own
+    /// pad's optics (finger 0 the real "L", 1 the "R"), at the config's
+    /// resolution. With `randomise`, each trial's gel spread and optics
+    /// gains are drawn over the fit's spread (domain randomisation).
+    Calibrated {
+        /// The fit.
+        calibration: Box<crate::calibrate::shipped::SensorCalibration>,
+        /// Draw per trial.
+        randomise: bool,
+    },
+}
+
+impl SensorModel {
+    /// The sensor of `finger` (0 left, 1 right) for the trial seeded
+    /// `seed`.
+    pub fn for_finger(&self, base: &SensorParams, finger: usize, seed: u64) -> SensorParams {
+        let side = if finger == 0 { "L" } else { "R" };
+        match self {
+            SensorModel::Fixed => *base,
+            SensorModel::Calibrated {
+                calibration,
+                randomise: false,
+            } => calibration.sensor(side, base),
+            SensorModel::Calibrated {
+                calibration,
+                randomise: true,
+            } => {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                    seed ^ 0x5E45_0D0A_11CE_0000 ^ finger as u64,
+                );
+                calibration.randomised(side, base, &mut rng)
+            }
+        }
+    }
 }
 
 /// Errors writing the data set.
@@ -303,6 +348,8 @@ fn write_trial(
         } else {
             &contact.right
         };
+        let finger_sensor = config.sensor_model.for_finger(sensor, finger, seed);
+        let sensor = &finger_sensor;
         let mut noise = SensorNoise::new(sensor, seed ^ finger as u64);
         for f in &result.frames {
             let delta = if finger == 0 {

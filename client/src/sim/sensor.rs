@@ -62,6 +62,9 @@ pub struct SensorParams {
     /// Per-pixel temporal noise, σ in levels: the real sample's
     /// neighbour-difference estimate is 0.44–0.65.
     pub noise_sigma: f64,
+    /// The optics. [`Shading::Lambert`] by default (the original sensor);
+    /// [`SensorParams::calibrated`] uses the fitted response.
+    pub shading: Shading,
 }
 
 impl Default for SensorParams {
@@ -79,6 +82,7 @@ impl Default for SensorParams {
             background: [108.0, 110.0, 111.0],
             residual_sigma: 4.0,
             noise_sigma: 0.6,
+            shading: Shading::Lambert,
         }
     }
 }
@@ -235,16 +239,85 @@ fn gaussian(state: &mut u64) -> f64 {
     (sum - 2.0) * 3f64.sqrt()
 }
 
-/// Renders the difference image of one frame.
+/// How the gel's surface turns into colour: the sensor's optics.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum Shading {
+    /// Three lights 120° apart at [`SensorParams::light_elevation_deg`],
+    /// Lambertian gel, [`SensorParams::gain`] levels per unit of shading:
+    /// the simulator's original optics, kept so old data sets and results
+    /// can be reproduced (`--sensor legacy`).
+    Lambert,
+    /// A measured response: each channel's change in levels is linear in
+    /// the gel's surface slope, its squared slope and its indentation
+    /// ([`OpticalResponse`]). Fitted to the real sensor by
+    /// `phytac-client fit-sensor`.
+    Response(OpticalResponse),
+}
+
+/// A per-channel response to the gel's shape, in 8-bit levels:
+/// `ΔI_c = a_c·g_x + b_c·g_y + q_c·|g|² + k_c·h`, with `g` the gel
+/// surface's slope (image x right, image y down; the surface height is
+/// −indentation) and `h` its indentation in mm.
 ///
-/// `indentation` is the gel's local indentation per pixel, mm (0 where the
-/// gel is free). Work is confined to the bounding box of the contact plus
-/// three of the widest relaxation length, so a small imprint costs little;
-/// the full frame pays for the noise only.
-pub fn render(sensor: &SensorParams, indentation: &[f64], noise: &mut SensorNoise) -> RgbImage {
+/// This is the first-order expansion of any lookup from surface normal to
+/// colour (the real GelSight calibrations' table) about the flat gel: the
+/// linear terms carry each light's direction and strength, the squared
+/// slope the darkening of steep flanks (Lambert's `−sin(e)·|g|²/2`), and
+/// the indentation term the brightening or tinting of a pressed, flat
+/// region (the gel nearer the camera and the lights). Being linear in its
+/// coefficients, it is fitted to real frames by least squares.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OpticalResponse {
+    /// Per channel (R, G, B): `[a, b, q, k]`.
+    pub coefficients: [[f64; 4]; 3],
+}
+
+impl OpticalResponse {
+    /// The level change of each channel at one pixel's features.
+    pub fn apply(&self, f: &ShadingFeatures) -> [f64; 3] {
+        let x = f.as_array();
+        self.coefficients
+            .map(|c| c[0] * x[0] + c[1] * x[1] + c[2] * x[2] + c[3] * x[3])
+    }
+}
+
+/// What the optics see at one pixel: the gel surface's slope and its
+/// indentation.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ShadingFeatures {
+    /// Surface slope along image x (columns).
+    pub gx: f64,
+    /// Surface slope along image y (rows).
+    pub gy: f64,
+    /// Gel indentation, mm.
+    pub depth: f64,
+}
+
+impl ShadingFeatures {
+    /// `[g_x, g_y, |g|², h]`: the regressors of [`OpticalResponse`].
+    pub fn as_array(&self) -> [f64; 4] {
+        [
+            self.gx,
+            self.gy,
+            self.gx * self.gx + self.gy * self.gy,
+            self.depth,
+        ]
+    }
+}
+
+/// The gel's deformed surface over one frame: per pixel, the slope and
+/// indentation the optics see (all zero where the gel is flat).
+///
+/// The gel takes the local indentation where the object presses and
+/// relaxes around it through a pyramid of Gaussian smoothings of
+/// [`SensorParams::spread_sigmas`], each max-ed with the raw indentation
+/// so the gel stays on the object where it touches. Work is confined to
+/// the bounding box of the contact plus three of the widest relaxation
+/// length, so a small imprint costs little.
+pub fn gel_features(sensor: &SensorParams, indentation: &[f64]) -> Vec<ShadingFeatures> {
     let (w, h) = (sensor.width as usize, sensor.height as usize);
     let (px, py) = (sensor.pixel_width(), sensor.pixel_height());
-    // Contact bounding box.
+    let mut features = vec![ShadingFeatures::default(); w * h];
     let (mut c0, mut c1, mut r0, mut r1) = (w, 0usize, h, 0usize);
     for row in 0..h {
         for col in 0..w {
@@ -256,54 +329,86 @@ pub fn render(sensor: &SensorParams, indentation: &[f64], noise: &mut SensorNois
             }
         }
     }
-    let mut shade = vec![[0.0f32; 3]; w * h];
-    if c0 <= c1 {
-        let margin = 3.0 * sensor.spread_sigmas.iter().copied().fold(0.0, f64::max);
-        let (mx, my) = ((margin / px).ceil() as usize, (margin / py).ceil() as usize);
-        let (c0, c1) = (c0.saturating_sub(mx), (c1 + mx).min(w - 1));
-        let (r0, r1) = (r0.saturating_sub(my), (r1 + my).min(h - 1));
-        let (bw, bh) = (c1 - c0 + 1, r1 - r0 + 1);
-        let raw: Vec<f64> = (r0..=r1)
-            .flat_map(|row| (c0..=c1).map(move |col| (row, col)))
-            .map(|(row, col)| indentation[row * w + col])
-            .collect();
-        let mut gel = raw.clone();
-        for &sigma in &sensor.spread_sigmas {
-            gaussian_blur(&mut gel, bw, bh, sigma / px, sigma / py);
-            for (g, r) in gel.iter_mut().zip(&raw) {
-                *g = g.max(*r);
-            }
-        }
-        let e = sensor.light_elevation_deg.to_radians();
-        let lights: [Vector3<f64>; 3] = [90.0f64, 210.0, 330.0].map(|az: f64| {
-            let a = az.to_radians();
-            Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin())
-        });
-        let flat = e.sin();
-        for by in 0..bh {
-            for bx in 0..bw {
-                let at = |x: usize, y: usize| gel[y * bw + x];
-                let (xl, xr) = (bx.saturating_sub(1), (bx + 1).min(bw - 1));
-                let (yu, yd) = (by.saturating_sub(1), (by + 1).min(bh - 1));
-                // Indentation pushes the gel surface away from the viewer;
-                // the surface height is −indentation. Image x grows with
-                // column, image y with row (rows run down the pad, −y).
-                let gx = -(at(xr, by) - at(xl, by)) / (px * (xr - xl).max(1) as f64);
-                let gy = (at(bx, yd) - at(bx, yu)) / (py * (yd - yu).max(1) as f64);
-                let n = Vector3::new(-gx, -gy, 1.0).normalize();
-                let out = &mut shade[(r0 + by) * w + c0 + bx];
-                for (k, l) in lights.iter().enumerate() {
-                    out[k] = (sensor.gain * (n.dot(l).max(0.0) - flat)) as f32;
-                }
-            }
+    if c0 > c1 {
+        return features;
+    }
+    let margin = 3.0 * sensor.spread_sigmas.iter().copied().fold(0.0, f64::max);
+    let (mx, my) = ((margin / px).ceil() as usize, (margin / py).ceil() as usize);
+    let (c0, c1) = (c0.saturating_sub(mx), (c1 + mx).min(w - 1));
+    let (r0, r1) = (r0.saturating_sub(my), (r1 + my).min(h - 1));
+    let (bw, bh) = (c1 - c0 + 1, r1 - r0 + 1);
+    let raw: Vec<f64> = (r0..=r1)
+        .flat_map(|row| (c0..=c1).map(move |col| (row, col)))
+        .map(|(row, col)| indentation[row * w + col])
+        .collect();
+    let mut gel = raw.clone();
+    for &sigma in &sensor.spread_sigmas {
+        gaussian_blur(&mut gel, bw, bh, sigma / px, sigma / py);
+        for (g, r) in gel.iter_mut().zip(&raw) {
+            *g = g.max(*r);
         }
     }
-    let mut data = Vec::with_capacity(w * h * 3);
-    for (i, s) in shade.iter().enumerate() {
+    for by in 0..bh {
+        for bx in 0..bw {
+            let at = |x: usize, y: usize| gel[y * bw + x];
+            let (xl, xr) = (bx.saturating_sub(1), (bx + 1).min(bw - 1));
+            let (yu, yd) = (by.saturating_sub(1), (by + 1).min(bh - 1));
+            // Indentation pushes the gel surface away from the viewer; the
+            // surface height is −indentation. Image x grows with column,
+            // image y with row (rows run down the pad, −y).
+            features[(r0 + by) * w + c0 + bx] = ShadingFeatures {
+                gx: -(at(xr, by) - at(xl, by)) / (px * (xr - xl).max(1) as f64),
+                gy: (at(bx, yd) - at(bx, yu)) / (py * (yd - yu).max(1) as f64),
+                depth: at(bx, by),
+            };
+        }
+    }
+    features
+}
+
+/// The level change of each channel over a frame's gel features, before
+/// the background and noise: the sensor's optics ([`Shading`]).
+pub fn shade(sensor: &SensorParams, features: &[ShadingFeatures]) -> Vec<[f64; 3]> {
+    match &sensor.shading {
+        Shading::Lambert => {
+            let e = sensor.light_elevation_deg.to_radians();
+            let lights: [Vector3<f64>; 3] = [90.0f64, 210.0, 330.0].map(|az: f64| {
+                let a = az.to_radians();
+                Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin())
+            });
+            let flat = e.sin();
+            features
+                .iter()
+                .map(|f| {
+                    if f.gx == 0.0 && f.gy == 0.0 {
+                        return [0.0; 3];
+                    }
+                    let n = Vector3::new(-f.gx, -f.gy, 1.0).normalize();
+                    // Through f32, as the original renderer stored it, so
+                    // old data sets regenerate bit for bit.
+                    lights.map(|l| f64::from((sensor.gain * (n.dot(&l).max(0.0) - flat)) as f32))
+                })
+                .collect()
+        }
+        Shading::Response(response) => features.iter().map(|f| response.apply(f)).collect(),
+    }
+}
+
+/// Renders the difference image of one frame.
+///
+/// `indentation` is the gel's local indentation per pixel, mm (0 where the
+/// gel is free): [`gel_features`], then the optics ([`shade`]), then the
+/// grey offset, the sensor's residual and per-pixel noise, rounded and
+/// clamped to 8 bits. The full frame pays for the noise; the gel for its
+/// imprint's bounding box only.
+pub fn render(sensor: &SensorParams, indentation: &[f64], noise: &mut SensorNoise) -> RgbImage {
+    let shading = shade(sensor, &gel_features(sensor, indentation));
+    let mut data = Vec::with_capacity(shading.len() * 3);
+    for (i, s) in shading.iter().enumerate() {
         let res = noise.residual[i];
         for c in 0..3 {
             let v = sensor.background[c]
-                + f64::from(s[c])
+                + s[c]
                 + f64::from(res[c])
                 + sensor.noise_sigma * gaussian(&mut noise.state);
             data.push(v.round().clamp(0.0, 255.0) as u8);

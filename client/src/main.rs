@@ -162,7 +162,6 @@ enum Command {
     /// p50 / p99 / max, missed periods and errors by code per RPC, and the
     /// server's threads and RSS when it runs on this machine.
     Load(LoadArgs),
-    /// Render a simulated screw frame beside a real frame of the sample.
     /// Fit the simulated sensor (gel spread, optics, the real screw's
     /// thread) to one real trial along its own gripper log, validate on a
     /// held-out trial against the original sensor, and write the report,
@@ -201,6 +200,8 @@ enum Command {
         #[arg(long)]
         calibration_out: Option<PathBuf>,
     },
+    /// Render the simulated Screw1 under the original and the calibrated
+    /// sensor beside a real frame of the sample.
     Compare {
         /// Output folder.
         #[arg(long, default_value = "out/compare")]

@@ -190,18 +190,7 @@ impl FitProblem<'_> {
             rng.random_range(0.4..1.2),
         ];
         for pad in self.pads {
-            let (angle, offset) = imprint_axis(pad, &self.sensor);
-            let flip = if rng.random_bool(0.5) { 180.0 } else { 0.0 };
-            let sign = if flip == 0.0 { 1.0 } else { -1.0 };
-            x.extend([
-                angle + flip + rng.random_range(-10.0..10.0),
-                sign * offset + rng.random_range(-1.0..1.0),
-                rng.random_range(0.0..1.0),
-                rng.random_range(-20.0..20.0),
-                rng.random_range(-0.02..0.02),
-                rng.random_range(-25.0..25.0),
-                rng.random_range(-0.2..0.4),
-            ]);
+            x.extend(random_pose(rng, imprint_axis(pad, &self.sensor)));
         }
         x
     }
@@ -290,25 +279,56 @@ impl FitProblem<'_> {
     ) -> Vec<FitResult> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let starts: Vec<Vec<f64>> = (0..restarts).map(|_| self.random_start(&mut rng)).collect();
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let results = std::sync::Mutex::new(Vec::new());
-        std::thread::scope(|s| {
-            for _ in 0..threads.max(1) {
-                s.spawn(|| loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(start) = starts.get(i) else { break };
-                    let r = self.run(start);
-                    progress();
-                    if let Ok(mut all) = results.lock() {
-                        all.push((i, r));
-                    }
-                });
-            }
+        let mut all = parallel_map(&starts, threads, &|start: &Vec<f64>| {
+            let r = self.run(start);
+            progress();
+            r
         });
-        let mut all: Vec<(usize, FitResult)> = results.into_inner().unwrap_or_default();
-        all.sort_by(|a, b| a.1.cost.total_cmp(&b.1.cost).then(a.0.cmp(&b.0)));
-        all.into_iter().map(|(_, r)| r).collect()
+        all.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        all
     }
+}
+
+/// A random pose start about an imprint's axis `(angle, offset)`: either
+/// way round, ±10° and ±1 mm, the rest uniform over plausible ranges.
+fn random_pose(rng: &mut ChaCha8Rng, (angle, offset): (f64, f64)) -> [f64; 7] {
+    let flip = if rng.random_bool(0.5) { 180.0 } else { 0.0 };
+    let sign = if flip == 0.0 { 1.0 } else { -1.0 };
+    [
+        angle + flip + rng.random_range(-10.0..10.0),
+        sign * offset + rng.random_range(-1.0..1.0),
+        rng.random_range(0.0..1.0),
+        rng.random_range(-20.0..20.0),
+        rng.random_range(-0.02..0.02),
+        rng.random_range(-25.0..25.0),
+        rng.random_range(-0.2..0.4),
+    ]
+}
+
+/// `f` over `items` on up to `threads` scoped threads, results in the
+/// items' order.
+fn parallel_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: &(dyn Fn(&T) -> R + Sync),
+) -> Vec<R> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let done = std::sync::Mutex::new(Vec::with_capacity(items.len()));
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(item) = items.get(i) else { break };
+                let r = f(item);
+                if let Ok(mut all) = done.lock() {
+                    all.push((i, r));
+                }
+            });
+        }
+    });
+    let mut all = done.into_inner().unwrap_or_default();
+    all.sort_by_key(|(i, _)| *i);
+    all.into_iter().map(|(_, r)| r).collect()
 }
 
 /// Registers one pad of a trial the sensor was not fitted on: searches the
@@ -345,44 +365,27 @@ pub fn register_pad(
         ..*gel
     };
     let optics = Optics::Given(*shading);
-    let starts: Vec<[f64; 8]> = (0..starts.max(1))
+    let starts: Vec<Vec<f64>> = (0..starts.max(1))
         .map(|_| {
-            let flip = if rng.random_bool(0.5) { 180.0 } else { 0.0 };
-            let sign = if flip == 0.0 { 1.0 } else { -1.0 };
-            [
-                angle + flip + rng.random_range(-10.0..10.0),
-                sign * offset + rng.random_range(-1.0..1.0),
-                rng.random_range(0.0..1.0),
-                rng.random_range(-20.0..20.0),
-                rng.random_range(-0.02..0.02),
-                rng.random_range(-25.0..25.0),
-                rng.random_range(-0.2..0.4),
-                gel.closure_gain,
-            ]
+            let mut x = random_pose(&mut rng, (angle, offset)).to_vec();
+            x.push(gel.closure_gain);
+            x
         })
         .collect();
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let found = std::sync::Mutex::new(Vec::new());
-    std::thread::scope(|s| {
-        for _ in 0..threads.max(1) {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(start) = starts.get(i) else { break };
-                let mut cost = |x: &[f64]| {
-                    let pose = pose_from(x, pad.reference_width_mm);
-                    fit_pad(pad, thread, &pose, &with_gain(x[7]), sensor, &optics).rms()
-                };
-                let m = nelder_mead(&mut cost, start, &step, &lower, &upper, evaluations, 1e-8);
-                if let Ok(mut all) = found.lock() {
-                    all.push((i, m.x, m.cost));
-                }
-            });
-        }
+    let mut all = parallel_map(&starts, threads, &|start: &Vec<f64>| {
+        let mut cost = |x: &[f64]| {
+            let pose = pose_from(x, pad.reference_width_mm);
+            fit_pad(pad, thread, &pose, &with_gain(x[7]), sensor, &optics).rms()
+        };
+        nelder_mead(&mut cost, start, &step, &lower, &upper, evaluations, 1e-8)
     });
-    let mut all = found.into_inner().unwrap_or_default();
-    all.sort_by(|a, b| a.2.total_cmp(&b.2).then(a.0.cmp(&b.0)));
+    all.sort_by(|a, b| a.cost.total_cmp(&b.cost));
     match all.into_iter().next() {
-        Some((_, x, c)) => (pose_from(&x, pad.reference_width_mm), with_gain(x[7]), c),
+        Some(m) => (
+            pose_from(&m.x, pad.reference_width_mm),
+            with_gain(m.x[7]),
+            m.cost,
+        ),
         None => (
             pose_from(&[0.0; 7], pad.reference_width_mm),
             *gel,

@@ -193,8 +193,8 @@ fn the_shipped_calibration_reproduces_the_real_imprint() {
         // Tolerances: the imprint's area within 30 % and its strength
         // within 35 % of the real best frame's. The strength is the looser:
         // least squares under what misalignment remains shrinks the peaks,
-        // and the fitted imprint is 18-30 % weaker at its strongest
-        // (docs/sensor_fit.md).
+        // so the fitted imprint is weaker at its strongest than the real
+        // (docs/sensor_fit.md has both, frame by frame).
         assert!(
             (sim_area as f64 / real_area as f64 - 1.0).abs() < 0.3,
             "{}: area {sim_area} against {real_area}",

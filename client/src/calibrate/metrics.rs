@@ -4,8 +4,9 @@
 use super::RealPad;
 
 /// Level change (any channel, from the first frame) past which a real
-/// pixel belongs to the imprint: 10 levels, about five times the real
-/// sensor's frame-to-frame noise at the fit's resolution.
+/// pixel belongs to the imprint: 10 levels, far above the real frames'
+/// frame-to-frame noise at the fit's resolution (docs/sensor_fit.md has
+/// the measured σ), so that noise never counts as imprint.
 pub const IMPRINT_LEVELS: f32 = 10.0;
 
 /// The pixels of a real frame's imprint: a change past [`IMPRINT_LEVELS`]

@@ -110,6 +110,30 @@ pub struct RealPad {
 }
 
 impl RealPad {
+    /// How well `model` (a change per used frame and pixel, levels, as
+    /// [`model_changes`] gives) fits this pad's frames under `shading`.
+    pub fn error_of(&self, model: &[Vec<[f64; 3]>], shading: Shading) -> PadFit {
+        let mut sse = 0.0;
+        let mut samples = 0usize;
+        for ((m, y), clipped) in model.iter().zip(&self.change).zip(&self.clipped) {
+            for ((m, y), &clip) in m.iter().zip(y).zip(clipped) {
+                if clip {
+                    continue;
+                }
+                for c in 0..3 {
+                    let e = m[c] - f64::from(y[c]);
+                    sse += e * e;
+                }
+                samples += 3;
+            }
+        }
+        PadFit {
+            sse,
+            samples,
+            shading,
+        }
+    }
+
     /// RMS of the change itself over the unclipped pixels, levels: the
     /// error of a model that predicts no change.
     pub fn change_rms(&self) -> f64 {
@@ -348,25 +372,7 @@ pub fn fit_pad(
     match optics {
         Optics::Given(shading) => {
             let model = model_changes(pad, thread, pose, gel, sensor, shading);
-            let mut sse = 0.0;
-            let mut samples = 0usize;
-            for ((m, y), clipped) in model.iter().zip(&pad.change).zip(&pad.clipped) {
-                for ((m, y), &clip) in m.iter().zip(y).zip(clipped) {
-                    if clip {
-                        continue;
-                    }
-                    for c in 0..3 {
-                        let e = m[c] - f64::from(y[c]);
-                        sse += e * e;
-                    }
-                    samples += 3;
-                }
-            }
-            PadFit {
-                sse,
-                samples,
-                shading: *shading,
-            }
+            pad.error_of(&model, *shading)
         }
         Optics::Solve => {
             let feats = feature_changes(pad, thread, pose, gel, sensor);

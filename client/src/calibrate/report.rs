@@ -15,7 +15,7 @@ use super::{
     model_changes,
     screw::{PadPose, ThreadGeometry},
     shipped::{CalibrationSpread, PadCalibration, SensorCalibration},
-    CalibrationError, GelFit, Optics, RealPad,
+    CalibrationError, GelFit, RealPad,
 };
 use crate::sim::sensor::{SensorParams, Shading};
 
@@ -239,8 +239,8 @@ fn score(
     shading: &Shading,
     label: &str,
 ) -> (PadScore, Vec<Vec<[f64; 3]>>) {
-    let fit = super::fit_pad(pad, thread, pose, gel, sensor, &Optics::Given(*shading));
     let model = model_changes(pad, thread, pose, gel, sensor, shading);
+    let fit = pad.error_of(&model, *shading);
     let w = sensor.width as usize;
     let ssims: Vec<f64> = (0..pad.frames.len())
         .filter_map(|k| {

@@ -552,7 +552,7 @@ impl FitReport {
         let mut m = String::new();
         let _ = writeln!(
             m,
-            "# Sensor fit\n\nFitted on `{}` (both pads, every {}th frame from start to end and the best, at {} × {}); validated on `{}`, never fitted. {} starts of {} evaluations, seed {}, {:.0} s. Written by\n\n    cargo run --release -p phytac-client -- fit-sensor --restarts {} --evaluations {} --stride {} --out docs\n",
+            "# Sensor fit\n\nFitted on `{}` (both pads, every {}th frame from start to end, the best and the end frame, at {} × {}); validated on `{}`, never fitted. {} starts of {} evaluations, seed {}, {:.0} s. Written by\n\n    cargo run --release -p phytac-client -- fit-sensor --restarts {} --evaluations {} --stride {} --out docs --calibration-out client/src/calibrate/sensor_calibration.json\n",
             config.fit_trial, config.stride, c.resolution[0], c.resolution[1], config.validate_trial,
             config.restarts, config.evaluations, config.seed, self.fit_seconds,
             config.restarts, config.evaluations, config.stride

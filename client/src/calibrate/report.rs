@@ -48,7 +48,7 @@ pub struct FitConfig {
 impl Default for FitConfig {
     fn default() -> Self {
         Self {
-            sample: PathBuf::from("../shared/data/phy-tac-sample"),
+            sample: PathBuf::from(phytac_dataset::SAMPLE_DEFAULT),
             fit_trial: "Tool/Screw1/1".into(),
             validate_trial: "Tool/Screw1/2".into(),
             stride: 12,

@@ -11,6 +11,7 @@
 
 pub mod bars;
 pub mod plot;
+mod png_rows;
 
 use std::io::Cursor;
 
@@ -163,21 +164,12 @@ impl RgbImage {
         }
         let (sw, sh) = (self.width as usize, self.height as usize);
         let (dw, dh) = (width as usize, height as usize);
-        let wx = resample_weights(sw, dw);
+        let wx = RowTaps::new(sw, dw);
         let wy = resample_weights(sh, dh);
         // Rows first (width), in f32.
         let mut tmp = vec![0f32; sh * dw * 3];
-        for y in 0..sh {
-            for (x, taps) in wx.iter().enumerate() {
-                let mut acc = [0f32; 3];
-                for &(i, wgt) in taps {
-                    let p = (y * sw + i) * 3;
-                    for (a, &v) in acc.iter_mut().zip(&self.data[p..p + 3]) {
-                        *a += wgt * f32::from(v);
-                    }
-                }
-                tmp[(y * dw + x) * 3..(y * dw + x) * 3 + 3].copy_from_slice(&acc);
-            }
+        for (y, line) in tmp.chunks_exact_mut(dw * 3).enumerate() {
+            wx.fold(&self.data[y * sw * 3..(y + 1) * sw * 3], 3, line);
         }
         let mut out = vec![0u8; dh * dw * 3];
         for (y, taps) in wy.iter().enumerate() {
@@ -227,8 +219,12 @@ impl RgbImage {
     /// of 1/8, 1/4, 1/2 and 1 that still covers that size on both axes
     /// (each 8 × 8 block reduced to 1, 2 or 4 pixels square, its
     /// coefficients' low frequencies: an area average), which skips most
-    /// of the decoding work. A PNG is decoded whole. The result is at
-    /// least `width × height` unless the image is smaller.
+    /// of the decoding work; the result is then at least `width × height`
+    /// unless the image is smaller. An 8-bit RGB or RGBA PNG, not
+    /// interlaced, is decoded row by row straight to exactly `width ×
+    /// height`, each row folded into [`Self::resize`]'s area average as it
+    /// is inflated (bit-identical to decoding whole and resizing, without
+    /// building the full frame); other PNGs are decoded whole.
     pub fn decode_for(
         bytes: &[u8],
         max_pixels: u64,
@@ -253,6 +249,11 @@ impl RgbImage {
                         format: "PNG",
                         colour: format!("{colour:?}"),
                     });
+                }
+                if let Some((w, h)) = target {
+                    if let Some(img) = png_rows::decode_shrunk(bytes, max_pixels, w, h)? {
+                        return Ok(img);
+                    }
                 }
                 return Self::from_png(bytes, max_pixels);
             }
@@ -337,6 +338,60 @@ impl<'a> Header<'a> {
             decoder: Box::new(decoder),
             info,
         })
+    }
+}
+
+/// The taps of a 1-D resampling along rows, flat: for output `x`, input
+/// pixels `start[x]..start[x] + weights of x` with `weights[offset[x]..
+/// offset[x + 1]]`, the terms in the order [`resample_weights`] gives them
+/// (so every path that folds rows with it sums alike, to the bit).
+pub(crate) struct RowTaps {
+    start: Vec<usize>,
+    offset: Vec<usize>,
+    weights: Vec<f32>,
+}
+
+impl RowTaps {
+    /// The taps from `src` to `dst` pixels a row. O(src + dst).
+    pub(crate) fn new(src: usize, dst: usize) -> Self {
+        let mut taps = Self {
+            start: Vec::with_capacity(dst),
+            offset: vec![0],
+            weights: Vec::new(),
+        };
+        for t in resample_weights(src, dst) {
+            // Taps are consecutive input pixels (an area's cover, or a
+            // bilinear pair).
+            taps.start.push(t.first().map_or(0, |&(i, _)| i));
+            debug_assert!(t.windows(2).all(|p| p[1].0 == p[0].0 + 1));
+            taps.weights.extend(t.iter().map(|&(_, w)| w));
+            taps.offset.push(taps.weights.len());
+        }
+        taps
+    }
+
+    /// Resamples one row of `bpp`-byte pixels (the first three bytes of
+    /// each are R, G, B) into `out`, 3 floats a pixel. O(taps).
+    pub(crate) fn fold(&self, row: &[u8], bpp: usize, out: &mut [f32]) {
+        match bpp {
+            4 => self.fold_pixels::<4>(row, out),
+            _ => self.fold_pixels::<3>(row, out),
+        }
+    }
+
+    fn fold_pixels<const BPP: usize>(&self, row: &[u8], out: &mut [f32]) {
+        for (x, px) in out.chunks_exact_mut(3).enumerate() {
+            let weights = &self.weights[self.offset[x]..self.offset[x + 1]];
+            let first = self.start[x] * BPP;
+            let src = &row[first..first + weights.len() * BPP];
+            let mut acc = [0f32; 3];
+            for (&w, p) in weights.iter().zip(src.chunks_exact(BPP)) {
+                acc[0] += w * f32::from(p[0]);
+                acc[1] += w * f32::from(p[1]);
+                acc[2] += w * f32::from(p[2]);
+            }
+            px.copy_from_slice(&acc);
+        }
     }
 }
 

@@ -138,6 +138,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .and_then(|i| i.resize(tw, th))
             .expect("raw")
     });
-    println!("raw RGB8, {} kB: copy + resize {resize:.0}", mean(&raw));
+    let rows = time(&raw, rounds, |b| {
+        RgbImage::new(w, h, b.to_vec())
+            .and_then(|i| i.resize_by_rows(tw, th))
+            .expect("raw")
+    });
+    println!(
+        "raw RGB8, {} kB: copy + resize {resize:.0}, copy + resize_by_rows {rows:.0} (×{:.2})",
+        mean(&raw),
+        resize / rows
+    );
     Ok(())
 }

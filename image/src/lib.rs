@@ -12,6 +12,7 @@
 pub mod bars;
 pub mod plot;
 mod png_rows;
+pub mod resampler;
 
 use std::io::Cursor;
 
@@ -222,9 +223,10 @@ impl RgbImage {
     /// of the decoding work; the result is then at least `width × height`
     /// unless the image is smaller. An 8-bit RGB or RGBA PNG, not
     /// interlaced, is decoded row by row straight to exactly `width ×
-    /// height`, each row folded into [`Self::resize`]'s area average as it
-    /// is inflated (bit-identical to decoding whole and resizing, without
-    /// building the full frame); other PNGs are decoded whole.
+    /// height`, each row folded into the area average as it is inflated
+    /// ([`resampler::RowResampler`]: within a level of decoding whole and
+    /// [`Self::resize`], without building the full frame); other PNGs are
+    /// decoded whole.
     pub fn decode_for(
         bytes: &[u8],
         max_pixels: u64,
@@ -376,6 +378,22 @@ impl RowTaps {
         match bpp {
             4 => self.fold_pixels::<4>(row, out),
             _ => self.fold_pixels::<3>(row, out),
+        }
+    }
+
+    /// [`Self::fold`] of a row of RGB floats (3 a pixel).
+    pub(crate) fn fold_floats(&self, row: &[f32], out: &mut [f32]) {
+        for (x, px) in out.chunks_exact_mut(3).enumerate() {
+            let weights = &self.weights[self.offset[x]..self.offset[x + 1]];
+            let first = self.start[x] * 3;
+            let src = &row[first..first + weights.len() * 3];
+            let mut acc = [0f32; 3];
+            for (&w, p) in weights.iter().zip(src.chunks_exact(3)) {
+                acc[0] += w * p[0];
+                acc[1] += w * p[1];
+                acc[2] += w * p[2];
+            }
+            px.copy_from_slice(&acc);
         }
     }
 

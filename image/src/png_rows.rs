@@ -5,16 +5,17 @@
 //! The servo reads a native 400 × 700 sensor frame at 32 × 56. Decoding it
 //! whole (the `png` crate's frame, a copy to RGB, then [`RgbImage::resize`])
 //! cost about 3–4 ms; inflating the same stream costs under 1 ms, and
-//! `examples/decode_cost.rs` measures what this path saves. The
-//! arithmetic is that of [`RgbImage::resize`] (the same taps, summed in
-//! the same order in f32), so the result is bit-identical to decoding
-//! whole and resizing.
+//! `examples/decode_cost.rs` measures what this path saves. Rows are
+//! folded by [`RowResampler`]: the same image, to within a level, as
+//! decoding whole and resizing, and the same as [`RgbImage::resize_by_rows`]
+//! of the decoded image, to the bit.
 //!
 //! Taken: 8-bit RGB and RGBA (alpha ignored), not interlaced, the kinds a
 //! camera pipeline writes. Everything else (palette, 16-bit, Adam7) is
 //! left to the whole decode ([`decode_shrunk`] answers `None`).
 
-use crate::{resample_weights, ImageError, RgbImage, RowTaps, PNG_SIGNATURE};
+use crate::resampler::RowResampler;
+use crate::{ImageError, RgbImage, PNG_SIGNATURE};
 
 /// Back-references in a zlib stream reach at most this far.
 const WINDOW: usize = 32 * 1024;
@@ -187,21 +188,8 @@ pub fn decode_shrunk(
         });
     }
     let (sw, sh) = (png.width as usize, png.height as usize);
-    let (dw, dh) = (width as usize, height as usize);
     let stride = sw * png.bpp;
-    let wx = RowTaps::new(sw, dw);
-    // (source row, output row, weight), by source row and then output
-    // row: summing rows as they arrive adds each output's terms in the
-    // order `resize` does.
-    let mut feeds: Vec<(usize, usize, f32)> = resample_weights(sh, dh)
-        .into_iter()
-        .enumerate()
-        .flat_map(|(o, taps)| taps.into_iter().map(move |(i, w)| (i, o, w)))
-        .collect();
-    feeds.sort_by_key(|&(i, _, _)| i);
-    let mut next_feed = 0;
-    let mut acc = vec![0f32; dh * dw * 3];
-    let mut line = vec![0f32; dw * 3];
+    let mut resampler = RowResampler::new(png.width, png.height, width, height, png.bpp);
     let mut prev = vec![0u8; stride];
     let mut row = vec![0u8; stride];
 
@@ -211,7 +199,7 @@ pub fn decode_shrunk(
     let mut buf = vec![0u8; 4 * WINDOW + 2 * (stride + 1)];
     let (mut written, mut read) = (0usize, 0usize);
     let (mut chunk, mut in_pos) = (0usize, 0usize);
-    for y in 0..sh {
+    for _ in 0..sh {
         while written - read < stride + 1 {
             if inflater.is_done() {
                 return Err(bad("image data ends before the last row"));
@@ -245,25 +233,9 @@ pub fn decode_shrunk(
         unfilter(filter, &mut row, &prev, png.bpp)?;
         std::mem::swap(&mut row, &mut prev);
         read += stride + 1;
-        let first_feed = next_feed;
-        while feeds.get(next_feed).is_some_and(|&(i, _, _)| i == y) {
-            next_feed += 1;
-        }
-        if first_feed == next_feed {
-            continue;
-        }
-        wx.fold(&prev, png.bpp, &mut line);
-        for &(_, o, w) in &feeds[first_feed..next_feed] {
-            for (a, &v) in acc[o * dw * 3..(o + 1) * dw * 3].iter_mut().zip(&line) {
-                *a += w * v;
-            }
-        }
+        resampler.push_row(&prev);
     }
-    let data = acc
-        .into_iter()
-        .map(|a| a.round().clamp(0.0, 255.0) as u8)
-        .collect();
-    RgbImage::new(width, height, data).map(Some)
+    resampler.finish().map(Some)
 }
 
 #[cfg(test)]
@@ -320,15 +292,17 @@ mod tests {
         out
     }
 
+    /// The `png` crate's whole decode, resized by the same row resampler.
     fn whole_then_resized(bytes: &[u8], width: u32, height: u32) -> RgbImage {
         RgbImage::from_png(bytes, u64::MAX)
-            .and_then(|i| i.resize(width, height))
+            .and_then(|i| i.resize_by_rows(width, height))
             .expect("reference decode")
     }
 
     /// Every filter, RGB and RGBA, IDAT split into small chunks or not,
     /// shrinking, growing and mixed targets: the same bytes as decoding
-    /// whole with the `png` crate and resizing.
+    /// whole with the `png` crate and resizing by rows (so every row was
+    /// inflated and unfiltered right).
     #[test]
     fn rows_equal_the_whole_decode_resized() {
         use png::FilterType as F;
@@ -368,7 +342,7 @@ mod tests {
         let img = RgbImage::new(w, h, pattern(w, h, 3)).expect("shape");
         let bytes = img.to_png().expect("png");
         let small = RgbImage::decode_for(&bytes, 1 << 20, 32, 56).expect("decode");
-        assert_eq!(small, img.resize(32, 56).expect("resize"));
+        assert_eq!(small, img.resize_by_rows(32, 56).expect("resize"));
     }
 
     /// Kinds this path leaves alone (16-bit here) come back `None`, and
@@ -391,7 +365,10 @@ mod tests {
             .is_none());
         let img = RgbImage::decode_for(&bytes, u64::MAX, 5, 3).expect("decode");
         assert_eq!((img.width, img.height), (w, h));
-        assert_eq!(img.resize(5, 3).expect("resize"), whole_then_resized(&bytes, 5, 3));
+        assert_eq!(
+            img.resize_by_rows(5, 3).expect("resize"),
+            whole_then_resized(&bytes, 5, 3)
+        );
     }
 
     /// Over the cap: refused from the header. Cut short anywhere, or with

@@ -185,42 +185,58 @@ pub fn shares(rows: usize, parts: usize) -> Vec<(usize, usize)> {
 /// U-Net step at batch 8 took 32 ms on each of two independent threads at
 /// once, as on one alone, where splitting each op of one batch over two
 /// threads took 31.6 ms against 33.0 on one (the ops are too small to pay
-/// for their hand-offs). Cost: one scoped OS thread per item past the
-/// first.
+/// for their hand-offs). Cost: a job queued on each lane; no thread is
+/// started (the lanes' workers are the only threads that run it).
 pub fn run_in_lanes<T: Send, R: Send>(items: Vec<T>, f: impl Fn(T) -> R + Sync) -> Vec<R> {
     let lanes = lanes();
     if lanes.is_empty() {
         return items.into_iter().map(f).collect();
     }
-    let f = &f;
-    std::thread::scope(|scope| {
-        let mut items = items.into_iter().enumerate();
-        let first = items.next();
-        let others: Vec<_> = items
-            .map(|(i, item)| {
-                let lane = &lanes[i % lanes.len()];
-                scope.spawn(move || lane.install(move || f(item)))
-            })
-            .collect();
-        let mut out = Vec::with_capacity(others.len() + 1);
-        if let Some((_, item)) = first {
-            out.push(lanes[0].install(move || f(item)));
-        }
-        for handle in others {
-            match handle.join() {
-                Ok(r) => out.push(r),
-                Err(panic) => std::panic::resume_unwind(panic),
+    let mut slots: Vec<Option<R>> = items.iter().map(|_| None).collect();
+    let mut per_lane: Vec<Vec<(T, &mut Option<R>)>> = lanes.iter().map(|_| Vec::new()).collect();
+    for (i, (item, slot)) in items.into_iter().zip(slots.iter_mut()).enumerate() {
+        per_lane[i % lanes.len()].push((item, slot));
+    }
+    spread(lanes, per_lane, &f);
+    slots
+        .into_iter()
+        .map(|slot| slot.expect("a lane's scope ends only when all its jobs have run"))
+        .collect()
+}
+
+/// Runs each lane's jobs on that lane, all lanes at once: the last lane's
+/// jobs are spawned into its scope, the rest recursively inside it, lane
+/// 0's on the caller's `install`; every scope waits for its jobs.
+fn spread<T: Send, R: Send>(
+    lanes: &[rayon::ThreadPool],
+    mut per_lane: Vec<Vec<(T, &mut Option<R>)>>,
+    f: &(impl Fn(T) -> R + Sync),
+) {
+    let (Some((last, rest)), Some(jobs)) = (lanes.split_last(), per_lane.pop()) else {
+        return;
+    };
+    if rest.is_empty() {
+        last.install(|| {
+            for (item, slot) in jobs {
+                *slot = Some(f(item));
             }
+        });
+        return;
+    }
+    last.in_place_scope(|scope| {
+        for (item, slot) in jobs {
+            scope.spawn(move |_| *slot = Some(f(item)));
         }
-        out
-    })
+        spread(rest, per_lane, f);
+    });
 }
 
 /// Runs `a` on the first lane and `b` on the second at once, and returns
 /// both results; the caller blocks until both are done. For two different
 /// pieces of work that do not wait for each other (a goal's sampling and
 /// the decoding of its first contact). With one lane both run on it, one
-/// after the other; with none, on the caller. Cost: one scoped OS thread.
+/// after the other; with none, on the caller. Cost: a job queued on the
+/// second lane; no thread is started.
 pub fn join_in_lanes<RA: Send, RB: Send>(
     a: impl FnOnce() -> RA + Send,
     b: impl FnOnce() -> RB + Send,
@@ -228,14 +244,80 @@ pub fn join_in_lanes<RA: Send, RB: Send>(
     match lanes() {
         [] => (a(), b()),
         [only] => (only.install(a), only.install(b)),
-        [first, second, ..] => std::thread::scope(|scope| {
-            let other = scope.spawn(move || second.install(b));
-            let ra = first.install(a);
-            match other.join() {
-                Ok(rb) => (ra, rb),
-                Err(panic) => std::panic::resume_unwind(panic),
-            }
-        }),
+        [first, second, ..] => {
+            let mut rb = None;
+            let ra = second.in_place_scope(|scope| {
+                scope.spawn(|_| rb = Some(b()));
+                first.install(a)
+            });
+            (
+                ra,
+                rb.expect("the second lane's scope ends only when its job has run"),
+            )
+        }
+    }
+}
+
+/// Lowers the scheduling priority of every worker of the compute pool and
+/// of the lanes (the threads goal prediction and training run on) to
+/// `nice` (Linux: 0 normal, 19 lowest). A service gives its control loop,
+/// which runs on other threads at normal priority, the CPU first: under
+/// Linux's scheduler a thread at nice 10 gets about a tenth of a core
+/// another thread at 0 wants (the weights are 110 against 1024), and
+/// the goal work the rest. Raising priority back needs privilege, so a
+/// lower `nice` than the workers have fails. Cost: one job on every
+/// worker.
+pub fn set_worker_niceness(nice: i32) -> std::io::Result<()> {
+    let results: Vec<std::io::Result<()>> = pool()
+        .into_iter()
+        .chain(lanes())
+        .flat_map(|p| p.broadcast(|_| set_current_thread_niceness(nice)))
+        .collect();
+    results.into_iter().collect()
+}
+
+/// The niceness of the calling thread (Linux), `None` elsewhere.
+pub fn current_thread_niceness() -> Option<i32> {
+    #[cfg(target_os = "linux")]
+    {
+        // getpriority returns -1 both for nice -1 and for an error: errno
+        // tells them apart.
+        // SAFETY: plain system calls on this thread's id; errno is
+        // thread-local.
+        unsafe {
+            *libc::__errno_location() = 0;
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            let nice = libc::getpriority(libc::PRIO_PROCESS, tid);
+            (*libc::__errno_location() == 0).then_some(nice)
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
+}
+
+fn set_current_thread_niceness(nice: i32) -> std::io::Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        // On Linux a nice value belongs to a thread (its task id), not to
+        // the whole process as POSIX says.
+        // SAFETY: plain system calls on this thread's id.
+        let rc = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+        };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = nice;
+        Err(std::io::Error::new(
+            std::io::ErrorKind::Unsupported,
+            "per-thread priorities are set on Linux only",
+        ))
     }
 }
 
@@ -298,6 +380,45 @@ mod tests {
             );
             assert_eq!(index, Some(0), "an item ran outside its lane's worker");
         }
+    }
+
+    /// One item per lane: each waits for all the others, so this returns
+    /// only if they run at the same time, each on a lane's worker.
+    #[test]
+    fn lane_items_run_at_once_on_the_lanes_workers() {
+        let n = lane_count();
+        let met = std::sync::Barrier::new(n);
+        let names = run_in_lanes((0..n).collect(), |_| {
+            met.wait();
+            std::thread::current().name().map(str::to_owned)
+        });
+        for name in names {
+            assert!(
+                name.as_deref()
+                    .is_some_and(|n| n.starts_with("phytac-lane-")),
+                "an item ran on {name:?}"
+            );
+        }
+    }
+
+    /// The workers take the niceness; the caller keeps its own.
+    #[test]
+    fn worker_niceness_is_set_on_the_workers_only() {
+        let Some(mine) = current_thread_niceness() else {
+            eprintln!("SKIPPED: per-thread priorities are Linux-only");
+            return;
+        };
+        let target = (mine + 4).min(19);
+        set_worker_niceness(target).expect("raising niceness needs no privilege");
+        assert_eq!(run_serial(current_thread_niceness), Some(target));
+        assert_eq!(run(current_thread_niceness), Some(target));
+        let on_lanes = run_in_lanes(vec![(); lane_count()], |()| current_thread_niceness());
+        assert!(on_lanes.iter().all(|&n| n == Some(target)), "{on_lanes:?}");
+        assert_eq!(
+            current_thread_niceness(),
+            Some(mine),
+            "the caller was reniced"
+        );
     }
 
     #[test]

@@ -114,6 +114,11 @@ pub struct Args {
     /// fixed, so that overload queues work rather than adding threads.
     #[arg(long, env = "PHYTAC_BLOCKING_THREADS", default_value_t = Config::default().blocking_threads)]
     pub blocking_threads: usize,
+    /// Niceness of the goal model's threads (Linux: 0 normal to 19
+    /// lowest; -1 leaves them as started): servo frames, at normal
+    /// priority, take the CPU first.
+    #[arg(long, env = "PHYTAC_GOAL_NICENESS", default_value_t = phytac_server::config::GOAL_NICENESS, allow_negative_numbers = true)]
+    pub goal_niceness: i32,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -194,6 +199,7 @@ impl Args {
             max_image_pixels: self.max_image_pixels,
             decode_pixel_budget: self.decode_pixel_budget,
             blocking_threads: self.blocking_threads,
+            goal_niceness: (self.goal_niceness >= 0).then_some(self.goal_niceness),
         })
     }
 }

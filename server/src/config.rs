@@ -79,7 +79,18 @@ pub struct Config {
     /// work instead of growing threads. The binary's runtime only; an
     /// embedding runtime keeps its own.
     pub blocking_threads: usize,
+    /// Niceness of the threads goal prediction runs on (the compute pool
+    /// and its lanes; Linux: 0 normal to 19 lowest), so that servo frames,
+    /// served at normal priority, take the CPU first. `None`: left as
+    /// started. Set once per process, at [`crate::serve`].
+    pub goal_niceness: Option<i32>,
 }
+
+/// Default of [`Config::goal_niceness`]: under Linux's scheduler a thread
+/// at nice 10 weighs 110 against a normal thread's 1024, so a busy core
+/// gives a waiting servo frame about nine tenths of itself and goal work
+/// the rest (docs/benchmarks.md measures both sides).
+pub const GOAL_NICENESS: i32 = 10;
 
 /// The weights shipped in this source tree.
 pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights");
@@ -113,6 +124,7 @@ impl Default for Config {
             max_image_pixels: crate::images::MAX_IMAGE_PIXELS,
             decode_pixel_budget: crate::images::DECODE_PIXEL_BUDGET,
             blocking_threads: 8,
+            goal_niceness: Some(GOAL_NICENESS),
         }
     }
 }

@@ -179,6 +179,14 @@ pub async fn serve_with(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    if let Some(nice) = config.goal_niceness {
+        match phytac_models::compute::set_worker_niceness(nice) {
+            Ok(()) => tracing::info!(nice, "goal threads reniced: servo frames first"),
+            Err(e) => {
+                tracing::warn!(nice, error = %e, "cannot renice the goal threads; goals and frames share the CPU evenly")
+            }
+        }
+    }
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PhytacServer<PhytacService>>().await;
     health.set_service_status("", ServingStatus::Serving).await;

@@ -225,7 +225,11 @@ impl Phytac for PhytacService {
         let limits = self.limits;
         let images = self.images.clone();
         let checked =
-            tokio::task::spawn_blocking(move || goal::goal_request(&req, w, h, limits, &images))
+            // On the compute pool, at the goal work's priority: a servo
+            // frame does not wait behind a goal's image decoding either.
+            tokio::task::spawn_blocking(move || {
+                phytac_models::compute::run(|| goal::goal_request(&req, w, h, limits, &images))
+            })
                 .await
                 .map_err(|e| Status::internal(format!("decoding task failed: {e}")))??;
         let out = goal

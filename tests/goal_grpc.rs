@@ -280,3 +280,48 @@ async fn bad_goal_inputs_are_invalid_argument_and_the_server_keeps_serving() -> 
     }
     server.shutdown().await
 }
+
+/// GetModelInfo names the servo's input and what each kind of frame costs
+/// this server: every encoding at the input size and the native size,
+/// JPEG at eight times the input, cheapest first, each with its bytes
+/// (raw: three a pixel).
+#[tokio::test]
+async fn model_info_lists_frame_costs_cheapest_first() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    let info = client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await?
+        .into_inner();
+    let (w, h) = (info.control_image_width, info.control_image_height);
+    assert!(w > 0 && h > 0, "the servo's input is named");
+    let costs = &info.frame_costs;
+    let has = |encoding: &str, width: u32, height: u32| {
+        costs
+            .iter()
+            .any(|c| c.encoding == encoding && (c.width, c.height) == (width, height))
+    };
+    for encoding in ["raw", "png", "jpeg"] {
+        assert!(has(encoding, 400, 700), "{encoding} at the sensor's size");
+    }
+    assert!(
+        has("raw", w, h) && has("png", w, h),
+        "the input size itself"
+    );
+    assert!(
+        has("jpeg", 8 * w, 8 * h),
+        "JPEG at 1/8 straight to the input"
+    );
+    assert!(
+        costs.windows(2).all(|p| p[0].micros <= p[1].micros),
+        "cheapest first: {costs:?}"
+    );
+    for c in costs {
+        assert!(c.micros > 0.0 && c.micros.is_finite(), "{c:?}");
+        if c.encoding == "raw" {
+            assert_eq!(c.bytes, u64::from(c.width * c.height * 3), "{c:?}");
+        } else {
+            assert!(c.bytes > 0, "{c:?}");
+        }
+    }
+    server.shutdown().await
+}

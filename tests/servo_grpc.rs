@@ -737,6 +737,7 @@ fn lift_frame(step: u64, up_px: f64, accel: f64, phase: pb::GraspPhase) -> pb::S
             feedback_mm: 40.0,
             phase: phase as i32,
             accel_mps2: accel,
+            ..Default::default()
         })),
     }
 }
@@ -804,6 +805,7 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
                     feedback_mm: 40.0,
                     phase: 9,
                     accel_mps2: 0.0,
+                    ..Default::default()
                 })),
             },
             "frame.phase: unknown value 9",

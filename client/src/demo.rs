@@ -23,6 +23,7 @@ fn mode_name(m: pb::ServoMode) -> &'static str {
         pb::ServoMode::Hold => "HOLD",
         pb::ServoMode::Abort => "ABORT",
         pb::ServoMode::Tighten => "TIGHTEN",
+        pb::ServoMode::Skipped => "SKIPPED",
         pb::ServoMode::Unspecified => "?",
     }
 }

@@ -400,6 +400,7 @@ impl<'a> Rig<'a> {
                         feedback_mm: self.gripper.feedback,
                         phase: pb::GraspPhase::Lifting as i32,
                         accel_mps2: a,
+                        budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
                     })
                     .await?;
                 let m = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
@@ -657,6 +658,13 @@ pub enum Baseline {
 /// Frames a baseline's gripper settles after its last command, before the
 /// lift: five of its 60 ms time constants.
 const BASELINE_SETTLE_FRAMES: u32 = 12;
+
+/// The budget a simulated episode gives each frame, ms: the simulator
+/// waits for every answer (its clock stands still meanwhile), so a frame
+/// that waits for a busy server is late in wall time only, and is never
+/// to be skipped; an episode's outcome must not depend on the machine's
+/// load.
+pub const SIMULATED_FRAME_BUDGET_MS: f64 = 600_000.0;
 
 /// One grasp of `scene` by a baseline, on the same trial `run_episode`
 /// draws from the same `rng` (candidates, friction, lift) and `seed`
@@ -943,6 +951,7 @@ async fn servo(
                 image: raw(&run.frame),
                 feedback_mm,
                 phase: pb::GraspPhase::Closing as i32,
+                budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
                 ..Default::default()
             })
             .await?;

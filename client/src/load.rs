@@ -90,8 +90,12 @@ pub struct RpcReport {
     pub max_ms: f64,
     /// Frames whose answer took longer than the period (servo only).
     pub missed_periods: u64,
-    /// Errors by gRPC code name.
+    /// Errors by gRPC code name; servo frames answered SKIPPED (over
+    /// capacity, refused within their budget) count as
+    /// `ResourceExhausted`.
     pub errors: BTreeMap<String, u64>,
+    /// The slowest SKIPPED answer, ms (servo only).
+    pub refused_max_ms: f64,
 }
 
 /// The server process's threads and resident memory.
@@ -131,6 +135,8 @@ struct Tally {
     latencies_ms: Vec<f64>,
     missed: u64,
     errors: BTreeMap<String, u64>,
+    /// Slowest refusal (a SKIPPED frame), ms.
+    refused_max_ms: f64,
 }
 
 impl Tally {
@@ -144,6 +150,7 @@ impl Tally {
     fn merge(&mut self, other: Tally) {
         self.latencies_ms.extend(other.latencies_ms);
         self.missed += other.missed;
+        self.refused_max_ms = self.refused_max_ms.max(other.refused_max_ms);
         for (k, v) in other.errors {
             *self.errors.entry(k).or_default() += v;
         }
@@ -167,6 +174,7 @@ impl Tally {
             max_ms: self.latencies_ms.last().copied().unwrap_or(0.0),
             missed_periods: self.missed,
             errors: self.errors,
+            refused_max_ms: self.refused_max_ms,
         }
     }
 }
@@ -390,6 +398,12 @@ async fn servo_session(
             let took = sent.elapsed();
             let counted = sent >= counted_from;
             match answer {
+                Ok(Some(cmd)) if cmd.mode == pb::ServoMode::Skipped as i32 => {
+                    if counted {
+                        *tally.errors.entry("ResourceExhausted".into()).or_default() += 1;
+                        tally.refused_max_ms = tally.refused_max_ms.max(took.as_secs_f64() * 1e3);
+                    }
+                }
                 Ok(Some(_)) => {
                     if counted {
                         tally.latencies_ms.push(took.as_secs_f64() * 1e3);
@@ -582,9 +596,17 @@ pub fn format_report(r: &LoadReport) -> String {
                 .collect::<Vec<_>>()
                 .join(", ")
         };
+        let refused = if x.refused_max_ms > 0.0 {
+            format!(
+                " (skipped frames answered within {:.2} ms)",
+                x.refused_max_ms
+            )
+        } else {
+            String::new()
+        };
         out += &format!(
-            "{:<20} {:>8} {:>9.1} {:>8.2} {:>8.2} {:>8.2} {:>7}  {}\n",
-            name, x.ok, x.ok_per_s, x.p50_ms, x.p99_ms, x.max_ms, x.missed_periods, errors
+            "{:<20} {:>8} {:>9.1} {:>8.2} {:>8.2} {:>8.2} {:>7}  {}{}\n",
+            name, x.ok, x.ok_per_s, x.p50_ms, x.p99_ms, x.max_ms, x.missed_periods, errors, refused
         );
     }
     if let (Some(b), Some(p), Some(a)) = (r.server_before, r.server_peak, r.server_after) {

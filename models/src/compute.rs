@@ -276,6 +276,20 @@ pub fn set_worker_niceness(nice: i32) -> std::io::Result<()> {
     results.into_iter().collect()
 }
 
+/// Hands the heap's free memory back to the OS (glibc: `malloc_trim`),
+/// which [`init_process`] otherwise keeps for speed: a server calls it
+/// once the load has gone, so that its resident memory falls back to what
+/// it holds. Cost: a walk over the heap's free blocks (about a
+/// millisecond for a few hundred MB); a no-op elsewhere.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free pages; it takes the
+    // allocator's locks itself.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// The niceness of the calling thread (Linux), `None` elsewhere.
 pub fn current_thread_niceness() -> Option<i32> {
     #[cfg(target_os = "linux")]

@@ -119,6 +119,14 @@ pub struct Args {
     /// priority, take the CPU first.
     #[arg(long, env = "PHYTAC_GOAL_NICENESS", default_value_t = phytac_server::config::GOAL_NICENESS, allow_negative_numbers = true)]
     pub goal_niceness: i32,
+    /// Threads servo frames are computed on (default: one per core).
+    #[arg(long, env = "PHYTAC_FRAME_THREADS")]
+    pub frame_threads: Option<usize>,
+    /// Budget of a servo frame that carries none, ms (the sensor's
+    /// period): a frame the server cannot answer within it is answered
+    /// SKIPPED at once.
+    #[arg(long, env = "PHYTAC_FRAME_BUDGET_MS", default_value_t = Config::default().frame_budget_ms)]
+    pub frame_budget_ms: f64,
     /// Log filter (tracing env-filter syntax); `RUST_LOG` overrides it.
     /// One line per finished call is written at info under the target
     /// `phytac::call` (refusals sampled); `phytac::call=warn` silences it.
@@ -143,6 +151,11 @@ impl Args {
     /// The service's configuration (all but the log settings, which are
     /// the binary's own). Reads the token file.
     pub fn config(&self) -> anyhow::Result<Config> {
+        anyhow::ensure!(
+            self.frame_budget_ms.is_finite() && self.frame_budget_ms > 0.0,
+            "--frame-budget-ms {}: must be a positive number of milliseconds",
+            self.frame_budget_ms
+        );
         let auth_token = match &self.auth_token_file {
             None => None,
             Some(path) => {
@@ -200,6 +213,11 @@ impl Args {
             decode_pixel_budget: self.decode_pixel_budget,
             blocking_threads: self.blocking_threads,
             goal_niceness: (self.goal_niceness >= 0).then_some(self.goal_niceness),
+            frame_threads: self
+                .frame_threads
+                .unwrap_or_else(phytac_server::service::default_frame_threads)
+                .max(1),
+            frame_budget_ms: self.frame_budget_ms,
         })
     }
 }

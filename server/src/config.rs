@@ -84,6 +84,11 @@ pub struct Config {
     /// served at normal priority, take the CPU first. `None`: left as
     /// started. Set once per process, at [`crate::serve`].
     pub goal_niceness: Option<i32>,
+    /// Threads servo frames are computed on (fixed; default one per core).
+    pub frame_threads: usize,
+    /// A servo frame's budget when it carries none (`budget_ms`), ms: a
+    /// frame the server cannot answer within it is answered SKIPPED.
+    pub frame_budget_ms: f64,
 }
 
 /// Default of [`Config::goal_niceness`]: under Linux's scheduler a thread
@@ -125,6 +130,8 @@ impl Default for Config {
             decode_pixel_budget: crate::images::DECODE_PIXEL_BUDGET,
             blocking_threads: 8,
             goal_niceness: Some(GOAL_NICENESS),
+            frame_threads: crate::service::default_frame_threads(),
+            frame_budget_ms: crate::servo::frames::FRAME_BUDGET.as_secs_f64() * 1e3,
         }
     }
 }
@@ -173,6 +180,11 @@ impl Config {
             ),
             queue: self.goal_queue.max(1),
         }
+    }
+
+    /// A frame's default budget.
+    pub fn frame_budget(&self) -> Duration {
+        Duration::from_secs_f64(self.frame_budget_ms.max(0.0) / 1e3)
     }
 
     /// Idle TTL of sessions.

@@ -128,6 +128,102 @@ impl ImageLimits {
     }
 }
 
+/// A sensor-like test frame: the grey of a gel at rest, a smooth imprint,
+/// and a level of noise, as a difference image from a camera compresses.
+fn test_frame(width: u32, height: u32) -> Result<RgbImage, phytac_image::ImageError> {
+    let mut state = 0x2545_f491_u32;
+    let mut data = Vec::with_capacity((width * height * 3) as usize);
+    let (cx, cy, r) = (
+        f64::from(width) * 0.45,
+        f64::from(height) * 0.5,
+        f64::from(width.min(height)) * 0.3,
+    );
+    for y in 0..height {
+        for x in 0..width {
+            let d = (f64::from(x) - cx).hypot(f64::from(y) - cy) / r;
+            let imprint = 60.0 * (-d * d).exp();
+            for c in 0..3 {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                let noise = f64::from(state % 5) - 2.0;
+                let v = 110.0 + imprint * [1.0, 0.6, -0.4][c] + noise;
+                data.push(v.clamp(0.0, 255.0) as u8);
+            }
+        }
+    }
+    RgbImage::new(width, height, data)
+}
+
+/// What a servo frame costs to decode and resize to `width × height` (the
+/// control encoder's input), per encoding and size, cheapest first: the
+/// input size itself, the data set's 100 × 175, the native 400 × 700, and
+/// for JPEG eight times the input (decoded at 1/8 straight to it). Times
+/// are medians of 7 decodes of [`test_frame`] on the calling thread
+/// (about 40 ms in all on a 2-core machine). An encoding the encoders
+/// refuse is left out.
+pub fn measure_frame_costs(limits: &ImageLimits, width: u32, height: u32) -> Vec<pb::FrameCost> {
+    let mut sizes = vec![(width, height), (100, 175), (400, 700)];
+    sizes.dedup();
+    let mut kinds: Vec<(&str, u32, u32)> = Vec::new();
+    for &(w, h) in &sizes {
+        kinds.push(("raw", w, h));
+        kinds.push(("png", w, h));
+    }
+    kinds.push(("jpeg", width * 8, height * 8));
+    kinds.push(("jpeg", 400, 700));
+    let mut costs: Vec<pb::FrameCost> = kinds
+        .into_iter()
+        .filter_map(|(encoding, w, h)| {
+            let frame = test_frame(w, h).ok()?;
+            let data = match encoding {
+                "raw" => pb::image::Data::Raw(raw_image_to_pb(&frame)),
+                "png" => pb::image::Data::Encoded(frame.to_png().ok()?),
+                _ => {
+                    let mut out = Vec::new();
+                    jpeg_encoder::Encoder::new(&mut out, 90)
+                        .encode(
+                            &frame.data,
+                            u16::try_from(w).ok()?,
+                            u16::try_from(h).ok()?,
+                            jpeg_encoder::ColorType::Rgb,
+                        )
+                        .ok()?;
+                    pb::image::Data::Encoded(out)
+                }
+            };
+            let bytes = match &data {
+                pb::image::Data::Raw(r) => r.data.len(),
+                pb::image::Data::Encoded(b) => b.len(),
+            } as u64;
+            let image = pb::Image { data: Some(data) };
+            let mut times: Vec<f64> = (0..7)
+                .map(|_| {
+                    let t0 = std::time::Instant::now();
+                    let ok = limits
+                        .decode(Some(&image), "frame.image", width, height)
+                        .is_ok();
+                    (ok, t0.elapsed().as_secs_f64() * 1e6)
+                })
+                .filter_map(|(ok, t)| ok.then_some(t))
+                .collect();
+            if times.len() < 7 {
+                return None;
+            }
+            times.sort_by(f64::total_cmp);
+            Some(pb::FrameCost {
+                encoding: encoding.to_string(),
+                width: w,
+                height: h,
+                micros: times[3],
+                bytes,
+            })
+        })
+        .collect();
+    costs.sort_by(|a, b| a.micros.total_cmp(&b.micros));
+    costs
+}
+
 /// RGB8 image on the wire.
 pub fn raw_image_to_pb(img: &RgbImage) -> pb::RawImage {
     pb::RawImage {

@@ -122,6 +122,10 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             }
         }
     });
+    spawn_memory_release(
+        std::sync::Arc::downgrade(&metrics),
+        std::sync::Arc::downgrade(&sessions),
+    );
     let record = if config.no_model {
         String::new()
     } else {
@@ -140,8 +144,51 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
             .with_image_limits(images::ImageLimits::new(
                 config.max_image_pixels,
                 config.decode_pixel_budget,
-            )),
+            ))
+            .with_frame_pool(
+                servo::frames::FramePool::new(config.frame_threads),
+                config.frame_budget(),
+            )
+            .with_measured_frame_costs(),
     )
+}
+
+/// Once the server has been quiet for a second (no call finished, no
+/// frame answered, no stream attached) after being busy, hands the heap's
+/// free memory back to the OS ([`phytac_models::compute::release_free_memory`]):
+/// the process keeps freed memory while it works, for speed, and its
+/// resident size returns to what it holds once the load has gone. Checks
+/// once a second; stops with the service.
+fn spawn_memory_release(
+    metrics: std::sync::Weak<metrics::Metrics>,
+    sessions: std::sync::Weak<servo::sessions::SessionStore>,
+) {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        let mut seen = None;
+        let mut released = true;
+        loop {
+            tick.tick().await;
+            let (Some(metrics), Some(sessions)) = (metrics.upgrade(), sessions.upgrade()) else {
+                return;
+            };
+            let now = metrics.activity();
+            let quiet = seen == Some(now) && sessions.streaming() == 0;
+            seen = Some(now);
+            if !quiet {
+                released = false;
+            } else if !released {
+                released = true;
+                let t0 = std::time::Instant::now();
+                let _ =
+                    tokio::task::spawn_blocking(phytac_models::compute::release_free_memory).await;
+                tracing::debug!(
+                    ms = t0.elapsed().as_secs_f64() * 1e3,
+                    "idle: free memory returned to the OS"
+                );
+            }
+        }
+    });
 }
 
 /// The goal model's training record as text, for GetModelInfo: read, not

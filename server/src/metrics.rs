@@ -108,10 +108,13 @@ pub struct Metrics {
     goal_batch_rows: Histogram,
     goal_batch_seconds: Histogram,
     servo_frame_seconds: Histogram,
+    servo_frames_skipped: Counter,
     sessions_live: Gauge,
     sessions_streaming: Gauge,
     busy: Family<WorkLabels, Counter<f64>>,
     weights: Family<WeightLabels, Gauge>,
+    /// Calls finished and frames answered, for [`Self::activity`].
+    activity: std::sync::atomic::AtomicU64,
 }
 
 impl Default for Metrics {
@@ -161,6 +164,12 @@ impl Metrics {
             "ServoStep frame latency, from its message to its answer",
             servo_frame_seconds.clone(),
         );
+        let servo_frames_skipped = Counter::default();
+        registry.register(
+            "servo_frames_skipped",
+            "ServoStep frames answered SKIPPED: over capacity, not computed within their budget",
+            servo_frames_skipped.clone(),
+        );
         let sessions_live = Gauge::default();
         registry.register(
             "sessions_live",
@@ -201,15 +210,30 @@ impl Metrics {
             goal_batch_rows,
             goal_batch_seconds,
             servo_frame_seconds,
+            servo_frames_skipped,
             sessions_live,
             sessions_streaming,
             busy,
             weights,
+            activity: std::sync::atomic::AtomicU64::new(0),
         }
+    }
+
+    /// A count that moves whenever a call finishes or a frame is
+    /// answered: the server was busy between two reads that differ. One
+    /// atomic read.
+    pub fn activity(&self) -> u64 {
+        self.activity.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    fn touch(&self) {
+        self.activity
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// Counts a finished call. A read lock and two atomic adds.
     pub fn record_call(&self, method: &str, code: &str, elapsed: Duration) {
+        self.touch();
         self.calls
             .get_or_create(&CallLabels {
                 method: method.to_string(),
@@ -237,7 +261,13 @@ impl Metrics {
 
     /// A servo frame answered after `elapsed`.
     pub fn record_servo_frame(&self, elapsed: Duration) {
+        self.touch();
         self.servo_frame_seconds.observe(elapsed.as_secs_f64());
+    }
+
+    /// Counts a frame answered SKIPPED. One atomic add.
+    pub fn record_servo_skipped(&self) {
+        self.servo_frames_skipped.inc();
     }
 
     /// `elapsed` of blocking work of kind `work`.

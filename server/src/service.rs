@@ -1,6 +1,7 @@
 //! The `phytac.v1.Phytac` gRPC service: thin handlers that translate wire
 //! types, run the work on the blocking pool and map errors to status codes.
 
+use crate::servo::frames::FramePool;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Duration;
@@ -35,8 +36,17 @@ pub struct PhytacService {
     metrics: Arc<Metrics>,
     resume_key: Option<ResumeKey>,
     images: ImageLimits,
+    frames: FramePool,
+    frame_budget: Duration,
+    /// GetModelInfo's `frame_costs`, measured once.
+    frame_costs: Arc<[pb::FrameCost]>,
     /// The control weights' identity that resume tokens bind, hashed once.
     control_weights_id: Arc<str>,
+}
+
+/// One frame thread per core the process may use.
+pub fn default_frame_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 impl Default for PhytacService {
@@ -82,8 +92,33 @@ impl PhytacService {
             metrics: Arc::new(Metrics::new()),
             resume_key: None,
             images: ImageLimits::default(),
+            frames: FramePool::new(default_frame_threads()),
+            frame_budget: crate::servo::frames::FRAME_BUDGET,
+            frame_costs: Arc::from(Vec::new()),
             control_weights_id,
         }
+    }
+
+    /// Measures what each kind of servo frame costs this server to decode
+    /// ([`crate::images::measure_frame_costs`], about 40 ms), for
+    /// GetModelInfo. Nothing without the control encoder.
+    pub fn with_measured_frame_costs(mut self) -> Self {
+        if let Some(control) = &self.control {
+            let (w, h) = (
+                control.config.image_width as u32,
+                control.config.image_height as u32,
+            );
+            self.frame_costs = Arc::from(crate::images::measure_frame_costs(&self.images, w, h));
+        }
+        self
+    }
+
+    /// The pool servo frames are computed on, and the budget of a frame
+    /// that carries none.
+    pub fn with_frame_pool(mut self, frames: FramePool, budget: Duration) -> Self {
+        self.frames = frames;
+        self.frame_budget = budget;
+        self
     }
 
     /// Image caps and the decode budget (shared by goal and servo calls).
@@ -282,6 +317,8 @@ impl Phytac for PhytacService {
             metrics: self.metrics.clone(),
             resume_key: self.resume_key.clone(),
             images: self.images.clone(),
+            frames: self.frames.clone(),
+            frame_budget: self.frame_budget,
         };
         let call = CallSession::of(&request).cloned().unwrap_or_default();
         let stream = stream::start(ctx, request.into_inner(), call).await?;
@@ -302,6 +339,11 @@ impl Phytac for PhytacService {
         };
         info.live_sessions = self.sessions.len() as u32;
         info.streaming_sessions = self.sessions.streaming() as u32;
+        if let Some(control) = &self.control {
+            info.control_image_width = control.config.image_width as u32;
+            info.control_image_height = control.config.image_height as u32;
+            info.frame_costs = self.frame_costs.to_vec();
+        }
         Ok(Response::new(info))
     }
 

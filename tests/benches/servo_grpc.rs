@@ -126,6 +126,7 @@ async fn session(
                     pb::GraspPhase::Closing as i32
                 },
                 accel_mps2: if lift_now { 2.0 } else { 0.0 },
+                ..Default::default()
             })),
         })
         .await?;
@@ -133,7 +134,11 @@ async fn session(
             .message()
             .await?
             .ok_or_else(|| anyhow::anyhow!("stream ended"))?;
-        lat.push(t.elapsed().as_secs_f64() * 1e3);
+        if cmd.mode == pb::ServoMode::Skipped as i32 {
+            SKIPPED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        } else {
+            lat.push(t.elapsed().as_secs_f64() * 1e3);
+        }
         session_id = cmd.session_id;
     }
     drop(tx);
@@ -142,6 +147,10 @@ async fn session(
         .await?;
     Ok(lat)
 }
+
+/// Frames answered SKIPPED (over capacity within their budget), counted
+/// apart from the latencies.
+static SKIPPED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 fn quantile(v: &[f64], q: f64) -> f64 {
     v[((v.len() as f64 - 1.0) * q).round() as usize]
@@ -165,8 +174,8 @@ async fn run() -> anyhow::Result<()> {
         duration.as_secs()
     );
     println!(
-        "{:>10} {:>9} {:>8} {:>8} {:>8} {:>8} {:>10}",
-        "frame", "sessions", "median", "p90", "p99", "max", "frames/s"
+        "{:>10} {:>9} {:>8} {:>8} {:>8} {:>8} {:>10} {:>8}",
+        "frame", "sessions", "median", "p90", "p99", "max", "frames/s", "skipped"
     );
     for (w, h, lifting) in [(100u32, 175u32, false), (400, 700, false), (100, 175, true)] {
         let frames: Vec<pb::Image> = (0..50).map(|k| image(w, h, k)).collect();
@@ -176,6 +185,7 @@ async fn run() -> anyhow::Result<()> {
             .collect();
         for n in [1usize, 64] {
             let t = Instant::now();
+            SKIPPED.store(0, std::sync::atomic::Ordering::Relaxed);
             // With `lifting`, every other session lifts (one of one).
             let tasks: Vec<_> = (0..n)
                 .map(|i| {
@@ -195,14 +205,15 @@ async fn run() -> anyhow::Result<()> {
             let secs = t.elapsed().as_secs_f64();
             all.sort_by(f64::total_cmp);
             println!(
-                "{:>10} {:>9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>10.0}",
+                "{:>10} {:>9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>10.0} {:>8}",
                 format!("{w}×{h}{}", if lifting { " lift" } else { "" }),
                 n,
                 quantile(&all, 0.5),
                 quantile(&all, 0.9),
                 quantile(&all, 0.99),
                 quantile(&all, 1.0),
-                all.len() as f64 / secs
+                all.len() as f64 / secs,
+                SKIPPED.load(std::sync::atomic::Ordering::Relaxed)
             );
         }
     }

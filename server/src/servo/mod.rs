@@ -2,6 +2,8 @@
 //!
 //! - [`stream`]: the bidirectional stream, frame by frame (decode, E_p,
 //!   control, answer), attached to a session;
+//! - [`frames`]: the fixed pool frames are computed on, and each frame's
+//!   admission against its budget;
 //! - [`sessions`]: the session table (goal, options, servo state) with a cap
 //!   and an idle TTL;
 //! - [`state`]: one session's servo state between frames;
@@ -15,6 +17,7 @@
 //! - [`wire`]: servo options from the wire.
 
 pub mod controller;
+pub mod frames;
 pub mod lqr;
 mod options;
 pub mod resume;

@@ -16,6 +16,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Status, Streaming};
 
 use super::controller::Mode;
+use super::frames::{FramePool, Overloaded};
 use super::resume::{self, Payload, ResumeError, ResumeKey};
 use super::sessions::{Goal, SessionError, SessionStore};
 use super::state::{FrameError, FrameInput, GraspPhase, ServoState};
@@ -39,6 +40,10 @@ pub struct ServoContext {
     pub weights_id: Arc<str>,
     /// Image caps and the decode budget.
     pub images: ImageLimits,
+    /// The threads frames are computed on, and their admission.
+    pub frames: FramePool,
+    /// A frame's budget when it does not carry one.
+    pub frame_budget: std::time::Duration,
 }
 
 /// Answers of one stream.
@@ -276,6 +281,26 @@ async fn run(
     }
 }
 
+/// The answer to a frame the pool refused: nothing computed, the state as
+/// it was; the session is still touched (it is alive).
+fn skipped(
+    ctx: &ServoContext,
+    attached: &Attached,
+    step: u64,
+    over: Overloaded,
+) -> pb::ServoCommand {
+    ctx.metrics.record_servo_skipped();
+    let _ = ctx.sessions.touch_frame(&attached.id);
+    pb::ServoCommand {
+        step,
+        delta_u_mm: 0.0,
+        mode: pb::ServoMode::Skipped as i32,
+        reason: format!("RESOURCE_EXHAUSTED: {over}"),
+        session_id: attached.id.clone(),
+        ..Default::default()
+    }
+}
+
 async fn serve_frame(
     ctx: &ServoContext,
     attached: &mut Attached,
@@ -289,6 +314,22 @@ async fn serve_frame(
             ))
         }
         None => return Err(Status::invalid_argument("msg: required (start or frame)")),
+    };
+    let budget = match frame.budget_ms {
+        None => ctx.frame_budget,
+        Some(ms) if ms.is_finite() && ms >= 0.0 => {
+            if ms == 0.0 {
+                ctx.frame_budget
+            } else {
+                std::time::Duration::from_secs_f64(ms / 1e3)
+            }
+        }
+        Some(ms) => {
+            return Err(Status::invalid_argument(format!(
+            "frame.budget_ms: {ms} (must be finite and ≥ 0; 0 or unset means the server's {} ms)",
+            ctx.frame_budget.as_secs_f64() * 1e3
+        )))
+        }
     };
     let state = attached
         .servo
@@ -322,29 +363,51 @@ async fn serve_frame(
     };
     let (step, feedback_mm, accel_mps2, image) =
         (frame.step, frame.feedback_mm, frame.accel_mps2, frame.image);
+    let admitted = match ctx.frames.admit(budget) {
+        Ok(a) => a,
+        Err(over) => {
+            attached.servo = Some(state);
+            return Ok(skipped(ctx, attached, step, over));
+        }
+    };
     let t0 = std::time::Instant::now();
-    let (state, answer) = tokio::task::spawn_blocking(move || {
-        let mut state = state;
-        let answer = (|| {
-            let image = images.decode(image.as_ref(), "frame.image", w, h)?;
-            let z = control
-                .encode(&[&image])
-                .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;
-            let z = z.into_iter().next().unwrap_or_default();
-            let input = FrameInput {
-                latent: &z,
-                image: &image,
-                feedback_mm,
-                step,
-                phase,
-                accel_mps2,
-            };
-            Ok::<_, Status>(state.frame(&control, input)?)
-        })();
-        (state, answer)
-    })
-    .await
-    .map_err(blocking_failed)?;
+    let ran = admitted
+        .run(move |started| {
+            let mut state = state;
+            if let Err(over) = started {
+                return (state, Err(over));
+            }
+            let answer = (|| {
+                let image = images.decode(image.as_ref(), "frame.image", w, h)?;
+                let z = control
+                    .encode(&[&image])
+                    .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;
+                let z = z.into_iter().next().unwrap_or_default();
+                let input = FrameInput {
+                    latent: &z,
+                    image: &image,
+                    feedback_mm,
+                    step,
+                    phase,
+                    accel_mps2,
+                };
+                Ok::<_, Status>(state.frame(&control, input)?)
+            })();
+            (state, Ok(answer))
+        })
+        .await;
+    let Some((state, computed)) = ran else {
+        return Err(Status::unavailable(
+            "the server is stopping (frame pool gone)",
+        ));
+    };
+    let answer = match computed {
+        Ok(answer) => answer,
+        Err(over) => {
+            attached.servo = Some(state);
+            return Ok(skipped(ctx, attached, step, over));
+        }
+    };
     ctx.metrics.record_busy(Work::Servo, t0.elapsed());
     attached.servo = Some(state);
     let answer = answer?;

@@ -904,3 +904,88 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }
+
+/// A frame of `step` with a budget, ms.
+fn frame_with_budget(step: u64, image: Option<pb::Image>, budget_ms: f64) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Frame(pb::TactileFrame {
+            step,
+            image,
+            feedback_mm: 40.0,
+            budget_ms: Some(budget_ms),
+            ..Default::default()
+        })),
+    }
+}
+
+/// Over capacity, a frame the server cannot answer within its budget is
+/// answered SKIPPED at once: nothing computed (Δu 0, the state as before:
+/// the same step is then accepted and served), the reason names
+/// RESOURCE_EXHAUSTED, and the stream goes on. One frame thread, held by
+/// another session's maximum-size frame, and a budget of 0.01 ms.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frame_past_its_budget_is_skipped_and_the_stream_goes_on() -> anyhow::Result<()> {
+    let mut config = phytac_server::Config::with_listen(([127, 0, 0, 1], 0).into());
+    config.frame_threads = 1;
+    let server = InProcessServer::start(config).await?;
+    let mut client = PhytacClient::connect(server.url()).await?;
+    let mut other = PhytacClient::connect(server.url()).await?;
+    let (w, h) = (2048u32, 1024u32);
+    let mut noise = 0x2545_f491_u32;
+    let pixels: Vec<u8> = (0..w * h * 3)
+        .map(|_| {
+            noise ^= noise << 13;
+            noise ^= noise >> 17;
+            noise ^= noise << 5;
+            (noise >> 24) as u8
+        })
+        .collect();
+    let heavy = Some(pb::Image {
+        data: Some(Data::Encoded(
+            phytac_image::RgbImage::new(w, h, pixels)?.to_png()?,
+        )),
+    });
+    let mut a = open(&mut other, start_with_goal()).await?;
+    let mut b = open(&mut client, start_with_goal()).await?;
+    // The pool learns what a frame costs.
+    let t0 = std::time::Instant::now();
+    a.send(frame(1, heavy.clone(), 40.0)).await?;
+    let mut held_for = t0.elapsed();
+    let mut skipped = None;
+    for k in 0..30u64 {
+        let step_b = 1 + k;
+        // B's frame arrives while A's is on the one thread.
+        let wait = (held_for / 3).max(Duration::from_millis(2));
+        let t0 = std::time::Instant::now();
+        let (held, answer) = tokio::join!(a.send(frame(2 + k, heavy.clone(), 40.0)), async {
+            tokio::time::sleep(wait).await;
+            b.send(frame_with_budget(step_b, frame_image(10.0), 0.01))
+                .await
+        });
+        held?;
+        held_for = t0.elapsed();
+        let answer = answer?;
+        if answer.mode == pb::ServoMode::Skipped as i32 {
+            skipped = Some(answer);
+            break;
+        }
+    }
+    let skipped = skipped.ok_or_else(|| anyhow::anyhow!("no frame was skipped in 30 tries"))?;
+    assert_eq!(skipped.delta_u_mm, 0.0);
+    assert!(
+        skipped
+            .reason
+            .starts_with("RESOURCE_EXHAUSTED: server over capacity"),
+        "{}",
+        skipped.reason
+    );
+    // The skipped step did not count: the same step is served now.
+    let served = b
+        .send(frame_with_budget(skipped.step, frame_image(10.0), 60_000.0))
+        .await?;
+    assert_eq!(served.step, skipped.step);
+    assert_ne!(served.mode, pb::ServoMode::Skipped as i32);
+    assert!(served.error > 0.0, "computed: {served:?}");
+    drop((a, b));
+    server.shutdown().await
+}

@@ -258,22 +258,52 @@ pub fn join_in_lanes<RA: Send, RB: Send>(
     }
 }
 
+/// How the compute pool's and the lanes' workers are scheduled against
+/// the process's other threads ([`set_worker_priority`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WorkerPriority {
+    /// A nice value (Linux: 0 normal, 19 lowest): the workers get a share
+    /// of a contended core by weight (nice 10: 110 against a normal
+    /// thread's 1024).
+    Nice(i32),
+    /// Linux's `SCHED_IDLE`: the workers run only on CPU time no normal
+    /// thread wants, and a normal thread that wakes takes the core from
+    /// them at once (a nice value only lowers their share: the scheduler
+    /// may let one finish its slice first).
+    Idle,
+}
+
 /// Lowers the scheduling priority of every worker of the compute pool and
-/// of the lanes (the threads goal prediction and training run on) to
-/// `nice` (Linux: 0 normal, 19 lowest). A service gives its control loop,
-/// which runs on other threads at normal priority, the CPU first: under
-/// Linux's scheduler a thread at nice 10 gets about a tenth of a core
-/// another thread at 0 wants (the weights are 110 against 1024), and
-/// the goal work the rest. Raising priority back needs privilege, so a
-/// lower `nice` than the workers have fails. Cost: one job on every
+/// of the lanes (the threads goal prediction and training run on): a
+/// service gives its control loop, which runs on other threads at normal
+/// priority, the CPU first. Raising priority back needs privilege, so a
+/// higher priority than the workers have fails. Cost: one job on every
 /// worker.
-pub fn set_worker_niceness(nice: i32) -> std::io::Result<()> {
+pub fn set_worker_priority(priority: WorkerPriority) -> std::io::Result<()> {
     let results: Vec<std::io::Result<()>> = pool()
         .into_iter()
         .chain(lanes())
-        .flat_map(|p| p.broadcast(|_| set_current_thread_niceness(nice)))
+        .flat_map(|p| p.broadcast(|_| set_current_thread_priority(priority)))
         .collect();
     results.into_iter().collect()
+}
+
+/// [`set_worker_priority`] with a nice value.
+pub fn set_worker_niceness(nice: i32) -> std::io::Result<()> {
+    set_worker_priority(WorkerPriority::Nice(nice))
+}
+
+/// Whether the calling thread runs under `SCHED_IDLE` (Linux), `None`
+/// elsewhere.
+pub fn current_thread_is_idle_class() -> Option<bool> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: a plain system call on this thread.
+        let policy = unsafe { libc::sched_getscheduler(0) };
+        (policy >= 0).then_some(policy == libc::SCHED_IDLE)
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
 }
 
 /// Hands the heap's free memory back to the OS (glibc: `malloc_trim`),
@@ -309,15 +339,23 @@ pub fn current_thread_niceness() -> Option<i32> {
     None
 }
 
-fn set_current_thread_niceness(nice: i32) -> std::io::Result<()> {
+fn set_current_thread_priority(priority: WorkerPriority) -> std::io::Result<()> {
     #[cfg(target_os = "linux")]
     {
-        // On Linux a nice value belongs to a thread (its task id), not to
-        // the whole process as POSIX says.
-        // SAFETY: plain system calls on this thread's id.
+        // On Linux a nice value and a policy belong to a thread (its task
+        // id; 0 is the caller), not to the whole process as POSIX says.
+        // SAFETY: plain system calls on this thread.
         let rc = unsafe {
-            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+            match priority {
+                WorkerPriority::Nice(nice) => {
+                    let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                    libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+                }
+                WorkerPriority::Idle => {
+                    let param = libc::sched_param { sched_priority: 0 };
+                    libc::sched_setscheduler(0, libc::SCHED_IDLE, &param)
+                }
+            }
         };
         if rc == 0 {
             Ok(())
@@ -327,7 +365,7 @@ fn set_current_thread_niceness(nice: i32) -> std::io::Result<()> {
     }
     #[cfg(not(target_os = "linux"))]
     {
-        let _ = nice;
+        let _ = priority;
         Err(std::io::Error::new(
             std::io::ErrorKind::Unsupported,
             "per-thread priorities are set on Linux only",
@@ -433,6 +471,24 @@ mod tests {
             Some(mine),
             "the caller was reniced"
         );
+    }
+
+    /// A thread put under SCHED_IDLE reports it; others stay as they were.
+    #[test]
+    fn a_thread_can_move_to_the_idle_class() {
+        let Some(before) = current_thread_is_idle_class() else {
+            eprintln!("SKIPPED: per-thread priorities are Linux-only");
+            return;
+        };
+        let moved = std::thread::spawn(|| {
+            set_current_thread_priority(WorkerPriority::Idle)
+                .expect("moving to SCHED_IDLE needs no privilege");
+            current_thread_is_idle_class()
+        })
+        .join()
+        .expect("thread");
+        assert_eq!(moved, Some(true));
+        assert_eq!(current_thread_is_idle_class(), Some(before));
     }
 
     #[test]

@@ -114,11 +114,12 @@ pub struct Args {
     /// fixed, so that overload queues work rather than adding threads.
     #[arg(long, env = "PHYTAC_BLOCKING_THREADS", default_value_t = Config::default().blocking_threads)]
     pub blocking_threads: usize,
-    /// Niceness of the goal model's threads (Linux: 0 normal to 19
-    /// lowest; -1 leaves them as started): servo frames, at normal
-    /// priority, take the CPU first.
-    #[arg(long, env = "PHYTAC_GOAL_NICENESS", default_value_t = phytac_server::config::GOAL_NICENESS, allow_negative_numbers = true)]
-    pub goal_niceness: i32,
+    /// Scheduling of the goal model's threads, so that servo frames (at
+    /// normal priority) take the CPU first: `idle` (Linux SCHED_IDLE: goal
+    /// work runs on the time frames leave), a nice value 1–19 (a smaller
+    /// share of a contended core), or `normal` (no priority).
+    #[arg(long, env = "PHYTAC_GOAL_PRIORITY", default_value = "idle", value_parser = parse_goal_priority)]
+    pub goal_priority: GoalPriority,
     /// Threads servo frames are computed on (default: one per core).
     #[arg(long, env = "PHYTAC_FRAME_THREADS")]
     pub frame_threads: Option<usize>,
@@ -212,13 +213,31 @@ impl Args {
             max_image_pixels: self.max_image_pixels,
             decode_pixel_budget: self.decode_pixel_budget,
             blocking_threads: self.blocking_threads,
-            goal_niceness: (self.goal_niceness >= 0).then_some(self.goal_niceness),
+            goal_priority: self.goal_priority.0,
             frame_threads: self
                 .frame_threads
                 .unwrap_or_else(phytac_server::service::default_frame_threads)
                 .max(1),
             frame_budget_ms: self.frame_budget_ms,
         })
+    }
+}
+
+/// `--goal-priority`: `None` for `normal`.
+#[derive(Debug, Clone, Copy)]
+pub struct GoalPriority(pub Option<phytac_models::compute::WorkerPriority>);
+
+fn parse_goal_priority(text: &str) -> Result<GoalPriority, String> {
+    use phytac_models::compute::WorkerPriority;
+    match text {
+        "idle" => Ok(GoalPriority(Some(WorkerPriority::Idle))),
+        "normal" => Ok(GoalPriority(None)),
+        n => match n.parse::<i32>() {
+            Ok(nice) if (1..=19).contains(&nice) => {
+                Ok(GoalPriority(Some(WorkerPriority::Nice(nice))))
+            }
+            _ => Err(format!("{n:?}: `idle`, `normal` or a nice value 1..=19")),
+        },
     }
 }
 

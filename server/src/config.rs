@@ -79,11 +79,11 @@ pub struct Config {
     /// work instead of growing threads. The binary's runtime only; an
     /// embedding runtime keeps its own.
     pub blocking_threads: usize,
-    /// Niceness of the threads goal prediction runs on (the compute pool
-    /// and its lanes; Linux: 0 normal to 19 lowest), so that servo frames,
-    /// served at normal priority, take the CPU first. `None`: left as
-    /// started. Set once per process, at [`crate::serve`].
-    pub goal_niceness: Option<i32>,
+    /// Scheduling of the threads goal prediction runs on (the compute
+    /// pool and its lanes), so that servo frames, served at normal
+    /// priority, take the CPU first. `None`: left as started. Set once per
+    /// process, at [`crate::serve`].
+    pub goal_priority: Option<phytac_models::compute::WorkerPriority>,
     /// Threads servo frames are computed on (fixed; default one per core).
     pub frame_threads: usize,
     /// A servo frame's budget when it carries none (`budget_ms`), ms: a
@@ -91,11 +91,12 @@ pub struct Config {
     pub frame_budget_ms: f64,
 }
 
-/// Default of [`Config::goal_niceness`]: under Linux's scheduler a thread
-/// at nice 10 weighs 110 against a normal thread's 1024, so a busy core
-/// gives a waiting servo frame about nine tenths of itself and goal work
-/// the rest (docs/benchmarks.md measures both sides).
-pub const GOAL_NICENESS: i32 = 10;
+/// Default of [`Config::goal_priority`]: Linux's `SCHED_IDLE`, under
+/// which goal work runs on the CPU time servo frames leave, and a frame
+/// that arrives takes its core at once (docs/benchmarks.md measures it
+/// against nice 10 and against no priority).
+pub const GOAL_PRIORITY: phytac_models::compute::WorkerPriority =
+    phytac_models::compute::WorkerPriority::Idle;
 
 /// The weights shipped in this source tree.
 pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/weights");
@@ -129,7 +130,7 @@ impl Default for Config {
             max_image_pixels: crate::images::MAX_IMAGE_PIXELS,
             decode_pixel_budget: crate::images::DECODE_PIXEL_BUDGET,
             blocking_threads: 8,
-            goal_niceness: Some(GOAL_NICENESS),
+            goal_priority: Some(GOAL_PRIORITY),
             frame_threads: crate::service::default_frame_threads(),
             frame_budget_ms: crate::servo::frames::FRAME_BUDGET.as_secs_f64() * 1e3,
         }

@@ -226,11 +226,11 @@ pub async fn serve_with(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
-    if let Some(nice) = config.goal_niceness {
-        match phytac_models::compute::set_worker_niceness(nice) {
-            Ok(()) => tracing::info!(nice, "goal threads reniced: servo frames first"),
+    if let Some(priority) = config.goal_priority {
+        match phytac_models::compute::set_worker_priority(priority) {
+            Ok(()) => tracing::info!(?priority, "goal threads below servo frames"),
             Err(e) => {
-                tracing::warn!(nice, error = %e, "cannot renice the goal threads; goals and frames share the CPU evenly")
+                tracing::warn!(?priority, error = %e, "cannot lower the goal threads' priority; goals and frames share the CPU evenly")
             }
         }
     }

@@ -930,7 +930,7 @@ async fn a_frame_past_its_budget_is_skipped_and_the_stream_goes_on() -> anyhow::
     let server = InProcessServer::start(config).await?;
     let mut client = PhytacClient::connect(server.url()).await?;
     let mut other = PhytacClient::connect(server.url()).await?;
-    let (w, h) = (2048u32, 1024u32);
+    let (w, h) = (1024u32, 1024u32);
     let mut noise = 0x2545_f491_u32;
     let pixels: Vec<u8> = (0..w * h * 3)
         .map(|_| {

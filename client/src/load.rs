@@ -551,9 +551,10 @@ pub async fn run(channels: Vec<Channel>, cfg: LoadConfig) -> anyhow::Result<Load
         }
         rpcs.insert(name.to_string(), all.report(measured_s));
     }
-    // Let the server settle (streams closed, buffers freed) before the
-    // after-sample.
-    tokio::time::sleep(Duration::from_secs(1)).await;
+    // Let the server settle before the after-sample: streams closed,
+    // buffers freed, and a second of quiet, after which it returns its
+    // free memory to the OS.
+    tokio::time::sleep(Duration::from_secs(3)).await;
     let after = cfg.server_pid.and_then(sample_process);
     Ok(LoadReport {
         frame_bytes: work.frame_bytes,

@@ -110,8 +110,8 @@ pub struct Args {
     /// exceed it is RESOURCE_EXHAUSTED (retry).
     #[arg(long, env = "PHYTAC_DECODE_PIXEL_BUDGET", default_value_t = Config::default().decode_pixel_budget)]
     pub decode_pixel_budget: u64,
-    /// Threads of the blocking pool (decoding, ranking, servo frames):
-    /// fixed, so that overload queues work rather than adding threads.
+    /// Threads of the blocking pool (ranking, a stream's goal image, goal
+    /// batches' hand-off): fixed, so that overload queues work rather than adding threads.
     #[arg(long, env = "PHYTAC_BLOCKING_THREADS", default_value_t = Config::default().blocking_threads)]
     pub blocking_threads: usize,
     /// Scheduling of the goal model's threads, so that servo frames (at

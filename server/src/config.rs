@@ -74,8 +74,8 @@ pub struct Config {
     /// Pixels being decoded at once across all calls; past it an image is
     /// RESOURCE_EXHAUSTED.
     pub decode_pixel_budget: u64,
-    /// Threads of the blocking pool (image decoding, ranking, servo
-    /// frames, goal batches' hand-off): fixed, so that overload queues
+    /// Threads of the blocking pool (ranking, a stream's goal image, goal
+    /// batches' hand-off): fixed, so that overload queues
     /// work instead of growing threads. The binary's runtime only; an
     /// embedding runtime keeps its own.
     pub blocking_threads: usize,

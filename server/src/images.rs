@@ -10,9 +10,12 @@ use tokio::sync::Semaphore;
 use tonic::Status;
 
 /// Default of the largest image a caller may send, pixels
-/// (`--max-image-pixels`): 2048 × 1024, above a 1080p camera's frame and
-/// 7.5 times the native 400 × 700 sensor.
-pub const MAX_IMAGE_PIXELS: u64 = 2048 * 1024;
+/// (`--max-image-pixels`): 1024 × 1024, sized to the sensor: 3.7 times
+/// the native 400 × 700 frame and above a 720p camera's. It bounds what
+/// a stream can make the server hold: 64 streams of raw frames at twice
+/// this cap peaked at 960 MB (docs/benchmarks.md). Raise it for larger
+/// sensors.
+pub const MAX_IMAGE_PIXELS: u64 = 1024 * 1024;
 
 /// Default budget of pixels being decoded at once across all calls
 /// (`--decode-pixel-budget`): 32 Mpx, 115 native 400 × 700 frames; the

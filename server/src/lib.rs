@@ -153,12 +153,16 @@ pub fn build_service(config: &Config) -> Result<PhytacService, ServeError> {
     )
 }
 
-/// Once the server has been quiet for a second (no call finished, no
-/// frame answered, no stream attached) after being busy, hands the heap's
-/// free memory back to the OS ([`phytac_models::compute::release_free_memory`]):
-/// the process keeps freed memory while it works, for speed, and its
-/// resident size returns to what it holds once the load has gone. Checks
-/// once a second; stops with the service.
+/// Once the server is quiet (no call finished, no frame answered, no
+/// stream attached for a second) after being busy, hands the heap's free
+/// memory back to the OS ([`phytac_models::compute::release_free_memory`])
+/// on each of the next [`RELEASES_AFTER_LOAD`] quiet seconds (connections
+/// closing after their last call free their buffers later): the process
+/// keeps freed memory while it works, for speed, and its resident size
+/// returns to what it holds once the load has gone. Checks once a second;
+/// stops with the service.
+const RELEASES_AFTER_LOAD: u32 = 5;
+
 fn spawn_memory_release(
     metrics: std::sync::Weak<metrics::Metrics>,
     sessions: std::sync::Weak<servo::sessions::SessionStore>,
@@ -166,7 +170,7 @@ fn spawn_memory_release(
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs(1));
         let mut seen = None;
-        let mut released = true;
+        let mut releases_left = 0;
         loop {
             tick.tick().await;
             let (Some(metrics), Some(sessions)) = (metrics.upgrade(), sessions.upgrade()) else {
@@ -176,9 +180,9 @@ fn spawn_memory_release(
             let quiet = seen == Some(now) && sessions.streaming() == 0;
             seen = Some(now);
             if !quiet {
-                released = false;
-            } else if !released {
-                released = true;
+                releases_left = RELEASES_AFTER_LOAD;
+            } else if releases_left > 0 {
+                releases_left -= 1;
                 let t0 = std::time::Instant::now();
                 let _ =
                     tokio::task::spawn_blocking(phytac_models::compute::release_free_memory).await;

@@ -1,7 +1,7 @@
 //! ServoStep's stream: attach a session (or open one from the start's goal
 //! image), then for each frame decode the image, encode it with E_p and step
-//! the session's controller, all on the blocking pool; detach on any end so
-//! the session survives a dropped stream.
+//! the session's controller, all on the frame pool ([`super::frames`]);
+//! detach on any end so the session survives a dropped stream.
 //!
 //! A bad message ends the stream with its status (gRPC has no per-message
 //! errors); the session keeps the state of the last good frame, so the
@@ -110,8 +110,27 @@ fn resume_status(e: ResumeError) -> Status {
     }
 }
 
-fn blocking_failed(e: tokio::task::JoinError) -> Status {
-    Status::internal(format!("servo task failed: {e}"))
+/// Longest a stream's start waits for a frame thread.
+pub const START_BUDGET: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Runs a stream's start-up work (its goal image, its goal's latent) on the
+/// frame threads, so that a burst of new streams adds no thread; refused
+/// with RESOURCE_EXHAUSTED when no thread frees within [`START_BUDGET`].
+async fn on_frame_thread<R: Send + 'static>(
+    ctx: &ServoContext,
+    job: impl FnOnce() -> Result<R, Status> + Send + 'static,
+) -> Result<R, Status> {
+    let busy = |over: Overloaded| {
+        Status::resource_exhausted(format!("opening the stream: {over}; retry with backoff"))
+    };
+    let admitted = ctx.frames.admit(START_BUDGET).map_err(busy)?;
+    admitted
+        .run(move |started| match started {
+            Ok(()) => job(),
+            Err(over) => Err(busy(over)),
+        })
+        .await
+        .ok_or_else(|| Status::unavailable("the server is stopping (frame pool gone)"))?
 }
 
 /// Reads the stream's ServoStart, attaches or opens its session, and spawns
@@ -144,10 +163,10 @@ pub async fn start(
         let options = super::wire::session_options(start.options.as_ref(), "start.options")?;
         let goal = start.goal;
         let images = ctx.images.clone();
-        let image =
-            tokio::task::spawn_blocking(move || images.decode(goal.as_ref(), "start.goal", w, h))
-                .await
-                .map_err(blocking_failed)??;
+        let image = on_frame_thread(&ctx, move || {
+            images.decode(goal.as_ref(), "start.goal", w, h)
+        })
+        .await?;
         ctx.sessions.open_attached(Goal { image }, options)?
     } else {
         if start.goal.is_some() {
@@ -219,7 +238,7 @@ pub async fn start(
                 .ok_or_else(|| Status::internal("session without goal or servo state"))?
                 .image;
             let options = session.options;
-            tokio::task::spawn_blocking(move || -> Result<ServoState, Status> {
+            on_frame_thread(&ctx, move || -> Result<ServoState, Status> {
                 let goal = goal
                     .resize(w, h)
                     .map_err(|e| Status::internal(format!("goal image: {e}")))?;
@@ -230,8 +249,7 @@ pub async fn start(
                 ServoState::new(&control, z, &options)
                     .map_err(|e| Status::failed_precondition(e.to_string()))
             })
-            .await
-            .map_err(blocking_failed)??
+            .await?
         }
     };
     attached.servo = Some(servo);

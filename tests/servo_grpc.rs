@@ -989,3 +989,35 @@ async fn a_frame_past_its_budget_is_skipped_and_the_stream_goes_on() -> anyhow::
     drop((a, b));
     server.shutdown().await
 }
+
+/// A budget that is not a finite, non-negative number of milliseconds is
+/// INVALID_ARGUMENT naming `frame.budget_ms`; an enormous one is served
+/// (taken as a day), and 0 means the server's default.
+#[tokio::test]
+async fn frame_budgets_are_checked() -> anyhow::Result<()> {
+    let (server, mut client) = server_and_client().await?;
+    for bad in [f64::NAN, -1.0, f64::INFINITY] {
+        let mut s = open(&mut client, start_with_goal()).await?;
+        let e = s
+            .send(frame_with_budget(1, frame_image(10.0), bad))
+            .await
+            .err()
+            .ok_or_else(|| anyhow::anyhow!("budget {bad} accepted"))?;
+        assert_eq!(e.code(), Code::InvalidArgument, "{bad}: {}", e.message());
+        assert!(
+            e.message().starts_with("frame.budget_ms"),
+            "{}",
+            e.message()
+        );
+    }
+    let mut s = open(&mut client, start_with_goal()).await?;
+    for (step, budget) in [(1, 1e300), (2, 0.0)] {
+        let c = s
+            .send(frame_with_budget(step, frame_image(10.0), budget))
+            .await?;
+        assert_eq!(c.step, step);
+        assert_ne!(c.mode, pb::ServoMode::Skipped as i32, "budget {budget}");
+    }
+    drop(s);
+    server.shutdown().await
+}

@@ -185,7 +185,13 @@ impl Config {
 
     /// A frame's default budget.
     pub fn frame_budget(&self) -> Duration {
-        Duration::from_secs_f64(self.frame_budget_ms.max(0.0) / 1e3)
+        let ms = if self.frame_budget_ms.is_finite() {
+            self.frame_budget_ms
+                .clamp(0.0, crate::servo::stream::MAX_BUDGET_MS)
+        } else {
+            crate::servo::stream::MAX_BUDGET_MS
+        };
+        Duration::from_secs_f64(ms / 1e3)
     }
 
     /// Idle TTL of sessions.

@@ -110,6 +110,9 @@ fn resume_status(e: ResumeError) -> Status {
     }
 }
 
+/// Budgets above this, ms (a day), are taken as this.
+pub const MAX_BUDGET_MS: f64 = 86_400_000.0;
+
 /// Longest a stream's start waits for a frame thread.
 pub const START_BUDGET: std::time::Duration = std::time::Duration::from_secs(1);
 
@@ -339,7 +342,9 @@ async fn serve_frame(
             if ms == 0.0 {
                 ctx.frame_budget
             } else {
-                std::time::Duration::from_secs_f64(ms / 1e3)
+                // Beyond a day is as good as unbounded (and stays within
+                // what a Duration holds).
+                std::time::Duration::from_secs_f64(ms.min(MAX_BUDGET_MS) / 1e3)
             }
         }
         Some(ms) => {

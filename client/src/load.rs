@@ -127,6 +127,9 @@ pub struct LoadReport {
     pub server_peak: Option<ProcessSample>,
     /// After the load ended.
     pub server_after: Option<ProcessSample>,
+    /// What the server says each kind of frame costs it (GetModelInfo's
+    /// `frame_costs`: encoding, width, height, µs), cheapest first.
+    pub server_frame_costs: Vec<(String, u32, u32, f64)>,
 }
 
 /// Latencies and errors one task collected.
@@ -472,6 +475,15 @@ pub async fn run(channels: Vec<Channel>, cfg: LoadConfig) -> anyhow::Result<Load
         next += 1;
         clients[next % clients.len()].clone()
     };
+    let server_frame_costs = match client().get_model_info(pb::GetModelInfoRequest {}).await {
+        Ok(info) => info
+            .into_inner()
+            .frame_costs
+            .into_iter()
+            .map(|c| (c.encoding, c.width, c.height, c.micros))
+            .collect(),
+        Err(_) => Vec::new(),
+    };
     let before = cfg.server_pid.and_then(sample_process);
     let start = Instant::now();
     let counted_from = start + cfg.warmup;
@@ -565,6 +577,7 @@ pub async fn run(channels: Vec<Channel>, cfg: LoadConfig) -> anyhow::Result<Load
         server_before: before,
         server_peak: peak,
         server_after: after,
+        server_frame_costs,
     })
 }
 
@@ -609,6 +622,14 @@ pub fn format_report(r: &LoadReport) -> String {
             "{:<20} {:>8} {:>9.1} {:>8.2} {:>8.2} {:>8.2} {:>7}  {}{}\n",
             name, x.ok, x.ok_per_s, x.p50_ms, x.p99_ms, x.max_ms, x.missed_periods, errors, refused
         );
+    }
+    if !r.server_frame_costs.is_empty() {
+        let costs: Vec<String> = r
+            .server_frame_costs
+            .iter()
+            .map(|(e, w, h, us)| format!("{e} {w}×{h} {us:.1} µs"))
+            .collect();
+        out += &format!("server's frame costs: {}\n", costs.join(", "));
     }
     if let (Some(b), Some(p), Some(a)) = (r.server_before, r.server_peak, r.server_after) {
         out += &format!(

@@ -15,6 +15,9 @@ fn main() -> anyhow::Result<()> {
         // A fixed pool: under overload, blocking work queues instead of
         // adding threads (tokio's default grows to 512).
         .max_blocking_threads(args.blocking_threads.max(1))
+        // ... whose threads, once started, stay (the default lets idle
+        // ones exit after 10 s, to be started again under the next load).
+        .thread_keep_alive(std::time::Duration::from_secs(365 * 24 * 3600))
         .build()
         .context("cannot start the async runtime")?
         .block_on(run(args))
@@ -33,6 +36,7 @@ async fn run(args: cli::Args) -> anyhow::Result<()> {
         };
     }
     let config = args.config()?;
+    start_blocking_threads(config.blocking_threads.max(1)).await;
     let filter = EnvFilter::try_from_default_env().or_else(|_| EnvFilter::try_new(&args.log))?;
     match args.log_format {
         cli::LogFormat::Text => {
@@ -66,4 +70,23 @@ async fn run(args: cli::Args) -> anyhow::Result<()> {
     phytac_server::serve(&config, listener, phytac_server::termination_signal()).await?;
     tracing::info!("phytac-server stopped");
     Ok(())
+}
+
+/// Starts every thread of the blocking pool now (each of `n` tasks waits
+/// for all the others, so each needs a thread of its own), and with the
+/// runtime's keep-alive they stay: the server's thread count is fixed from
+/// its start, not only bounded. Costs `n` idle threads.
+async fn start_blocking_threads(n: usize) {
+    let met = std::sync::Arc::new(std::sync::Barrier::new(n));
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let met = met.clone();
+            tokio::task::spawn_blocking(move || {
+                met.wait();
+            })
+        })
+        .collect();
+    for task in tasks {
+        let _ = task.await;
+    }
 }

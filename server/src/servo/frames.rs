@@ -39,6 +39,10 @@ pub enum Overloaded {
         /// Frames queued or running ahead of it.
         queued: usize,
     },
+    /// Its image would take the pixels being decoded at once past the
+    /// server's `--decode-pixel-budget`.
+    #[error("server over capacity: the pixels being decoded at once are at the server's budget (--decode-pixel-budget)")]
+    DecodeBudget,
     /// It waited past its budget before a thread was free.
     #[error("server over capacity: this frame waited {waited_ms:.1} ms for a thread, past its budget of {budget_ms:.1} ms")]
     WaitedPastBudget {

@@ -400,8 +400,16 @@ async fn serve_frame(
             if let Err(over) = started {
                 return (state, Err(over));
             }
+            let image = match images.decode(image.as_ref(), "frame.image", w, h) {
+                // The decode budget is full: over capacity, like a full
+                // queue, so the frame is skipped, not the stream ended.
+                Err(e) if e.code() == tonic::Code::ResourceExhausted => {
+                    return (state, Err(Overloaded::DecodeBudget));
+                }
+                other => other,
+            };
             let answer = (|| {
-                let image = images.decode(image.as_ref(), "frame.image", w, h)?;
+                let image = image?;
                 let z = control
                     .encode(&[&image])
                     .map_err(|e| Status::internal(format!("encoding the frame: {e}")))?;

@@ -169,8 +169,8 @@ impl Admitted {
     /// Runs `job` on a frame thread and returns its result. `job` is told
     /// whether it started within the budget (`Ok`) or waited past it
     /// (`Err`: it should answer without computing). `None` only when the
-    /// pool is gone (the server stopping). Cost: a queue push and a
-    /// wake-up.
+    /// pool is gone or `job` panicked (logged; the fault fails this frame
+    /// only). Cost: a queue push and a wake-up.
     pub async fn run<R: Send + 'static>(
         mut self,
         job: impl FnOnce(Result<(), Overloaded>) -> R + Send + 'static,
@@ -186,24 +186,53 @@ impl Admitted {
         };
         let (tx, rx) = oneshot::channel();
         threads.spawn(move || {
-            let waited = queued_at.elapsed();
-            let out = if queued && waited > budget {
-                let out = job(Err(Overloaded::WaitedPastBudget {
-                    waited_ms: waited.as_secs_f64() * 1e3,
-                    budget_ms: budget.as_secs_f64() * 1e3,
-                }));
-                self.finish(None);
-                out
-            } else {
-                let t0 = Instant::now();
-                let out = job(Ok(()));
-                self.finish(Some(t0.elapsed()));
-                out
-            };
-            // The stream may have gone meanwhile: nothing to answer.
-            let _ = tx.send(out);
+            // A fault in a frame's computation fails that frame's stream,
+            // not the process (rayon aborts on a panic that escapes a
+            // spawned job).
+            let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+                self.compute(queued, budget, queued_at, job)
+            }));
+            match ran {
+                // The stream may have gone meanwhile: nothing to answer.
+                Ok(out) => {
+                    let _ = tx.send(out);
+                }
+                Err(panic) => {
+                    let what = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_default();
+                    tracing::error!(panic = %what, "a servo frame's computation panicked");
+                }
+            }
         });
         rx.await.ok()
+    }
+
+    /// Runs `job` on this thread, told whether it started within the
+    /// budget, and leaves the pool's count.
+    fn compute<R>(
+        mut self,
+        queued: bool,
+        budget: Duration,
+        queued_at: Instant,
+        job: impl FnOnce(Result<(), Overloaded>) -> R,
+    ) -> R {
+        let waited = queued_at.elapsed();
+        if queued && waited > budget {
+            let out = job(Err(Overloaded::WaitedPastBudget {
+                waited_ms: waited.as_secs_f64() * 1e3,
+                budget_ms: budget.as_secs_f64() * 1e3,
+            }));
+            self.finish(None);
+            out
+        } else {
+            let t0 = Instant::now();
+            let out = job(Ok(()));
+            self.finish(Some(t0.elapsed()));
+            out
+        }
     }
 
     /// Leaves the pool's count, recording the frame's cost if it ran.
@@ -231,6 +260,8 @@ mod tests {
     /// that would queue past its budget is refused at once, one with a
     /// budget that fits is admitted, and a frame that waited past its
     /// budget is told so before it computes; the count returns to zero.
+    /// Budgets are set from the cost the pool measured, so a busy machine
+    /// (a slower warm-up frame) changes nothing.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn frames_past_their_budget_are_refused() {
         let pool = FramePool::new(1);
@@ -239,32 +270,34 @@ mod tests {
         warm.run(|_| std::thread::sleep(Duration::from_millis(20)))
             .await
             .expect("ran");
-        assert!(pool.frame_cost() >= Duration::from_millis(20));
+        let cost = pool.frame_cost();
+        assert!(cost >= Duration::from_millis(20), "{cost:?}");
         assert_eq!(pool.in_flight(), 0);
 
         let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
         let slow = pool.admit(FRAME_BUDGET).expect("a free thread admits");
         let held = tokio::spawn(slow.run(move |_| release_rx.recv().ok()));
         tokio::time::sleep(Duration::from_millis(5)).await;
-        // One ahead: the next frame would end after two frame costs, 40 ms.
-        match pool.admit(Duration::from_millis(25)) {
+        // One ahead: the next frame would end after two frame costs.
+        match pool.admit(cost.mul_f64(1.5)) {
             Err(Overloaded::WouldMissBudget {
                 queued: 1,
                 expected_ms,
                 ..
             }) => {
-                assert!(expected_ms >= 40.0, "{expected_ms}")
+                let two = 2.0 * cost.as_secs_f64() * 1e3;
+                assert!((expected_ms - two).abs() < 1e-6, "{expected_ms} vs {two}")
             }
             other => panic!("expected a refusal, got {:?}", other.map(|_| ())),
         }
-        let patient = pool.admit(Duration::from_millis(500)).expect("fits 500 ms");
+        let patient = pool.admit(cost * 100).expect("fits 100 costs");
         let waited = tokio::spawn(patient.run(|started| started));
         tokio::time::sleep(Duration::from_millis(5)).await;
-        // Two ahead, three frame costs (60 ms) expected: admitted at 70 ms,
-        // then the thread is held past that.
-        let tight = pool.admit(Duration::from_millis(70)).expect("fits 70 ms");
+        // Two ahead, three frame costs expected: admitted at 3.5, then the
+        // thread is held past that.
+        let tight = pool.admit(cost.mul_f64(3.5)).expect("fits 3.5 costs");
         let stale = tokio::spawn(tight.run(|started| started));
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::time::sleep(cost * 5).await;
         release_tx.send(()).expect("release");
         held.await.expect("join").expect("ran");
         assert_eq!(waited.await.expect("join").expect("ran"), Ok(()));
@@ -273,5 +306,21 @@ mod tests {
             Err(Overloaded::WaitedPastBudget { .. })
         ));
         assert_eq!(pool.in_flight(), 0, "every frame left the count");
+    }
+
+    /// A job that panics fails its frame only: `None`, the count back to
+    /// zero, and the pool's thread still serves.
+    #[tokio::test]
+    async fn a_panicking_frame_fails_alone() {
+        let pool = FramePool::new(1);
+        let failed = pool
+            .admit(FRAME_BUDGET)
+            .expect("idle")
+            .run(|_| -> u32 { panic!("a fault in one frame") })
+            .await;
+        assert_eq!(failed, None);
+        assert_eq!(pool.in_flight(), 0);
+        let next = pool.admit(FRAME_BUDGET).expect("idle").run(|_| 7).await;
+        assert_eq!(next, Some(7), "the thread survived");
     }
 }

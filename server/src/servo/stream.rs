@@ -428,8 +428,8 @@ async fn serve_frame(
         })
         .await;
     let Some((state, computed)) = ran else {
-        return Err(Status::unavailable(
-            "the server is stopping (frame pool gone)",
+        return Err(Status::internal(
+            "computing the frame failed (a server fault, logged); open a new session",
         ));
     };
     let answer = match computed {

@@ -4,8 +4,9 @@
 //!
 //! The servo reads a native 400 × 700 sensor frame at 32 × 56. Decoding it
 //! whole (the `png` crate's frame, a copy to RGB, then [`RgbImage::resize`])
-//! cost about 3–4 ms; inflating the same stream costs under 1 ms, and
-//! `examples/decode_cost.rs` measures what this path saves. Rows are
+//! cost several times what inflating the same stream does;
+//! `examples/decode_cost.rs` measures what this path saves
+//! (docs/benchmarks.md has the figures). Rows are
 //! folded by [`RowResampler`]: the same image, to within a level, as
 //! decoding whole and resizing, and the same as [`RgbImage::resize_by_rows`]
 //! of the decoded image, to the bit.

@@ -5,8 +5,9 @@
 //! Shrinking vertically, each source row is added into the full-width
 //! sums of the (at most two) output rows it covers, one vector pass over
 //! the row, and an output row is resampled along its width once
-//! complete: a 400 × 700 frame to 32 × 56 costs about a fifth of
-//! `resize`'s rows-first passes (`examples/decode_cost.rs`). The terms
+//! complete: far fewer operations than `resize`'s rows-first passes,
+//! which resample every source row along its width
+//! (`examples/decode_cost.rs` measures both). The terms
 //! are the same but summed in another order, so results agree with
 //! `resize` to within one level, not to the bit; the data set and
 //! training keep `resize`, the wire's frames take this.

@@ -288,11 +288,6 @@ pub fn set_worker_priority(priority: WorkerPriority) -> std::io::Result<()> {
     results.into_iter().collect()
 }
 
-/// [`set_worker_priority`] with a nice value.
-pub fn set_worker_niceness(nice: i32) -> std::io::Result<()> {
-    set_worker_priority(WorkerPriority::Nice(nice))
-}
-
 /// Whether the calling thread runs under `SCHED_IDLE` (Linux), `None`
 /// elsewhere.
 pub fn current_thread_is_idle_class() -> Option<bool> {
@@ -461,7 +456,8 @@ mod tests {
             return;
         };
         let target = (mine + 4).min(19);
-        set_worker_niceness(target).expect("raising niceness needs no privilege");
+        set_worker_priority(WorkerPriority::Nice(target))
+            .expect("raising niceness needs no privilege");
         assert_eq!(run_serial(current_thread_niceness), Some(target));
         assert_eq!(run(current_thread_niceness), Some(target));
         let on_lanes = run_in_lanes(vec![(); lane_count()], |()| current_thread_niceness());

@@ -12,9 +12,9 @@ use tonic::Status;
 /// Default of the largest image a caller may send, pixels
 /// (`--max-image-pixels`): 1024 × 1024, sized to the sensor: 3.7 times
 /// the native 400 × 700 frame and above a 720p camera's. It bounds what
-/// a stream can make the server hold: 64 streams of raw frames at twice
-/// this cap peaked at 960 MB (docs/benchmarks.md). Raise it for larger
-/// sensors.
+/// a stream can make the server hold (each stream holds its frame's
+/// message twice while it is decoded; docs/benchmarks.md measures 64
+/// streams at this cap and at twice it). Raise it for larger sensors.
 pub const MAX_IMAGE_PIXELS: u64 = 1024 * 1024;
 
 /// Default budget of pixels being decoded at once across all calls
@@ -162,9 +162,9 @@ fn test_frame(width: u32, height: u32) -> Result<RgbImage, phytac_image::ImageEr
 /// control encoder's input), per encoding and size, cheapest first: the
 /// input size itself, the data set's 100 × 175, the native 400 × 700, and
 /// for JPEG eight times the input (decoded at 1/8 straight to it). Times
-/// are medians of 7 decodes of [`test_frame`] on the calling thread
-/// (about 40 ms in all on a 2-core machine). An encoding the encoders
-/// refuse is left out.
+/// are medians of 7 decodes of [`test_frame`] on the calling thread (a few
+/// hundred frame decodes' worth of time, once at start-up). An encoding
+/// the encoders refuse is left out.
 pub fn measure_frame_costs(limits: &ImageLimits, width: u32, height: u32) -> Vec<pb::FrameCost> {
     let mut sizes = vec![(width, height), (100, 175), (400, 700)];
     sizes.dedup();

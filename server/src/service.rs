@@ -100,8 +100,7 @@ impl PhytacService {
     }
 
     /// Measures what each kind of servo frame costs this server to decode
-    /// ([`crate::images::measure_frame_costs`], about 40 ms), for
-    /// GetModelInfo. Nothing without the control encoder.
+    /// ([`crate::images::measure_frame_costs`], once), for GetModelInfo. Nothing without the control encoder.
     pub fn with_measured_frame_costs(mut self) -> Self {
         if let Some(control) = &self.control {
             let (w, h) = (

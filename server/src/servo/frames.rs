@@ -2,11 +2,11 @@
 //! frame against its budget.
 //!
 //! A fixed pool of one thread per core, at normal priority (goal work runs
-//! below it: `Config::goal_niceness`), taking frames first come, first
-//! served. Fewer threads than frames in flight on purpose: eight threads
-//! sharing two cores stretched every frame to four times its cost, where
-//! a queue in front of two threads finishes each frame in its own cost
-//! once started (docs/benchmarks.md).
+//! below it: `Config::goal_priority`), taking frames first come, first
+//! served. Fewer threads than frames in flight on purpose: more threads
+//! than cores share them and stretch every frame, where a queue in front
+//! of one thread per core finishes each frame in its own cost once
+//! started (docs/benchmarks.md compares the two).
 //!
 //! Each frame carries a budget (the sensor's period unless the frame says
 //! otherwise). A frame whose answer would come later than that, by the

@@ -14,6 +14,16 @@ pub mod plot;
 mod png_rows;
 pub mod resampler;
 
+/// The tests' pseudo-random source: one xorshift32 step on `state`,
+/// returning the new state (Marsaglia 2003; deterministic, no seed file).
+#[cfg(test)]
+fn xorshift(state: &mut u32) -> u32 {
+    *state ^= *state << 13;
+    *state ^= *state >> 17;
+    *state ^= *state << 5;
+    *state
+}
+
 use std::io::Cursor;
 
 /// Errors of image coding.

@@ -251,9 +251,7 @@ mod tests {
         let mut data = Vec::with_capacity((width * height) as usize * channels);
         for y in 0..height {
             for x in 0..width {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
+                crate::xorshift(&mut state);
                 let r = (f64::from(x) - f64::from(width) / 3.0)
                     .hypot(f64::from(y) - f64::from(height) / 2.0);
                 let disc = if r < f64::from(width.min(height)) / 3.0 {

@@ -173,12 +173,7 @@ mod tests {
     fn noise(width: u32, height: u32) -> RgbImage {
         let mut state = 0x9e37_79b9_u32;
         let data = (0..width * height * 3)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state >> 24) as u8
-            })
+            .map(|_| (crate::xorshift(&mut state) >> 24) as u8)
             .collect();
         RgbImage::new(width, height, data).expect("shape")
     }

@@ -810,6 +810,19 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
             },
             "frame.phase: unknown value 9",
         ),
+        (
+            pb::ServoRequest {
+                msg: Some(Msg::Frame(pb::TactileFrame {
+                    step: 2,
+                    image: moved_imprint(0.0),
+                    feedback_mm: 40.0,
+                    phase: Closing as i32,
+                    command_mm: Some(f64::INFINITY),
+                    ..Default::default()
+                })),
+            },
+            "frame.command_mm",
+        ),
     ];
     for (msg, needle) in bad {
         expect(s.send(msg).await, needle);
@@ -844,7 +857,8 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
         .iter()
         .find(|c| c.mode() == pb::ServoMode::Tighten)
         .expect("the slide is tightened");
-    assert!(tightened.delta_u_mm < 0.0 && tightened.delta_u_mm >= -0.4 - 1e-9);
+    // Within four of the default max_step_mm (0.2).
+    assert!(tightened.delta_u_mm < 0.0 && tightened.delta_u_mm >= -0.8 - 1e-9);
     assert!(tightened.reason.contains("slip"), "{}", tightened.reason);
     assert!(
         answers[4].mode() == pb::ServoMode::Tighten,

@@ -401,6 +401,7 @@ impl<'a> Rig<'a> {
                         phase: pb::GraspPhase::Lifting as i32,
                         accel_mps2: a,
                         budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
+                        command_mm: Some(self.gripper.command),
                     })
                     .await?;
                 let m = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
@@ -952,6 +953,7 @@ async fn servo(
                 feedback_mm,
                 phase: pb::GraspPhase::Closing as i32,
                 budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
+                command_mm: Some(rig.gripper.command),
                 ..Default::default()
             })
             .await?;

@@ -74,6 +74,7 @@ fn main() -> anyhow::Result<()> {
                     GraspPhase::Closing
                 },
                 accel_mps2: if lifting { 2.0 } else { 0.0 },
+                command_mm: None,
             };
             state.frame(&model, input)?;
             let t3 = Instant::now();

@@ -535,6 +535,14 @@ pub struct LiftWatch {
     unexplained_total: f64,
     /// (opening mm, force N) of the last closing frames in contact.
     closing: VecDeque<(f64, f64)>,
+    /// The gripper's command as this session has moved it, mm: the first
+    /// frame's feedback (the gripper at rest as the stream starts) plus
+    /// every Δu answered since.
+    #[serde(default)]
+    commanded_mm: Option<f64>,
+    /// The largest load of this lift so far, m/s² (g + a).
+    #[serde(default)]
+    peak_load: f64,
 }
 
 impl PartialEq for LiftWatch {
@@ -549,6 +557,8 @@ impl PartialEq for LiftWatch {
             && self.settling == other.settling
             && self.unexplained_total == other.unexplained_total
             && self.closing == other.closing
+            && self.commanded_mm == other.commanded_mm
+            && self.peak_load == other.peak_load
     }
 }
 
@@ -559,8 +569,15 @@ const VANISHED_SHARE: f64 = 0.25;
 /// Twist that counts as clear (its sense is read from it), rad.
 const CLEAR_TWIST_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
+/// The most lead a gripper's compliance is taken to hold, mm: past it the
+/// command the session integrated no longer describes the robot's.
+const MAX_LEAD_MM: f64 = 10.0;
+
 /// Closing frames kept for the force-per-closure slope.
 const SLOPE_FRAMES: usize = 8;
+
+/// Least opening change between two closing frames kept for the slope, mm.
+const SLOPE_SPACING_MM: f64 = 0.01;
 
 impl LiftWatch {
     /// Whether the lift has begun.
@@ -569,7 +586,8 @@ impl LiftWatch {
     }
 
     /// Records a closing frame: its image (the reference should the lift
-    /// begin next) and, in contact, its opening and estimated force.
+    /// begin next) and, in contact, its opening and estimated force when
+    /// the opening moved since the last one kept.
     pub fn closing_frame(
         &mut self,
         image: &RgbImage,
@@ -578,12 +596,40 @@ impl LiftWatch {
         in_contact: bool,
     ) {
         self.last_closing = Some(image.clone());
-        if in_contact {
+        // A frame that barely moved tells nothing of the slope: the points
+        // kept are at least SLOPE_SPACING_MM apart, so that a gripper
+        // settled at HOLD still has the last closing it did on record.
+        let moved = self
+            .closing
+            .back()
+            .is_none_or(|&(last, _)| (last - feedback_mm).abs() >= SLOPE_SPACING_MM);
+        if in_contact && moved {
             if self.closing.len() == SLOPE_FRAMES {
                 self.closing.pop_front();
             }
             self.closing.push_back((feedback_mm, force_n));
         }
+    }
+
+    /// Records the Δu answered to a frame (closing or lift) whose opening
+    /// was `feedback_mm`: the robot adds it to its command.
+    pub fn answered(&mut self, feedback_mm: f64, delta_u_mm: f64) {
+        let command = self.commanded_mm.get_or_insert(feedback_mm);
+        *command += delta_u_mm;
+    }
+
+    /// Takes the robot's own commanded opening, mm, for this frame.
+    pub fn commanded(&mut self, command_mm: f64) {
+        self.commanded_mm = Some(command_mm);
+    }
+
+    /// How far the fingers at `feedback_mm` trail the command, mm: the
+    /// squeeze a series-elastic gripper holds in its own compliance
+    /// (servo force = stiffness × lead), within [0, 10] mm. 0 before any
+    /// frame was answered.
+    pub fn lead_mm(&self, feedback_mm: f64) -> f64 {
+        self.commanded_mm
+            .map_or(0.0, |c| (feedback_mm - c).clamp(0.0, MAX_LEAD_MM))
     }
 
     /// Force gained per mm of closing over the last closing frames, N/mm
@@ -598,6 +644,31 @@ impl LiftWatch {
         let sxx: f64 = self.closing.iter().map(|p| (-p.0 - mx).powi(2)).sum();
         let sxy: f64 = self.closing.iter().map(|p| (-p.0 - mx) * (p.1 - my)).sum();
         (sxx > 1e-4).then(|| sxy / sxx).filter(|s| *s > 1e-3)
+    }
+
+    /// The command step, mm, that adds `ratio` of the force `force_n` to
+    /// the grip of fingers at `feedback_mm`. A gripper is a position servo
+    /// with its own compliance in series with the contact's, so a command
+    /// moves the fingers only part of the way: the contact gains force at
+    /// the closing frames' force-per-closure slope per mm the fingers
+    /// travel, and the gripper's servo holds its force in the lead the
+    /// fingers trail the command by. Adding `ratio` of the force then takes
+    /// `ratio · (F / slope + lead)` of command, whatever the scale of the
+    /// force estimate (slope and force scale alike). Within
+    /// [0.02, 4·max_step_mm]; `max_step_mm` plus `ratio` of the lead when
+    /// the slope could not be read. O(closing frames kept).
+    pub fn tighten_step_mm(
+        &self,
+        force_n: f64,
+        feedback_mm: f64,
+        ratio: f64,
+        max_step_mm: f64,
+    ) -> f64 {
+        let lead = ratio * self.lead_mm(feedback_mm);
+        match self.force_slope() {
+            Some(slope) => (ratio * force_n.max(0.0) / slope + lead).clamp(0.02, 4.0 * max_step_mm),
+            None => max_step_mm + lead,
+        }
     }
 
     /// Marks the lift begun without watching it (the blind policy).
@@ -638,6 +709,11 @@ impl LiftWatch {
         config: &SlipConfig,
     ) -> (SlipReading, SlipVerdict) {
         let load = (G + accel).max(1e-3);
+        // Unloading, a Mindlin patch sticks again and its shift falls more
+        // slowly than the load (hysteresis): the secant compliance rises
+        // with no slip at all, so it is read on the loading branch only.
+        let loading = load >= self.peak_load;
+        self.peak_load = self.peak_load.max(load);
         if !self.lifting {
             self.lifting = true;
             self.reference = self
@@ -713,7 +789,9 @@ impl LiftWatch {
         let unexplained = self.shift.update(along, load, config.min_shift_mm);
         let unexplained_twist = self.twist.update(twist, load, CLEAR_TWIST_RAD);
         let ratio = match self.shift.compliance {
-            Some(c) if self.tightenings == 0 && along >= config.min_shift_mm => along / load / c,
+            Some(c) if self.tightenings == 0 && loading && along >= config.min_shift_mm => {
+                along / load / c
+            }
             _ => 1.0,
         };
         self.unexplained_total += unexplained.max(0.0);
@@ -858,5 +936,110 @@ mod tests {
             .position(|(_, v)| matches!(v, SlipVerdict::Tighten(_)))
             .expect("the slide is seen");
         assert_eq!(first, 3, "{seen:?}");
+    }
+
+    /// Cattaneo–Mindlin for a Winkler sphere (docs/method.md): the
+    /// rigid shift over its value at the friction limit, at utilisation
+    /// η = Q/(μP) on the loading branch: 1 − √(1 − η).
+    fn winkler_shift(eta: f64) -> f64 {
+        1.0 - (1.0 - eta).sqrt()
+    }
+
+    #[test]
+    fn unloading_after_a_lift_that_holds_is_not_slip() {
+        // A lift to 95 % of the friction limit and back: on the way up the
+        // patch's edge slips partly; on the way down it sticks again, and
+        // the shift follows Cattaneo's superposition, u = u_peak −
+        // 2·u((η_peak − η)/2). The secant compliance then rises with no
+        // slip at all.
+        let accels = [2.0, 4.0, 6.0, 8.0, 8.0, 8.0, 6.0, 4.0, 2.0, 0.0, 0.0];
+        let peak_load = G + 8.0;
+        let eta_peak = 0.95;
+        let px_per_unit = 2.0;
+        let mut peak_shift: f64 = 0.0;
+        let shifts: Vec<f64> = accels
+            .iter()
+            .enumerate()
+            .map(|(k, a)| {
+                let eta = eta_peak * (G + a) / peak_load;
+                let u = if k < 6 {
+                    winkler_shift(eta)
+                } else {
+                    peak_shift - 2.0 * winkler_shift((eta_peak - eta) / 2.0)
+                };
+                peak_shift = peak_shift.max(u);
+                px_per_unit * u
+            })
+            .collect();
+        // The case is one the unloading branch would flag if read: its
+        // secant compliance at the end is past the threshold.
+        let secant = |k: usize| shifts[k] / (G + accels[k]);
+        let config = SlipConfig::default();
+        assert!(secant(10) / secant(0) > config.compliance_ratio);
+        let seen = watch_over(&shifts, &accels);
+        assert!(
+            seen.iter().all(|(_, v)| *v == SlipVerdict::Holds),
+            "{seen:?}"
+        );
+    }
+
+    /// A series-elastic gripper on a Winkler sphere: the contact's force
+    /// F = c·δ² over the closure δ, the servo's k_s·(feedback − command).
+    /// The fingers' opening where the two balance (bisection).
+    fn balance(command: f64, width: f64, c: f64, k_s: f64) -> (f64, f64) {
+        let contact = |fb: f64| c * (width - fb).max(0.0).powi(2);
+        if command >= width {
+            return (command, 0.0);
+        }
+        let (mut lo, mut hi) = (command, width);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if contact(mid) > k_s * (mid - command) {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let fb = 0.5 * (lo + hi);
+        (fb, contact(fb))
+    }
+
+    #[test]
+    fn a_tightening_adds_its_share_of_force_through_a_compliant_gripper() {
+        let (width, c, k_s) = (50.0, 2.0, 2.0);
+        let image = blob(32, 56, 16.0, 28.0, 0.0);
+        for ratio in [0.1, 0.15] {
+            let mut watch = LiftWatch::default();
+            let mut command = width + 1.0;
+            // Close 0.05 mm of command a frame, then hold ten frames still,
+            // as the servo does at HOLD.
+            for k in 0..70 {
+                let (fb, force) = balance(command, width, c, k_s);
+                watch.closing_frame(&image, fb, force, force > 0.02);
+                let du = if k < 60 { -0.05 } else { 0.0 };
+                watch.answered(fb, du);
+                command += du;
+            }
+            let (fb, force) = balance(command, width, c, k_s);
+            // The gripper holds its force in its own compliance: the lead
+            // is F / k_s.
+            assert!((watch.lead_mm(fb) - force / k_s).abs() < 1e-6);
+            let step = watch.tighten_step_mm(force, fb, ratio, 0.2);
+            let (_, tightened) = balance(command - step, width, c, k_s);
+            let gained = tightened / force - 1.0;
+            // The slope is a least-squares secant over the last closing
+            // frames, so on a stiffening contact it is that of the
+            // window's middle: the step errs long by about half the
+            // window's travel over the closure (here 0.09 of 1.2 mm).
+            assert!(
+                (gained - ratio).abs() < 0.1 * ratio,
+                "asked {ratio}, gained {gained:.4} (step {step:.3} mm at {force:.2} N)"
+            );
+            // The fingers' travel alone (no lead) would have added much
+            // less: the reason the lead is counted.
+            let slope = watch.force_slope().expect("the slope is on record");
+            let (_, naive) = balance(command - ratio * force / slope, width, c, k_s);
+            assert!(naive / force - 1.0 < 0.7 * ratio);
+        }
     }
 }

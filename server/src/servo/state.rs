@@ -40,6 +40,8 @@ pub struct FrameInput<'a> {
     pub phase: GraspPhase,
     /// The arm's vertical acceleration, m/s² (read while lifting).
     pub accel_mps2: f64,
+    /// The gripper's commanded opening, mm, when the robot sends it.
+    pub command_mm: Option<f64>,
 }
 
 /// Why a frame was refused. A refused frame changes no state.
@@ -59,6 +61,9 @@ pub enum FrameError {
     /// The acceleration is NaN, infinite or out of range.
     #[error("frame.accel_mps2: {0} (must be finite and within ±100 m/s²)")]
     Accel(f64),
+    /// The commanded opening is NaN or infinite.
+    #[error("frame.command_mm: {0} is not finite")]
+    Command(f64),
     /// A lift frame before the servo ever reached HOLD.
     #[error("frame.phase: LIFTING before the servo reached HOLD (lift once it answers HOLD)")]
     LiftBeforeHold,
@@ -187,6 +192,9 @@ impl ServoState {
         if !(input.accel_mps2.is_finite() && input.accel_mps2.abs() <= MAX_ACCEL_MPS2) {
             return Err(FrameError::Accel(input.accel_mps2));
         }
+        if let Some(c) = input.command_mm.filter(|c| !c.is_finite()) {
+            return Err(FrameError::Command(c));
+        }
         match input.phase {
             GraspPhase::Lifting if !self.lift.lifting() && !self.controller.has_held() => {
                 return Err(FrameError::LiftBeforeHold)
@@ -202,6 +210,9 @@ impl ServoState {
             });
         }
         self.last_step = Some(step);
+        if let Some(c) = input.command_mm {
+            self.lift.commanded(c);
+        }
         let e: DVector<f64> = model.error(z, &self.goal);
         let force_n = model.force_n(z);
         let (command, slip) = match input.phase {
@@ -210,9 +221,14 @@ impl ServoState {
                 let in_contact = self.controller.contact_opening_mm().is_some();
                 self.lift
                     .closing_frame(input.image, feedback_mm, force_n, in_contact);
+                self.lift.answered(feedback_mm, command.delta_u_mm);
                 (command, None)
             }
-            GraspPhase::Lifting => self.lift_frame(&input, e.norm(), force_n),
+            GraspPhase::Lifting => {
+                let answer = self.lift_frame(&input, e.norm(), force_n);
+                self.lift.answered(feedback_mm, answer.0.delta_u_mm);
+                answer
+            }
         };
         Ok(FrameAnswer {
             command,
@@ -246,7 +262,7 @@ impl ServoState {
         let (tighten, lost, anticipated) = match verdict {
             SlipVerdict::Holds if first && margin > 0.0 => (
                 Some((
-                    self.tighten_step_mm(force_n, margin),
+                    self.tighten_step_mm(force_n, input.feedback_mm, margin),
                     format!(
                         "anticipatory: grip raised {:.0} % for the lift",
                         100.0 * margin
@@ -257,7 +273,10 @@ impl ServoState {
             ),
             SlipVerdict::Holds => (None, None, false),
             SlipVerdict::Tighten(why) => (
-                Some((self.tighten_step_mm(force_n, self.slip.tighten_ratio), why)),
+                Some((
+                    self.tighten_step_mm(force_n, input.feedback_mm, self.slip.tighten_ratio),
+                    why,
+                )),
                 None,
                 false,
             ),
@@ -276,15 +295,13 @@ impl ServoState {
         (command, Some(reading))
     }
 
-    /// One tightening's closing step, mm: the closure that adds `ratio`
-    /// of the frame's force at the force-per-closure slope the closing
-    /// frames showed, within [0.02, 2·max_step_mm]; one `max_step_mm` when
-    /// the slope could not be read.
-    fn tighten_step_mm(&self, force_n: f64, ratio: f64) -> f64 {
-        let most = 2.0 * self.controller.config().max_step_mm;
-        match self.lift.force_slope() {
-            Some(slope) => (ratio * force_n.max(0.0) / slope).clamp(0.02, most),
-            None => self.controller.config().max_step_mm,
-        }
+    /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`]).
+    fn tighten_step_mm(&self, force_n: f64, feedback_mm: f64, ratio: f64) -> f64 {
+        self.lift.tighten_step_mm(
+            force_n,
+            feedback_mm,
+            ratio,
+            self.controller.config().max_step_mm,
+        )
     }
 }

@@ -384,8 +384,13 @@ async fn serve_frame(
             )));
         }
     };
-    let (step, feedback_mm, accel_mps2, image) =
-        (frame.step, frame.feedback_mm, frame.accel_mps2, frame.image);
+    let (step, feedback_mm, accel_mps2, command_mm, image) = (
+        frame.step,
+        frame.feedback_mm,
+        frame.accel_mps2,
+        frame.command_mm,
+        frame.image,
+    );
     let admitted = match ctx.frames.admit(budget) {
         Ok(a) => a,
         Err(over) => {
@@ -421,6 +426,7 @@ async fn serve_frame(
                     step,
                     phase,
                     accel_mps2,
+                    command_mm,
                 };
                 Ok::<_, Status>(state.frame(&control, input)?)
             })();

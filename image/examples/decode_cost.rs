@@ -128,10 +128,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .and_then(|i| i.resize(tw, th))
             .expect("jpeg")
     });
+    // The general decoder's scaled inverse DCT at 1/8, what decode_for
+    // did before its DC-only path.
+    let general = time(&jpeg, rounds, |b| {
+        let mut dec = jpeg_decoder::Decoder::new(std::io::Cursor::new(b));
+        dec.read_info().expect("header");
+        let (sw, sh) = dec
+            .scale((w as u16).div_ceil(8), (h as u16).div_ceil(8))
+            .expect("scale");
+        let pixels = dec.decode().expect("jpeg");
+        RgbImage::new(u32::from(sw), u32::from(sh), pixels)
+            .and_then(|i| i.resize(tw, th))
+            .expect("jpeg")
+    });
     println!(
-        "JPEG q90, {} kB: whole decode + resize {whole:.0}, decode_for {scaled:.0} (×{:.2})",
+        "JPEG q90, {} kB: whole decode + resize {whole:.0}, general decoder at 1/8 + resize {general:.0}, decode_for (DC only) {scaled:.0} (×{:.2} against whole, ×{:.2} against the general 1/8)",
         mean(&jpeg),
-        whole / scaled
+        whole / scaled,
+        general / scaled
     );
     let resize = time(&raw, rounds, |b| {
         RgbImage::new(w, h, b.to_vec())

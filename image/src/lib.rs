@@ -10,6 +10,7 @@
 //! networks, the grasp geometry, the data set, the simulator and the service.
 
 pub mod bars;
+mod jpeg_dc;
 pub mod plot;
 mod png_rows;
 pub mod resampler;
@@ -231,12 +232,14 @@ impl RgbImage {
     /// (each 8 × 8 block reduced to 1, 2 or 4 pixels square, its
     /// coefficients' low frequencies: an area average), which skips most
     /// of the decoding work; the result is then at least `width × height`
-    /// unless the image is smaller. An 8-bit RGB or RGBA PNG, not
-    /// interlaced, is decoded row by row straight to exactly `width ×
-    /// height`, each row folded into the area average as it is inflated
-    /// ([`resampler::RowResampler`]: within a level of decoding whole and
-    /// [`Self::resize`], without building the full frame); other PNGs are
-    /// decoded whole.
+    /// unless the image is smaller. At 1/8 a baseline colour JPEG is read
+    /// from its DC coefficients alone (the AC codes skipped, not decoded):
+    /// what the general decoder gives at 1/8, for less work. An
+    /// 8-bit RGB or RGBA PNG, not interlaced, is decoded row by row
+    /// straight to exactly `width × height`, each row folded into the area
+    /// average as it is inflated ([`resampler::RowResampler`]: within a
+    /// level of decoding whole and [`Self::resize`], without building the
+    /// full frame); other PNGs are decoded whole.
     pub fn decode_for(
         bytes: &[u8],
         max_pixels: u64,
@@ -296,6 +299,13 @@ impl RgbImage {
                 .find(|&n| scaled(width, n) >= tw && scaled(height, n) >= th)
             {
                 let (w, h) = (scaled(width, num), scaled(height, num));
+                if num == 1 {
+                    if let Some(img) = jpeg_dc::decode_eighth(bytes)
+                        .filter(|img| (img.width, img.height) == (w, h))
+                    {
+                        return Ok(img);
+                    }
+                }
                 let (sw, sh) = dec
                     .scale(w as u16, h as u16)
                     .map_err(|e| ImageError::Jpeg(e.to_string()))?;

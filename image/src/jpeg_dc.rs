@@ -148,8 +148,7 @@ impl Headers {
                 ..Component::default()
             };
         }
-        let ids: Vec<u8> = self.components.iter().map(|c| c.id).collect();
-        if ids == b"RGB" {
+        if self.components.map(|c| c.id) == *b"RGB" {
             return None;
         }
         let (h_max, v_max) = self.max_sampling();

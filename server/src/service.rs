@@ -100,7 +100,8 @@ impl PhytacService {
     }
 
     /// Measures what each kind of servo frame costs this server to decode
-    /// ([`crate::images::measure_frame_costs`], once), for GetModelInfo. Nothing without the control encoder.
+    /// ([`crate::images::measure_frame_costs`], once), for GetModelInfo.
+    /// Nothing without the control encoder.
     pub fn with_measured_frame_costs(mut self) -> Self {
         if let Some(control) = &self.control {
             let (w, h) = (

@@ -535,9 +535,9 @@ pub struct LiftWatch {
     unexplained_total: f64,
     /// (opening mm, force N) of the last closing frames in contact.
     closing: VecDeque<(f64, f64)>,
-    /// The gripper's command as this session has moved it, mm: the first
-    /// frame's feedback (the gripper at rest as the stream starts) plus
-    /// every Δu answered since.
+    /// The gripper's command, mm: the robot's own when its frame says it,
+    /// else the first frame's feedback (the gripper at rest as the stream
+    /// starts) plus every Δu answered since.
     #[serde(default)]
     commanded_mm: Option<f64>,
     /// The largest load of this lift so far, m/s² (g + a).

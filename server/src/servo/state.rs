@@ -221,15 +221,11 @@ impl ServoState {
                 let in_contact = self.controller.contact_opening_mm().is_some();
                 self.lift
                     .closing_frame(input.image, feedback_mm, force_n, in_contact);
-                self.lift.answered(feedback_mm, command.delta_u_mm);
                 (command, None)
             }
-            GraspPhase::Lifting => {
-                let answer = self.lift_frame(&input, e.norm(), force_n);
-                self.lift.answered(feedback_mm, answer.0.delta_u_mm);
-                answer
-            }
+            GraspPhase::Lifting => self.lift_frame(&input, e.norm(), force_n),
         };
+        self.lift.answered(feedback_mm, command.delta_u_mm);
         Ok(FrameAnswer {
             command,
             force_n,

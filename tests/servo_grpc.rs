@@ -919,6 +919,113 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
     server.shutdown().await
 }
 
+/// PRELOAD, the phase between HOLD and the lift: its first frame raises
+/// the grip by the lift margin (TIGHTEN, "anticipatory"), the next hold
+/// while the fingers follow, and the lift after it is watched from its
+/// first frame, with no second raise. Phases only go forward; each refusal
+/// names `frame.phase` and the session keeps its state. The blind lift's
+/// preload keeps the opening.
+#[tokio::test]
+async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() -> anyhow::Result<()>
+{
+    use pb::GraspPhase::{Closing, Lifting, Preload};
+    let (server, mut client) = server_and_client().await?;
+    let expect = |r: Result<pb::ServoCommand, tonic::Status>, needle: &str| {
+        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
+        assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
+        assert!(e.message().contains(needle), "{needle}: {}", e.message());
+    };
+    let mut s = open(
+        &mut client,
+        start_lift_session(pb::LiftPolicy::SlipAware, None),
+    )
+    .await?;
+    let first = s.send(lift_frame(1, 0.0, 0.0, Closing)).await?;
+    let id = first.session_id.clone();
+    expect(
+        s.send(lift_frame(2, 0.0, 0.0, Preload)).await,
+        "frame.phase: PRELOAD before the servo reached HOLD",
+    );
+    s = open(&mut client, start_session(&id)).await?;
+    let mut step = hold(&mut s, 1).await?;
+    let mut preload = Vec::new();
+    for _ in 0..4 {
+        step += 1;
+        preload.push(s.send(lift_frame(step, 0.0, 0.0, Preload)).await?);
+    }
+    assert_eq!(preload[0].mode(), pb::ServoMode::Tighten);
+    assert!(
+        preload[0].reason.starts_with("anticipatory")
+            && preload[0].reason.contains("before the lift"),
+        "{}",
+        preload[0].reason
+    );
+    assert!(preload[0].delta_u_mm < 0.0, "a closing step");
+    for c in &preload[1..] {
+        assert_eq!(c.mode(), pb::ServoMode::Hold, "{c:?}");
+        assert_eq!(c.delta_u_mm, 0.0);
+    }
+    step += 1;
+    expect(
+        s.send(lift_frame(step, 0.0, 0.0, Closing)).await,
+        "frame.phase: CLOSING after PRELOAD",
+    );
+    s = open(&mut client, start_session(&id)).await?;
+    // The lift: elastic (0.2 px per m/s² of g + a), then a slide of 3 px a
+    // frame; the raise is not asked again, and the slide is seen at once.
+    let accels = [0.5, 1.0, 1.5, 2.0, 2.0];
+    let mut answers = Vec::new();
+    let mut up = 0.0;
+    for (k, &a) in accels.iter().enumerate() {
+        up = 0.2 * (9.81 + a) + if k >= 4 { 3.0 } else { 0.0 };
+        step += 1;
+        answers.push(s.send(lift_frame(step, up, a, Lifting)).await?);
+    }
+    for c in &answers[..4] {
+        assert_eq!(
+            c.mode(),
+            pb::ServoMode::Hold,
+            "elastic, raised already: {c:?}"
+        );
+        assert!(c.slip.is_some(), "watched from the lift's first frame");
+    }
+    assert_eq!(
+        answers[4].mode(),
+        pb::ServoMode::Tighten,
+        "{:?}",
+        answers[4]
+    );
+    assert!(answers[4].reason.contains("slip"), "{}", answers[4].reason);
+    step += 1;
+    expect(
+        s.send(lift_frame(step, up, 2.0, Preload)).await,
+        "frame.phase: PRELOAD after LIFTING",
+    );
+    s = open(&mut client, start_session(&id)).await?;
+    assert_eq!(s.send(lift_frame(step, up, 2.0, Lifting)).await?.step, step);
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+
+    let mut s = open(&mut client, start_lift_session(pb::LiftPolicy::Blind, None)).await?;
+    let step = hold(&mut s, 0).await?;
+    let c = s.send(lift_frame(step + 1, 0.0, 0.0, Preload)).await?;
+    assert_eq!(
+        c.mode(),
+        pb::ServoMode::Hold,
+        "the blind lift raises nothing"
+    );
+    assert_eq!(c.delta_u_mm, 0.0);
+    let id = c.session_id;
+    drop(s);
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
 /// A frame of `step` with a budget, ms.
 fn frame_with_budget(step: u64, image: Option<pb::Image>, budget_ms: f64) -> pb::ServoRequest {
     pb::ServoRequest {

@@ -88,6 +88,31 @@ pub async fn demo(
             mode_name(f.mode)
         );
     }
+    if !r.preload.is_empty() {
+        let raised: Vec<String> = r
+            .preload
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| a.mode == pb::ServoMode::Tighten)
+            .map(|(k, a)| {
+                format!(
+                    "raised at preload frame {} by {:.3} mm: {}",
+                    k + 1,
+                    -a.delta_u_mm,
+                    a.reason
+                )
+            })
+            .collect();
+        println!(
+            "preload: {} frames, the arm still; {}",
+            r.preload.len(),
+            if raised.is_empty() {
+                "no raise".to_string()
+            } else {
+                raised.join("; ")
+            }
+        );
+    }
     if !r.lift.is_empty() {
         println!(
             "lift: {:>4} {:>8} {:>8} {:>9} {:>9} {:>7} {:>6}  answer",
@@ -370,9 +395,16 @@ pub async fn servo_eval(
     let lift = match cfg.lift_policy {
         pb::LiftPolicy::Blind => "blind (the paper's)".to_string(),
         _ => format!(
-            "slip-aware, anticipatory margin {}",
+            "slip-aware, anticipatory margin {} raised {}, slip tightening {}",
             cfg.lift_margin
-                .map_or_else(|| "the server's default".to_string(), |m| format!("{m}"))
+                .map_or_else(|| "the server's default".to_string(), |m| format!("{m}")),
+            if cfg.preload_frames > 0 {
+                format!("over {} PRELOAD frames before the lift", cfg.preload_frames)
+            } else {
+                "at the lift's first frame".to_string()
+            },
+            cfg.tighten_ratio
+                .map_or_else(|| "the server's default".to_string(), |m| format!("{m}")),
         ),
     };
     let mut md = format!(
@@ -428,6 +460,11 @@ pub async fn servo_eval(
                 "tightenings": r.tightenings,
                 "would_have_held": r.would_have_held,
                 "damaged": r.damaged,
+                "preload": r.preload.iter().map(|a| serde_json::json!({
+                    "mode": mode_name(a.mode),
+                    "reason": a.reason,
+                    "delta_u_mm": a.delta_u_mm,
+                })).collect::<Vec<_>>(),
                 "lift": r.lift.iter().map(|(f, a)| serde_json::json!({
                     "accel": f.accel,
                     "load_n": f.load_n,

@@ -89,6 +89,12 @@ pub struct EpisodeConfig {
     pub max_servo_frames: u32,
     /// Frames streamed after HOLD while the fingers settle, before lifting.
     pub settle_frames: u32,
+    /// PRELOAD frames streamed after those, the arm still, while the
+    /// fingers follow the server's anticipatory raise (6 = 150 ms, 2.5 of
+    /// the gripper's time constants: 92 % of the raise in place); 0 lifts
+    /// straight from HOLD, and the raise comes at the lift's first frame,
+    /// with the load already on the pads.
+    pub preload_frames: u32,
     /// The lift's trajectory.
     pub lift: LiftPlan,
     /// What the server does through the lift.
@@ -97,6 +103,9 @@ pub struct EpisodeConfig {
     pub lift_physics: LiftParams,
     /// ServoOptions.lift_margin asked of the server (`None`: its default).
     pub lift_margin: Option<f64>,
+    /// ServoOptions.tighten_ratio asked of the server (`None`: its
+    /// default).
+    pub tighten_ratio: Option<f64>,
     /// W_p's δ asked of RankGrasps (the paper's other weights kept);
     /// `None`: the server's default. δ = 1 ranks by the planner's S alone.
     pub rank_delta: Option<f64>,
@@ -130,10 +139,12 @@ impl Default for EpisodeConfig {
             contact_force_n: 0.02,
             max_servo_frames: 80,
             settle_frames: 8,
+            preload_frames: 6,
             lift: LiftPlan::default(),
             lift_policy: pb::LiftPolicy::SlipAware,
             lift_physics: LiftParams::default(),
             lift_margin: None,
+            tighten_ratio: None,
             rank_delta: None,
             ddim_steps: None,
             goal_samples: None,
@@ -153,6 +164,7 @@ impl EpisodeConfig {
         pb::ServoOptions {
             lift_policy: self.lift_policy as i32,
             lift_margin: self.lift_margin,
+            tighten_ratio: self.tighten_ratio,
             pad: Some(pb::PadGeometry {
                 width_mm: self.sensor.pad_width,
                 height_mm: self.sensor.pad_height,
@@ -213,12 +225,16 @@ pub struct EpisodeResult {
     pub hold_force_n: f64,
     /// Normal force at the end of the lift (after any tightening), N.
     pub final_force_n: f64,
+    /// The server's answers to the PRELOAD frames before the lift.
+    pub preload: Vec<LiftAnswer>,
     /// Every lift frame as the simulator judged it, with the server's
     /// answer to it (none when the lift ran without the server).
     pub lift: Vec<(LiftFrame, Option<LiftAnswer>)>,
-    /// Tightenings the server answered in the lift.
+    /// Tightenings the server answered, in the preload (its anticipatory
+    /// raise) and in the lift.
     pub tightenings: u32,
-    /// The lift frame (from 1) of the first tightening, and its reason.
+    /// The lift frame (from 1; 0 for the preload) of the first
+    /// tightening, and its reason.
     pub first_tightening: Option<(u32, String)>,
     /// With tightenings: whether the same lift without them would have
     /// held (a false tightening).
@@ -357,18 +373,22 @@ impl<'a> Rig<'a> {
         Ok((first_contact, frames))
     }
 
-    /// The lift, frame by frame: the arm follows `accel`, the simulator
-    /// judges slip and drop, each frame is rendered and, with `stream`,
-    /// sent as a LIFTING frame whose answer moves the gripper (a tightening)
-    /// or ends the grasp (ABORT: the robot lets go).
+    /// The preload and the lift, frame by frame. With `stream`, first
+    /// `preload_frames` PRELOAD frames with the arm still (the server
+    /// raises the grip for the lift), then the lift: the arm follows
+    /// `accel`, the simulator judges slip and drop, each frame is rendered
+    /// and, with `stream`, sent as a LIFTING frame whose answer moves the
+    /// gripper (a tightening) or ends the grasp (ABORT: the robot lets go).
     async fn lift(
         &mut self,
         load: &Load,
         accel: &[f64],
+        preload_frames: u32,
         mut physics: LiftState,
         mut stream: Option<(&mut ServoStream, &mut u64)>,
     ) -> anyhow::Result<LiftRun> {
         let mut run = LiftRun {
+            preload: Vec::new(),
             frames: Vec::new(),
             tightenings: 0,
             first_tightening: None,
@@ -377,6 +397,32 @@ impl<'a> Rig<'a> {
             state: physics,
             last_image: None,
         };
+        if let Some((stream, step)) = stream.as_mut() {
+            for _ in 0..preload_frames {
+                let (image, force) = self.tick();
+                run.max_force_n = run.max_force_n.max(force);
+                **step += 1;
+                let answer = exchange(
+                    stream,
+                    pb::TactileFrame {
+                        step: **step,
+                        image: raw(&image),
+                        feedback_mm: self.gripper.feedback,
+                        phase: pb::GraspPhase::Preload as i32,
+                        accel_mps2: 0.0,
+                        budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
+                        command_mm: Some(self.gripper.command),
+                    },
+                )
+                .await?;
+                self.apply(&answer, &mut run, 0);
+                run.preload.push(answer);
+                run.last_image = Some(image);
+                if run.aborted {
+                    return Ok(run);
+                }
+            }
+        }
         for (k, &a) in accel.iter().enumerate() {
             let balance = self.gripper.step(&self.contact);
             let (frame, poses) =
@@ -393,8 +439,9 @@ impl<'a> Rig<'a> {
             let mut mode = None;
             if let Some((stream, step)) = stream.as_mut() {
                 **step += 1;
-                let cmd = stream
-                    .frame(pb::TactileFrame {
+                let answer = exchange(
+                    stream,
+                    pb::TactileFrame {
                         step: **step,
                         image: raw(&image),
                         feedback_mm: self.gripper.feedback,
@@ -402,25 +449,11 @@ impl<'a> Rig<'a> {
                         accel_mps2: a,
                         budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
                         command_mm: Some(self.gripper.command),
-                    })
-                    .await?;
-                let m = pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified);
-                mode = Some(LiftAnswer {
-                    mode: m,
-                    delta_u_mm: cmd.delta_u_mm,
-                    reason: cmd.reason.clone(),
-                    slip: cmd.slip,
-                });
-                match m {
-                    pb::ServoMode::Tighten => {
-                        run.tightenings += 1;
-                        run.first_tightening
-                            .get_or_insert((k as u32 + 1, cmd.reason.clone()));
-                        self.gripper.command += cmd.delta_u_mm;
-                    }
-                    pb::ServoMode::Abort => run.aborted = true,
-                    _ => self.gripper.command += cmd.delta_u_mm,
-                }
+                    },
+                )
+                .await?;
+                self.apply(&answer, &mut run, k as u32 + 1);
+                mode = Some(answer);
             }
             run.frames.push((frame, mode));
             run.last_image = Some(image);
@@ -431,10 +464,38 @@ impl<'a> Rig<'a> {
         run.state = physics;
         Ok(run)
     }
+
+    /// Applies a preload or lift answer as the robot would: a TIGHTEN (or
+    /// any Δu) moves the command, ABORT lets go. `frame` is the lift frame
+    /// from 1, 0 for the preload.
+    fn apply(&mut self, answer: &LiftAnswer, run: &mut LiftRun, frame: u32) {
+        match answer.mode {
+            pb::ServoMode::Tighten => {
+                run.tightenings += 1;
+                run.first_tightening
+                    .get_or_insert((frame, answer.reason.clone()));
+                self.gripper.command += answer.delta_u_mm;
+            }
+            pb::ServoMode::Abort => run.aborted = true,
+            _ => self.gripper.command += answer.delta_u_mm,
+        }
+    }
+}
+
+/// Sends one preload or lift frame and reads the server's answer.
+async fn exchange(stream: &mut ServoStream, frame: pb::TactileFrame) -> anyhow::Result<LiftAnswer> {
+    let cmd = stream.frame(frame).await?;
+    Ok(LiftAnswer {
+        mode: pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified),
+        delta_u_mm: cmd.delta_u_mm,
+        reason: cmd.reason,
+        slip: cmd.slip,
+    })
 }
 
 /// What a lift left.
 struct LiftRun {
+    preload: Vec<LiftAnswer>,
     frames: Vec<(LiftFrame, Option<LiftAnswer>)>,
     tightenings: u32,
     first_tightening: Option<(u32, String)>,
@@ -527,6 +588,7 @@ pub async fn run_episode(
         slip_force_n,
         hold_force_n: judged.hold_force_n,
         final_force_n: judged.final_force_n,
+        preload: judged.preload,
         lift: judged.frames,
         tightenings: judged.tightenings,
         first_tightening: judged.first_tightening,
@@ -553,6 +615,7 @@ pub async fn run_episode(
 struct Judged {
     hold_force_n: f64,
     final_force_n: f64,
+    preload: Vec<LiftAnswer>,
     frames: Vec<(LiftFrame, Option<LiftAnswer>)>,
     tightenings: u32,
     first_tightening: Option<(u32, String)>,
@@ -560,7 +623,7 @@ struct Judged {
     damaged: bool,
     outcome: Outcome,
     last_image: Option<RgbImage>,
-    /// The server answered ABORT in the lift.
+    /// The server answered ABORT in the preload or the lift.
     aborted: bool,
 }
 
@@ -593,7 +656,10 @@ async fn lift_and_judge(
     );
     let gripper_at_lift = rig.gripper;
     let lift = if lifts {
-        Some(rig.lift(&load, &accel, physics, watched).await?)
+        Some(
+            rig.lift(&load, &accel, cfg.preload_frames, physics, watched)
+                .await?,
+        )
     } else {
         None
     };
@@ -602,6 +668,7 @@ async fn lift_and_judge(
         return Ok(Judged {
             hold_force_n,
             final_force_n,
+            preload: Vec::new(),
             frames: Vec::new(),
             tightenings: 0,
             first_tightening: None,
@@ -624,6 +691,7 @@ async fn lift_and_judge(
     Ok(Judged {
         hold_force_n,
         final_force_n,
+        preload: l.preload,
         frames: l.frames,
         tightenings: l.tightenings,
         first_tightening: l.first_tightening,
@@ -714,6 +782,7 @@ pub async fn run_baseline(
         slip_force_n,
         hold_force_n: judged.hold_force_n,
         final_force_n: judged.final_force_n,
+        preload: Vec::new(),
         lift: judged.frames,
         tightenings: 0,
         first_tightening: None,

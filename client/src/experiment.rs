@@ -77,7 +77,8 @@ pub struct ExperimentConfig {
     pub squeeze_mm: f64,
     /// Also run (c) and (d) with δ = 1 (the planner's order).
     pub delta_ablation: bool,
-    /// Also run (d) without the lift's anticipatory margin.
+    /// Also run (d) without the lift's anticipatory margin, and with it
+    /// raised at the lift's first frame instead of in a preload.
     pub margin_ablation: bool,
 }
 
@@ -153,6 +154,8 @@ pub async fn run_experiment(
                 None,
                 EpisodeConfig {
                     lift_policy: pb::LiftPolicy::Blind,
+                    // The paper's lift follows HOLD at once.
+                    preload_frames: 0,
                     ..base
                 },
             ),
@@ -173,6 +176,17 @@ pub async fn run_experiment(
             None,
             EpisodeConfig {
                 lift_margin: Some(0.0),
+                ..cfg.episode.clone()
+            },
+        ));
+        plan.push((
+            format!(
+                "{}, raised at the lift's first frame",
+                Method::PhyTac.label()
+            ),
+            None,
+            EpisodeConfig {
+                preload_frames: 0,
                 ..cfg.episode.clone()
             },
         ));
@@ -335,7 +349,7 @@ fn write_report(
         .chain(std::iter::once("all"))
         .collect();
     let mut md = format!(
-        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
+        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with a preload (the arm still, the server raises the grip by its lift margin, 10 %) and the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one. Tightenings count the preload's raise.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
         cfg.attempts,
         cfg.seed,
         match (cfg.margin_ablation, cfg.delta_ablation) {

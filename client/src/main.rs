@@ -106,7 +106,8 @@ enum Command {
         /// Also run (c) and (d) with δ = 1 (the planner's order).
         #[arg(long)]
         delta_ablation: bool,
-        /// Also run (d) without the lift's anticipatory margin.
+        /// Also run (d) without the lift's anticipatory margin, and with
+        /// it raised at the lift's first frame instead of in a preload.
         #[arg(long)]
         margin_ablation: bool,
         #[command(flatten)]
@@ -331,10 +332,18 @@ struct EpisodeArgs {
     /// tightens on slip) or `blind` (the paper's: the opening is kept).
     #[arg(long, value_enum, default_value_t = LiftArg::SlipAware)]
     lift: LiftArg,
-    /// ServoOptions.lift_margin: grip force added at the lift's first
-    /// frame, as a fraction (default: the server's).
+    /// ServoOptions.lift_margin: grip force added before the lift (at the
+    /// first PRELOAD frame), as a fraction (default: the server's).
     #[arg(long)]
     lift_margin: Option<f64>,
+    /// ServoOptions.tighten_ratio: grip force added by one slip
+    /// tightening, as a fraction (default: the server's).
+    #[arg(long)]
+    tighten_ratio: Option<f64>,
+    /// PRELOAD frames between HOLD's settling and the lift (0: lift
+    /// straight from HOLD; the raise then comes at the lift's first frame).
+    #[arg(long, default_value_t = 6)]
+    preload_frames: u32,
     /// The sensor the servo's finger renders with: `original` (Lambert)
     /// or `calibrated` (the fit to the real sample, the left pad's optics;
     /// `calibrated-fixed` is the same here: episodes do not randomise).
@@ -381,6 +390,8 @@ impl EpisodeArgs {
             pass_lever_arm: !self.no_lever_arm,
             goal,
             lift_margin: self.lift_margin,
+            tighten_ratio: self.tighten_ratio,
+            preload_frames: self.preload_frames,
             lift_policy: match self.lift {
                 LiftArg::SlipAware => phytac_proto::v1::LiftPolicy::SlipAware,
                 LiftArg::Blind => phytac_proto::v1::LiftPolicy::Blind,

@@ -2,13 +2,21 @@
 //! reader — the same reader the real sample goes through.
 
 use phytac_client::sim::{
-    dataset::{generate, DatasetConfig},
+    dataset::{generate, DatasetConfig, SENSOR_FILE},
     objects::library,
     sensor::SensorParams,
     trial::GripperParams,
 };
 use phytac_dataset::{Dataset, Truth, LEVER_ARM_FILE, TRUTH_FILE};
 use phytac_image::RgbImage;
+
+fn sensor_of_tiny() -> SensorParams {
+    SensorParams {
+        width: 40,
+        height: 70,
+        ..SensorParams::default()
+    }
+}
 
 fn tiny(out: &std::path::Path, seed: u64) -> phytac_client::sim::dataset::DatasetSummary {
     let objects: Vec<_> = library()
@@ -18,11 +26,7 @@ fn tiny(out: &std::path::Path, seed: u64) -> phytac_client::sim::dataset::Datase
     let config = DatasetConfig {
         out: out.to_path_buf(),
         seed,
-        sensor: SensorParams {
-            width: 40,
-            height: 70,
-            ..SensorParams::default()
-        },
+        sensor: sensor_of_tiny(),
         sensor_model: Default::default(),
         gripper: GripperParams::default(),
         stable_grasps: 6,
@@ -64,6 +68,17 @@ fn tiny_dataset_round_trips_through_the_reader() {
             // the first contact and before the slip.
             assert_eq!(f.frames.len(), t.log.len());
             assert!(f.start < f.best && f.best < f.end);
+        }
+        // Each finger records the sensor that rendered it.
+        for side in ["L", "R"] {
+            let path = dir.join(t.id()).join(side).join(SENSOR_FILE);
+            let record: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&path).expect("sensor record"))
+                    .expect("json");
+            assert_eq!(record["model"], "original", "{}", path.display());
+            let params: SensorParams =
+                serde_json::from_value(record["params"].clone()).expect("sensor params");
+            assert_eq!(params, sensor_of_tiny(), "{}", path.display());
         }
         // The truth file agrees with F.txt and its force at `best` is
         // 1.1·F_slip to within one frame's change.

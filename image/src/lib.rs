@@ -1,5 +1,6 @@
 //! Tactile images of phytac: RGB8 images, PNG and JPEG coding, area
-//! resizing, the viridis colour map, and SVG line plots ([`plot`]).
+//! resizing, the viridis colour map, SSIM ([`ssim`]), and SVG line plots
+//! ([`plot`]).
 //!
 //! Contact-depth images of the real Phy-Tac sample are viridis renderings of
 //! the surface height under the pad, black where the pad sees no surface; the
@@ -14,6 +15,7 @@ mod jpeg_dc;
 pub mod plot;
 mod png_rows;
 pub mod resampler;
+pub mod ssim;
 
 /// The tests' pseudo-random source: one xorshift32 step on `state`,
 /// returning the new state (Marsaglia 2003; deterministic, no seed file).

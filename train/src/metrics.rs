@@ -8,6 +8,8 @@
 //! LPIPS needs pretrained network weights that are not available here and is
 //! not computed.
 
+use phytac_image::ssim::{gaussian_taps, SSIM_C};
+
 /// A planar float image: `channels` planes of `height × width`, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanarImage {
@@ -154,10 +156,6 @@ pub fn ssim(a: &PlanarImage, b: &PlanarImage) -> f64 {
     total / a.channels as f64
 }
 
-/// SSIM's stabilising constants C1 = (K1·L)², C2 = (K2·L)² for K1 = 0.01,
-/// K2 = 0.03 and data range L = 1.
-const SSIM_C: (f64, f64) = (0.01 * 0.01, 0.03 * 0.03);
-
 /// [`ssim`] on candle tensors, differentiable, for training losses:
 /// `pred` and `truth` are `[B, C, H, W]` in [0, 1]; the result is the mean
 /// over images of each image's [`ssim`]. The Gaussian window is applied
@@ -215,96 +213,15 @@ pub fn ssim_tensor(
     (num / den)?.mean_all()
 }
 
-/// The 11 normalised weights of scipy's `gaussian_filter1d(σ = 1.5,
-/// truncate = 3.5)`.
-fn gaussian_taps() -> [f64; 11] {
-    let sigma = 1.5f64;
-    let mut k = [0.0; 11];
-    for (i, v) in k.iter_mut().enumerate() {
-        let x = i as f64 - 5.0;
-        *v = (-0.5 * x * x / (sigma * sigma)).exp();
-    }
-    let s: f64 = k.iter().sum();
-    k.iter_mut().for_each(|v| *v /= s);
-    k
-}
-
-/// scipy's `reflect` border: `d c b a | a b c d | d c b a`.
-fn reflect(i: isize, n: usize) -> usize {
-    let n = n as isize;
-    if n == 1 {
-        return 0;
-    }
-    let period = 2 * n;
-    let mut j = i.rem_euclid(period);
-    if j >= n {
-        j = period - 1 - j;
-    }
-    j as usize
-}
-
-/// Separable Gaussian filter of a plane.
-fn gaussian_filter(src: &[f64], h: usize, w: usize) -> Vec<f64> {
-    let k = gaussian_taps();
-    let mut tmp = vec![0.0; h * w];
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            for (i, kv) in k.iter().enumerate() {
-                s += kv * src[y * w + reflect(x as isize + i as isize - 5, w)];
-            }
-            tmp[y * w + x] = s;
-        }
-    }
-    let mut out = vec![0.0; h * w];
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            for (i, kv) in k.iter().enumerate() {
-                s += kv * tmp[reflect(y as isize + i as isize - 5, h) * w + x];
-            }
-            out[y * w + x] = s;
-        }
-    }
-    out
-}
-
 /// The per-pixel SSIM map of two planes (data range 1).
 fn ssim_map(a: &[f32], b: &[f32], h: usize, w: usize) -> Vec<f64> {
-    let (c1, c2) = SSIM_C;
-    let a: Vec<f64> = a.iter().map(|&v| f64::from(v)).collect();
-    let b: Vec<f64> = b.iter().map(|&v| f64::from(v)).collect();
-    let prod = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).collect::<Vec<_>>();
-    let ux = gaussian_filter(&a, h, w);
-    let uy = gaussian_filter(&b, h, w);
-    let uxx = gaussian_filter(&prod(&a, &a), h, w);
-    let uyy = gaussian_filter(&prod(&b, &b), h, w);
-    let uxy = gaussian_filter(&prod(&a, &b), h, w);
-    (0..h * w)
-        .map(|i| {
-            let vx = uxx[i] - ux[i] * ux[i];
-            let vy = uyy[i] - uy[i] * uy[i];
-            let vxy = uxy[i] - ux[i] * uy[i];
-            let num = (2.0 * ux[i] * uy[i] + c1) * (2.0 * vxy + c2);
-            let den = (ux[i] * ux[i] + uy[i] * uy[i] + c1) * (vx + vy + c2);
-            num / den
-        })
-        .collect()
+    let widen = |p: &[f32]| p.iter().map(|&v| f64::from(v)).collect::<Vec<_>>();
+    phytac_image::ssim::ssim_map(&widen(a), &widen(b), h, w)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn reflect_matches_scipy_convention() {
-        // scipy 'reflect' on [a b c d]: index -1 → a (0), -2 → b (1), 4 → d (3), 5 → c (2).
-        assert_eq!(reflect(-1, 4), 0);
-        assert_eq!(reflect(-2, 4), 1);
-        assert_eq!(reflect(4, 4), 3);
-        assert_eq!(reflect(5, 4), 2);
-        assert_eq!(reflect(2, 4), 2);
-    }
 
     /// The tensor SSIM a training loss uses must be the metric's SSIM.
     #[test]

@@ -34,46 +34,29 @@ pub fn imprint_mask(change: &[[f32; 3]], width: usize) -> Vec<bool> {
 }
 
 /// Mean SSIM over the masked pixels of two change images (levels, offset
-/// by 128 and clipped to 8 bits), per channel then averaged; 7 × 7 box
-/// windows, the usual constants for an 8-bit range. 1 for identical
-/// imprints, near 0 for unrelated ones. `None` when the mask is empty.
+/// by 128, clipped to 8 bits and scaled to [0, 1]), per channel then
+/// averaged: the map of [`phytac_image::ssim`], the Gaussian window of
+/// scikit-image that the goal model's metrics use. 1 for identical
+/// imprints, near 0 for unrelated ones. `None` when the mask is empty or
+/// does not match the images.
 pub fn masked_ssim(a: &[[f64; 3]], b: &[[f64; 3]], mask: &[bool], width: usize) -> Option<f64> {
     let height = a.len() / width.max(1);
-    let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
-    let r = 3i64;
+    let n = height * width;
+    if n == 0 || b.len() != a.len() || mask.len() != a.len() {
+        return None;
+    }
+    let plane = |img: &[[f64; 3]], c: usize| -> Vec<f64> {
+        img.iter()
+            .map(|p| (p[c] + 128.0).clamp(0.0, 255.0) / 255.0)
+            .collect()
+    };
     let mut total = 0.0;
     let mut count = 0usize;
-    let v = |img: &[[f64; 3]], i: usize, c: usize| (img[i][c] + 128.0).clamp(0.0, 255.0);
-    for row in 0..height {
-        for col in 0..width {
-            if !mask[row * width + col] {
-                continue;
-            }
-            for c in 0..3 {
-                let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
-                    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-                for dr in -r..=r {
-                    for dc in -r..=r {
-                        let (rr, cc) = (row as i64 + dr, col as i64 + dc);
-                        if rr < 0 || cc < 0 || rr as usize >= height || cc as usize >= width {
-                            continue;
-                        }
-                        let i = rr as usize * width + cc as usize;
-                        let (x, y) = (v(a, i, c), v(b, i, c));
-                        sa += x;
-                        sb += y;
-                        saa += x * x;
-                        sbb += y * y;
-                        sab += x * y;
-                        n += 1.0;
-                    }
-                }
-                let (ma, mb) = (sa / n, sb / n);
-                let (va, vb, cov) = (saa / n - ma * ma, sbb / n - mb * mb, sab / n - ma * mb);
-                total += ((2.0 * ma * mb + c1) * (2.0 * cov + c2))
-                    / ((ma * ma + mb * mb + c1) * (va + vb + c2));
-                count += 1;
-            }
+    for c in 0..3 {
+        let map = phytac_image::ssim::ssim_map(&plane(a, c), &plane(b, c), height, width);
+        for (v, _) in map.iter().zip(mask).filter(|(_, m)| **m) {
+            total += v;
+            count += 1;
         }
     }
     (count > 0).then(|| total / count as f64)

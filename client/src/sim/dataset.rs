@@ -65,7 +65,26 @@ pub enum SensorModel {
     },
 }
 
+/// The file in each finger's folder that records the sensor its frames
+/// were rendered with: `{"model": <SensorModel::name>, "params":
+/// <SensorParams>}`, the trial's own draw where the sensor is randomised.
+pub const SENSOR_FILE: &str = "sensor.json";
+
 impl SensorModel {
+    /// The `--sensor` value that selects this model: `original`,
+    /// `calibrated` (randomised per trial) or `calibrated-fixed`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            SensorModel::Fixed => "original",
+            SensorModel::Calibrated {
+                randomise: true, ..
+            } => "calibrated",
+            SensorModel::Calibrated {
+                randomise: false, ..
+            } => "calibrated-fixed",
+        }
+    }
+
     /// The sensor of `finger` (0 left, 1 right) for the trial seeded
     /// `seed`.
     pub fn for_finger(&self, base: &SensorParams, finger: usize, seed: u64) -> SensorParams {
@@ -378,6 +397,16 @@ fn write_trial(
         write(
             &fdir.join("F.txt"),
             format!("{}\n{}\n{}\n", result.start, result.end, result.best).as_bytes(),
+        )?;
+        let record = serde_json::json!({
+            "model": config.sensor_model.name(),
+            "params": sensor,
+        });
+        write(
+            &fdir.join(SENSOR_FILE),
+            serde_json::to_string_pretty(&record)
+                .unwrap_or_default()
+                .as_bytes(),
         )?;
     }
     write(

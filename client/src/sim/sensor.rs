@@ -20,7 +20,7 @@ use phytac_geometry::grasp::FingerFrame;
 use phytac_image::RgbImage;
 
 /// Sensor constants. Every default is stated with its source.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SensorParams {
     /// Pad width (across the finger), mm. 20 mm: the 4:7 aspect of the
     /// sensor's 400 × 700 image; the size class of GelSight-type pads (TACTO's

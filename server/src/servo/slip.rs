@@ -57,16 +57,17 @@ pub struct SlipConfig {
     /// Frames after a tightening while the gripper follows it (its lag):
     /// not judged; the reference is taken again after them.
     pub refractory_frames: u32,
-    /// Unexplained shift over the lift at which the object is sliding out:
-    /// ABORT, mm.
+    /// Unexplained shift since the last tightening at which the object is
+    /// sliding out: ABORT, mm (before any tightening: tighten).
     pub abort_slide_mm: f64,
     /// Force added per tightening, as a fraction of the estimated force.
     pub tighten_ratio: f64,
     /// Tightenings per lift.
     pub max_tightenings: u32,
-    /// Force added at the lift's first frame, before any slip, as a
-    /// fraction of the estimated force (0: none): the anticipatory rise of
-    /// grip force with the coming load. 0.1 by default: it trades a
+    /// Force added before any slip, at the first PRELOAD frame (else at
+    /// the lift's first frame), as a fraction of the estimated force (0:
+    /// none): the anticipatory rise of grip force ahead of the coming
+    /// load. 0.1 by default: it trades a
     /// little FOSG for much StG on the shipped goal model's grasps, whose
     /// force at HOLD spreads both ways around F_slip
     /// (docs/grasp_experiment.md has the measured trade).
@@ -532,6 +533,8 @@ pub struct LiftWatch {
     tightenings: u32,
     /// Frames left before the reference is taken again after a tightening.
     settling: u32,
+    /// Shift beyond the load's elastic prediction summed since the lift's
+    /// start or the last tightening, mm.
     unexplained_total: f64,
     /// (opening mm, force N) of the last closing frames in contact.
     closing: VecDeque<(f64, f64)>,
@@ -543,6 +546,9 @@ pub struct LiftWatch {
     /// The largest load of this lift so far, m/s² (g + a).
     #[serde(default)]
     peak_load: f64,
+    /// A PRELOAD frame was served: the lift's margin is raised before it.
+    #[serde(default)]
+    preloaded: bool,
 }
 
 impl PartialEq for LiftWatch {
@@ -559,6 +565,7 @@ impl PartialEq for LiftWatch {
             && self.closing == other.closing
             && self.commanded_mm == other.commanded_mm
             && self.peak_load == other.peak_load
+            && self.preloaded == other.preloaded
     }
 }
 
@@ -609,6 +616,22 @@ impl LiftWatch {
             }
             self.closing.push_back((feedback_mm, force_n));
         }
+    }
+
+    /// Whether a preload frame was served.
+    pub fn preloaded(&self) -> bool {
+        self.preloaded
+    }
+
+    /// Records a preload frame (held, about to lift): it is the lift's
+    /// reference should the lift begin next and, in contact, a point of
+    /// the force-per-closure slope; the frames while the fingers follow
+    /// the preload's raise count down its settling, so that a lift begun
+    /// after they settled is judged from its first frame.
+    pub fn preload_frame(&mut self, image: &RgbImage, feedback_mm: f64, force_n: f64) {
+        self.closing_frame(image, feedback_mm, force_n, true);
+        self.preloaded = true;
+        self.settling = self.settling.saturating_sub(1);
     }
 
     /// Records the Δu answered to a frame (closing or lift) whose opening
@@ -697,6 +720,9 @@ impl LiftWatch {
         // `refractory_frames` frames skipped, the next one the new
         // reference.
         self.settling = config.refractory_frames + 1;
+        // What the slide does from here tells whether the tightening
+        // stopped it.
+        self.unexplained_total = 0.0;
     }
 
     /// One lift frame at arm acceleration `accel` m/s²: the reading and
@@ -803,14 +829,23 @@ impl LiftWatch {
             compliance_ratio: ratio,
             tightenings: self.tightenings,
         };
-        if self.unexplained_total > config.abort_slide_mm {
+        // A slide is ABORT only once a tightening has failed to stop it:
+        // before any, a large apparent slide (a turning imprint the
+        // translation fit reads as one) is answered as a slip.
+        let slid = self.unexplained_total > config.abort_slide_mm;
+        if slid && self.tightenings > 0 {
             let why = format!(
-                "gross slip: the imprint slid {:.1} mm beyond the load's elastic shift after {} tightenings",
+                "gross slip: the imprint slid {:.1} mm beyond the load's elastic shift since tightening {}",
                 self.unexplained_total, self.tightenings
             );
             return (reading, SlipVerdict::Lost(why));
         }
-        let seen = if unexplained > config.drift_mm {
+        let seen = if slid {
+            Some(format!(
+                "gross slip: the imprint slid {:.1} mm beyond the load's elastic shift",
+                self.unexplained_total
+            ))
+        } else if unexplained > config.drift_mm {
             Some(format!(
                 "slip: the imprint moved {unexplained:.2} mm more than the load explains"
             ))
@@ -936,6 +971,54 @@ mod tests {
             .position(|(_, v)| matches!(v, SlipVerdict::Tighten(_)))
             .expect("the slide is seen");
         assert_eq!(first, 3, "{seen:?}");
+    }
+
+    #[test]
+    fn a_large_slide_is_tightened_before_it_is_given_up() {
+        // One frame's jump of 6 px (3.75 mm, past abort_slide_mm) after
+        // two elastic frames, then either stuck again or sliding on at
+        // 3 px a frame.
+        let config = SlipConfig::default();
+        let mm_per_px = 20.0 / 32.0;
+        assert!(6.0 * mm_per_px > config.abort_slide_mm);
+        let accels = [2.0; 24];
+        let elastic = |k: usize| 0.1 * (G + accels[k]);
+        let stuck: Vec<f64> = (0..24)
+            .map(|k| elastic(k) + if k >= 2 { 6.0 } else { 0.0 })
+            .collect();
+        let seen = watch_over(&stuck, &accels);
+        assert!(
+            matches!(&seen[2].1, SlipVerdict::Tighten(why) if why.contains("slip")),
+            "the jump is a slip to tighten: {:?}",
+            seen[2]
+        );
+        assert!(
+            seen.iter().skip(3).all(|(_, v)| *v == SlipVerdict::Holds),
+            "stopped by the tightening: {seen:?}"
+        );
+        let sliding: Vec<f64> = (0..24)
+            .map(|k| {
+                elastic(k)
+                    + if k >= 2 {
+                        6.0 + 3.0 * (k - 2) as f64
+                    } else {
+                        0.0
+                    }
+            })
+            .collect();
+        let seen = watch_over(&sliding, &accels);
+        let lost = seen
+            .iter()
+            .position(|(_, v)| matches!(v, SlipVerdict::Lost(_)))
+            .expect("a slide that goes on is given up");
+        let tightened = seen[..lost]
+            .iter()
+            .filter(|(_, v)| matches!(v, SlipVerdict::Tighten(_)))
+            .count();
+        assert!(matches!(seen[2].1, SlipVerdict::Tighten(_)), "{seen:?}");
+        // Given up only after more tightenings did not stop it (or the
+        // imprint left the frame).
+        assert!(tightened >= 2, "{seen:?}");
     }
 
     /// Cattaneo–Mindlin for a Winkler sphere (docs/method.md): the

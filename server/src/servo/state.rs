@@ -12,13 +12,26 @@ use super::slip::{LiftPolicy, LiftWatch, SlipConfig, SlipReading, SlipVerdict};
 use super::SessionOptions;
 
 /// Where the grasp is, as the robot reports it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default)]
 pub enum GraspPhase {
     /// Closing toward the goal, or holding before the lift.
     #[default]
     Closing,
+    /// Held, about to lift: the arm is still, the object on its support.
+    Preload,
     /// The arm is lifting the object.
     Lifting,
+}
+
+impl GraspPhase {
+    /// The wire's name of the phase.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Closing => "CLOSING",
+            Self::Preload => "PRELOAD",
+            Self::Lifting => "LIFTING",
+        }
+    }
 }
 
 /// Largest |arm acceleration| a frame may report, m/s².
@@ -64,12 +77,18 @@ pub enum FrameError {
     /// The commanded opening is NaN or infinite.
     #[error("frame.command_mm: {0} is not finite")]
     Command(f64),
-    /// A lift frame before the servo ever reached HOLD.
-    #[error("frame.phase: LIFTING before the servo reached HOLD (lift once it answers HOLD)")]
-    LiftBeforeHold,
-    /// The phase went back from lifting to closing.
-    #[error("frame.phase: CLOSING after LIFTING (a session's lift does not go back; open a new session to grasp again)")]
-    PhaseBack,
+    /// A preload or lift frame before the servo ever reached HOLD.
+    #[error("frame.phase: {} before the servo reached HOLD (preload and lift once it answers HOLD)", .0.name())]
+    BeforeHold(GraspPhase),
+    /// The phase went back (CLOSING after PRELOAD or LIFTING, PRELOAD
+    /// after LIFTING).
+    #[error("frame.phase: {} after {} (a session's phases do not go back; open a new session to grasp again)", .phase.name(), .after.name())]
+    PhaseBack {
+        /// The frame's phase.
+        phase: GraspPhase,
+        /// The phase the session has reached.
+        after: GraspPhase,
+    },
     /// The latent has the wrong size (a bug, not a caller error).
     #[error("latent of size {got}, the control encoder gives {want}")]
     Latent {
@@ -169,6 +188,17 @@ impl ServoState {
         &self.controller
     }
 
+    /// The latest phase a frame of this session reported.
+    pub fn reached_phase(&self) -> GraspPhase {
+        if self.lift.lifting() {
+            GraspPhase::Lifting
+        } else if self.lift.preloaded() {
+            GraspPhase::Preload
+        } else {
+            GraspPhase::Closing
+        }
+    }
+
     /// Serves one frame. A refused frame changes no state.
     pub fn frame(
         &mut self,
@@ -195,12 +225,15 @@ impl ServoState {
         if let Some(c) = input.command_mm.filter(|c| !c.is_finite()) {
             return Err(FrameError::Command(c));
         }
-        match input.phase {
-            GraspPhase::Lifting if !self.lift.lifting() && !self.controller.has_held() => {
-                return Err(FrameError::LiftBeforeHold)
-            }
-            GraspPhase::Closing if self.lift.lifting() => return Err(FrameError::PhaseBack),
-            _ => {}
+        let reached = self.reached_phase();
+        if input.phase < reached {
+            return Err(FrameError::PhaseBack {
+                phase: input.phase,
+                after: reached,
+            });
+        }
+        if input.phase > GraspPhase::Closing && !self.controller.has_held() {
+            return Err(FrameError::BeforeHold(input.phase));
         }
         let m = model.config.latent_dim;
         if z.len() != m || self.goal.len() != m {
@@ -223,6 +256,7 @@ impl ServoState {
                     .closing_frame(input.image, feedback_mm, force_n, in_contact);
                 (command, None)
             }
+            GraspPhase::Preload => (self.preload_frame(&input, e.norm(), force_n), None),
             GraspPhase::Lifting => self.lift_frame(&input, e.norm(), force_n),
         };
         self.lift.answered(feedback_mm, command.delta_u_mm);
@@ -232,6 +266,34 @@ impl ServoState {
             error_vector: e.as_slice().to_vec(),
             slip,
         })
+    }
+
+    /// A preload frame: the first one of a slip-aware session raises the
+    /// grip by the lift margin, the rest keep the opening while the
+    /// fingers follow; each is the lift's reference should it begin next.
+    fn preload_frame(&mut self, input: &FrameInput<'_>, error: f64, force_n: f64) -> Command {
+        let limit = self.lift_force_limit_n;
+        let margin = self.slip.lift_margin;
+        let raise =
+            (self.lift_policy == LiftPolicy::SlipAware && margin > 0.0 && !self.lift.preloaded())
+                .then(|| {
+                    (
+                        self.tighten_step_mm(force_n, input.feedback_mm, margin),
+                        format!(
+                            "anticipatory: grip raised {:.0} % before the lift",
+                            100.0 * margin
+                        ),
+                    )
+                });
+        self.lift
+            .preload_frame(input.image, input.feedback_mm, force_n);
+        let command =
+            self.controller
+                .lift_step(input.feedback_mm, force_n, error, raise, None, limit);
+        if matches!(command.mode, Mode::Tighten(_)) {
+            self.lift.anticipated(&self.slip);
+        }
+        command
     }
 
     /// A lift frame: keep the opening, or tighten on slip (slip-aware).
@@ -250,7 +312,7 @@ impl ServoState {
                     .lift_step(input.feedback_mm, force_n, error, None, None, limit);
             return (command, None);
         }
-        let first = !self.lift.lifting();
+        let first = !self.lift.lifting() && !self.lift.preloaded();
         let (reading, verdict) = self
             .lift
             .lift_frame(input.image, input.accel_mps2, &self.slip);

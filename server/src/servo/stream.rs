@@ -375,11 +375,12 @@ async fn serve_frame(
     );
     let phase = match pb::GraspPhase::try_from(frame.phase) {
         Ok(pb::GraspPhase::Unspecified | pb::GraspPhase::Closing) => GraspPhase::Closing,
+        Ok(pb::GraspPhase::Preload) => GraspPhase::Preload,
         Ok(pb::GraspPhase::Lifting) => GraspPhase::Lifting,
         Err(_) => {
             attached.servo = Some(state);
             return Err(Status::invalid_argument(format!(
-                "frame.phase: unknown value {} (CLOSING 1, LIFTING 2)",
+                "frame.phase: unknown value {} (CLOSING 1, LIFTING 2, PRELOAD 3)",
                 frame.phase
             )));
         }

@@ -31,7 +31,9 @@ pub struct BarChart {
     pub groups: Vec<BarGroup>,
 }
 
-const COLOURS: [[u8; 3]; 8] = [
+/// Matplotlib's ten "tab10" colours, in an order that sets the first
+/// methods apart; a chart of more series repeats them.
+const COLOURS: [[u8; 3]; 10] = [
     [31, 119, 180],
     [214, 39, 40],
     [44, 160, 44],
@@ -40,6 +42,8 @@ const COLOURS: [[u8; 3]; 8] = [
     [140, 86, 75],
     [227, 119, 194],
     [23, 190, 207],
+    [127, 127, 127],
+    [188, 189, 34],
 ];
 
 /// Glyph scale: 8 × 8 font cells drawn at 16 × 16 px.

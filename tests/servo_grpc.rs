@@ -772,15 +772,17 @@ async fn hold(s: &mut Stream, last: u64) -> anyhow::Result<u64> {
     }
 }
 
+/// Asserts that `r` is INVALID_ARGUMENT with `needle` in its message.
+fn expect(r: Result<pb::ServoCommand, tonic::Status>, needle: &str) {
+    let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
+    assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
+    assert!(e.message().contains(needle), "{needle}: {}", e.message());
+}
+
 #[tokio::test]
 async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow::Result<()> {
     use pb::GraspPhase::{Closing, Lifting};
     let (server, mut client) = server_and_client().await?;
-    let expect = |r: Result<pb::ServoCommand, tonic::Status>, needle: &str| {
-        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
-        assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
-        assert!(e.message().contains(needle), "{needle}: {}", e.message());
-    };
     // No anticipatory margin: the detector alone.
     let mut s = open(
         &mut client,
@@ -930,11 +932,6 @@ async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() 
 {
     use pb::GraspPhase::{Closing, Lifting, Preload};
     let (server, mut client) = server_and_client().await?;
-    let expect = |r: Result<pb::ServoCommand, tonic::Status>, needle: &str| {
-        let e = r.err().unwrap_or_else(|| tonic::Status::ok("accepted"));
-        assert_eq!(e.code(), Code::InvalidArgument, "{needle}: {}", e.message());
-        assert!(e.message().contains(needle), "{needle}: {}", e.message());
-    };
     let mut s = open(
         &mut client,
         start_lift_session(pb::LiftPolicy::SlipAware, None),

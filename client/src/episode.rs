@@ -401,20 +401,9 @@ impl<'a> Rig<'a> {
             for _ in 0..preload_frames {
                 let (image, force) = self.tick();
                 run.max_force_n = run.max_force_n.max(force);
-                **step += 1;
-                let answer = exchange(
-                    stream,
-                    pb::TactileFrame {
-                        step: **step,
-                        image: raw(&image),
-                        feedback_mm: self.gripper.feedback,
-                        phase: pb::GraspPhase::Preload as i32,
-                        accel_mps2: 0.0,
-                        budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
-                        command_mm: Some(self.gripper.command),
-                    },
-                )
-                .await?;
+                let answer = self
+                    .exchange(stream, step, &image, pb::GraspPhase::Preload, 0.0)
+                    .await?;
                 self.apply(&answer, &mut run, 0);
                 run.preload.push(answer);
                 run.last_image = Some(image);
@@ -438,20 +427,9 @@ impl<'a> Rig<'a> {
             );
             let mut mode = None;
             if let Some((stream, step)) = stream.as_mut() {
-                **step += 1;
-                let answer = exchange(
-                    stream,
-                    pb::TactileFrame {
-                        step: **step,
-                        image: raw(&image),
-                        feedback_mm: self.gripper.feedback,
-                        phase: pb::GraspPhase::Lifting as i32,
-                        accel_mps2: a,
-                        budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
-                        command_mm: Some(self.gripper.command),
-                    },
-                )
-                .await?;
+                let answer = self
+                    .exchange(stream, step, &image, pb::GraspPhase::Lifting, a)
+                    .await?;
                 self.apply(&answer, &mut run, k as u32 + 1);
                 mode = Some(answer);
             }
@@ -463,6 +441,37 @@ impl<'a> Rig<'a> {
         }
         run.state = physics;
         Ok(run)
+    }
+
+    /// Sends `image` as the next frame (`step` advanced) in `phase` at arm
+    /// acceleration `accel`, with the gripper's feedback and command, and
+    /// reads the server's answer.
+    async fn exchange(
+        &self,
+        stream: &mut ServoStream,
+        step: &mut u64,
+        image: &RgbImage,
+        phase: pb::GraspPhase,
+        accel: f64,
+    ) -> anyhow::Result<LiftAnswer> {
+        *step += 1;
+        let cmd = stream
+            .frame(pb::TactileFrame {
+                step: *step,
+                image: raw(image),
+                feedback_mm: self.gripper.feedback,
+                phase: phase as i32,
+                accel_mps2: accel,
+                budget_ms: Some(SIMULATED_FRAME_BUDGET_MS),
+                command_mm: Some(self.gripper.command),
+            })
+            .await?;
+        Ok(LiftAnswer {
+            mode: pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified),
+            delta_u_mm: cmd.delta_u_mm,
+            reason: cmd.reason,
+            slip: cmd.slip,
+        })
     }
 
     /// Applies a preload or lift answer as the robot would: a TIGHTEN (or
@@ -480,17 +489,6 @@ impl<'a> Rig<'a> {
             _ => self.gripper.command += answer.delta_u_mm,
         }
     }
-}
-
-/// Sends one preload or lift frame and reads the server's answer.
-async fn exchange(stream: &mut ServoStream, frame: pb::TactileFrame) -> anyhow::Result<LiftAnswer> {
-    let cmd = stream.frame(frame).await?;
-    Ok(LiftAnswer {
-        mode: pb::ServoMode::try_from(cmd.mode).unwrap_or(pb::ServoMode::Unspecified),
-        delta_u_mm: cmd.delta_u_mm,
-        reason: cmd.reason,
-        slip: cmd.slip,
-    })
 }
 
 /// What a lift left.

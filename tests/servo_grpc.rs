@@ -921,6 +921,14 @@ async fn the_lift_is_checked_frame_by_frame_and_a_slip_is_tightened() -> anyhow:
     server.shutdown().await
 }
 
+/// Closes session `id`.
+async fn close(client: &mut PhytacClient<Channel>, id: String) -> anyhow::Result<()> {
+    client
+        .close_session(pb::CloseSessionRequest { session_id: id })
+        .await?;
+    Ok(())
+}
+
 /// PRELOAD, the phase between HOLD and the lift: its first frame raises
 /// the grip by the lift margin (TIGHTEN, "anticipatory"), the next hold
 /// while the fingers follow, and the lift after it is watched from its
@@ -1001,9 +1009,7 @@ async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() 
     s = open(&mut client, start_session(&id)).await?;
     assert_eq!(s.send(lift_frame(step, up, 2.0, Lifting)).await?.step, step);
     drop(s);
-    client
-        .close_session(pb::CloseSessionRequest { session_id: id })
-        .await?;
+    close(&mut client, id).await?;
 
     let mut s = open(&mut client, start_lift_session(pb::LiftPolicy::Blind, None)).await?;
     let step = hold(&mut s, 0).await?;
@@ -1016,9 +1022,7 @@ async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() 
     assert_eq!(c.delta_u_mm, 0.0);
     let id = c.session_id;
     drop(s);
-    client
-        .close_session(pb::CloseSessionRequest { session_id: id })
-        .await?;
+    close(&mut client, id).await?;
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

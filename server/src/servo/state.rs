@@ -276,15 +276,7 @@ impl ServoState {
         let margin = self.slip.lift_margin;
         let raise =
             (self.lift_policy == LiftPolicy::SlipAware && margin > 0.0 && !self.lift.preloaded())
-                .then(|| {
-                    (
-                        self.tighten_step_mm(force_n, input.feedback_mm, margin),
-                        format!(
-                            "anticipatory: grip raised {:.0} % before the lift",
-                            100.0 * margin
-                        ),
-                    )
-                });
+                .then(|| self.anticipatory_raise(force_n, input.feedback_mm, "before"));
         self.lift
             .preload_frame(input.image, input.feedback_mm, force_n);
         let command =
@@ -319,13 +311,7 @@ impl ServoState {
         let margin = self.slip.lift_margin;
         let (tighten, lost, anticipated) = match verdict {
             SlipVerdict::Holds if first && margin > 0.0 => (
-                Some((
-                    self.tighten_step_mm(force_n, input.feedback_mm, margin),
-                    format!(
-                        "anticipatory: grip raised {:.0} % for the lift",
-                        100.0 * margin
-                    ),
-                )),
+                Some(self.anticipatory_raise(force_n, input.feedback_mm, "for")),
                 None,
                 true,
             ),
@@ -351,6 +337,19 @@ impl ServoState {
             }
         }
         (command, Some(reading))
+    }
+
+    /// The lift margin's raise of the grip before any slip: its closing
+    /// step and its reason ("… raised 10 % `when` the lift").
+    fn anticipatory_raise(&self, force_n: f64, feedback_mm: f64, when: &str) -> (f64, String) {
+        let margin = self.slip.lift_margin;
+        (
+            self.tighten_step_mm(force_n, feedback_mm, margin),
+            format!(
+                "anticipatory: grip raised {:.0} % {when} the lift",
+                100.0 * margin
+            ),
+        )
     }
 
     /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`]).

@@ -505,6 +505,13 @@ async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() ->
         ),
         (
             pb::ServoOptions {
+                lift_margin_kept: Some(f64::NAN),
+                ..Default::default()
+            },
+            "start.options.lift_margin_kept",
+        ),
+        (
+            pb::ServoOptions {
                 tighten_ratio: Some(0.0),
                 ..Default::default()
             },
@@ -1023,6 +1030,79 @@ async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() 
     let id = c.session_id;
     drop(s);
     close(&mut client, id).await?;
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+/// Grip–load coupling: the preload's raise is held through the lift's
+/// acceleration and returned (RELAX, an opening step) at its first frame
+/// of constant speed, once; a lift with a slip tightening keeps it. With a
+/// peak of 2.5 m/s² the load falls to g / (g + 2.5) = 0.797 of its peak,
+/// below 1 / 1.25, so the whole 25 % raise comes back: RELAX opens by as
+/// much as the raise closed.
+#[tokio::test]
+async fn the_raise_is_returned_when_the_acceleration_ends_unless_it_slipped() -> anyhow::Result<()>
+{
+    use pb::GraspPhase::{Lifting, Preload};
+    let (server, mut client) = server_and_client().await?;
+    let accels = [0.5, 1.5, 2.5, 2.5, 1.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    for slides in [false, true] {
+        let mut s = open(
+            &mut client,
+            start_lift_session(pb::LiftPolicy::SlipAware, None),
+        )
+        .await?;
+        let mut step = hold(&mut s, 0).await?;
+        let mut raise = 0.0;
+        for k in 0..4 {
+            step += 1;
+            let c = s.send(lift_frame(step, 0.0, 0.0, Preload)).await?;
+            if k == 0 {
+                assert_eq!(c.mode(), pb::ServoMode::Tighten, "{c:?}");
+                raise = c.delta_u_mm;
+            }
+        }
+        assert!(raise < 0.0, "a closing raise: {raise}");
+        let mut answers = Vec::new();
+        for (k, &a) in accels.iter().enumerate() {
+            // Elastic (0.2 px per m/s² of g + a); sliding 3 px at frame 3.
+            let up = 0.2 * (9.81 + a) + if slides && k >= 3 { 3.0 } else { 0.0 };
+            step += 1;
+            answers.push(s.send(lift_frame(step, up, a, Lifting)).await?);
+        }
+        let relaxed: Vec<(usize, &pb::ServoCommand)> = answers
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.mode() == pb::ServoMode::Relax)
+            .collect();
+        if slides {
+            assert!(
+                answers.iter().any(|c| c.mode() == pb::ServoMode::Tighten),
+                "{answers:?}"
+            );
+            assert!(
+                relaxed.is_empty(),
+                "a slipped lift keeps its grip: {answers:?}"
+            );
+        } else {
+            assert_eq!(relaxed.len(), 1, "{answers:?}");
+            let (k, c) = relaxed[0];
+            assert_eq!(k, 6, "the first frame of constant speed: {answers:?}");
+            assert!(
+                (c.delta_u_mm + raise).abs() < 1e-9,
+                "{} vs {raise}",
+                c.delta_u_mm
+            );
+            assert!(c.reason.starts_with("grip-load coupling"), "{}", c.reason);
+            assert!(
+                answers.iter().all(|c| c.mode() != pb::ServoMode::Tighten),
+                "{answers:?}"
+            );
+        }
+        let id = answers[0].session_id.clone();
+        drop(s);
+        close(&mut client, id).await?;
+    }
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

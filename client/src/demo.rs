@@ -24,6 +24,7 @@ fn mode_name(m: pb::ServoMode) -> &'static str {
         pb::ServoMode::Abort => "ABORT",
         pb::ServoMode::Tighten => "TIGHTEN",
         pb::ServoMode::Skipped => "SKIPPED",
+        pb::ServoMode::Relax => "RELAX",
         pb::ServoMode::Unspecified => "?",
     }
 }
@@ -146,6 +147,16 @@ pub async fn demo(
         }
         if !tightened {
             println!("no tightening in the lift");
+        }
+        for (k, (_, answer)) in r.lift.iter().enumerate() {
+            if let Some(a) = answer.as_ref().filter(|a| a.mode == pb::ServoMode::Relax) {
+                println!(
+                    "relaxed at lift frame {} by {:.3} mm: {}",
+                    k + 1,
+                    a.delta_u_mm,
+                    a.reason
+                );
+            }
         }
     }
     println!(

@@ -45,12 +45,14 @@ pub struct LiftPlan {
 
 impl Default for LiftPlan {
     fn default() -> Self {
-        // 0.4 s in all: 100 ms up, 100 ms at the peak, 100 ms down,
-        // 100 ms at speed.
+        // 0.6 s in all: 100 ms up, 100 ms at the peak, 100 ms down,
+        // 300 ms at speed (long enough for a grip relaxed as the
+        // acceleration ends to show whether it still holds: the gripper
+        // follows in about 60 ms, a slip runs out in about 100).
         Self {
             ramp: 4,
             hold: 4,
-            coast: 4,
+            coast: 12,
         }
     }
 }
@@ -103,6 +105,9 @@ pub struct EpisodeConfig {
     pub lift_physics: LiftParams,
     /// ServoOptions.lift_margin asked of the server (`None`: its default).
     pub lift_margin: Option<f64>,
+    /// ServoOptions.lift_margin_kept asked of the server (`None`: its
+    /// default).
+    pub lift_margin_kept: Option<f64>,
     /// ServoOptions.tighten_ratio asked of the server (`None`: its
     /// default).
     pub tighten_ratio: Option<f64>,
@@ -144,6 +149,7 @@ impl Default for EpisodeConfig {
             lift_policy: pb::LiftPolicy::SlipAware,
             lift_physics: LiftParams::default(),
             lift_margin: None,
+            lift_margin_kept: None,
             tighten_ratio: None,
             rank_delta: None,
             ddim_steps: None,
@@ -164,6 +170,7 @@ impl EpisodeConfig {
         pb::ServoOptions {
             lift_policy: self.lift_policy as i32,
             lift_margin: self.lift_margin,
+            lift_margin_kept: self.lift_margin_kept,
             tighten_ratio: self.tighten_ratio,
             pad: Some(pb::PadGeometry {
                 width_mm: self.sensor.pad_width,

@@ -77,8 +77,9 @@ pub struct ExperimentConfig {
     pub squeeze_mm: f64,
     /// Also run (c) and (d) with δ = 1 (the planner's order).
     pub delta_ablation: bool,
-    /// Also run (d) without the lift's anticipatory margin, and with it
-    /// raised at the lift's first frame instead of in a preload.
+    /// Also run (d) without the lift's anticipatory margin, with it raised
+    /// at the lift's first frame instead of in a preload, with it kept
+    /// after the acceleration, and with stop 41's 10 % kept.
     pub margin_ablation: bool,
 }
 
@@ -187,6 +188,26 @@ pub async fn run_experiment(
             None,
             EpisodeConfig {
                 preload_frames: 0,
+                ..cfg.episode.clone()
+            },
+        ));
+        plan.push((
+            format!(
+                "{}, raise kept after the acceleration",
+                Method::PhyTac.label()
+            ),
+            None,
+            EpisodeConfig {
+                lift_margin_kept: Some(1.0),
+                ..cfg.episode.clone()
+            },
+        ));
+        plan.push((
+            format!("{}, 10 % raise kept (stop 41's)", Method::PhyTac.label()),
+            None,
+            EpisodeConfig {
+                lift_margin: Some(0.1),
+                lift_margin_kept: Some(1.0),
                 ..cfg.episode.clone()
             },
         ));
@@ -349,7 +370,7 @@ fn write_report(
         .chain(std::iter::once("all"))
         .collect();
     let mut md = format!(
-        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with a preload (the arm still, the server raises the grip by its lift margin, 10 %) and the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one. Tightenings count the preload's raise.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
+        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with a preload (the arm still, the server raises the grip by its lift margin, 25 %, held while the arm accelerates and returned after it as far as the load has fallen) and the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one. Tightenings count the preload's raise.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
         cfg.attempts,
         cfg.seed,
         match (cfg.margin_ablation, cfg.delta_ablation) {

@@ -106,8 +106,9 @@ enum Command {
         /// Also run (c) and (d) with δ = 1 (the planner's order).
         #[arg(long)]
         delta_ablation: bool,
-        /// Also run (d) without the lift's anticipatory margin, and with
-        /// it raised at the lift's first frame instead of in a preload.
+        /// Also run (d) without the lift's anticipatory margin, with it
+        /// raised at the lift's first frame instead of in a preload, with
+        /// it kept after the acceleration, and with stop 41's 10 % kept.
         #[arg(long)]
         margin_ablation: bool,
         #[command(flatten)]
@@ -336,6 +337,11 @@ struct EpisodeArgs {
     /// first PRELOAD frame), as a fraction (default: the server's).
     #[arg(long)]
     lift_margin: Option<f64>,
+    /// ServoOptions.lift_margin_kept: share of that raise kept once the
+    /// arm's acceleration is over (1: never relaxed; default: the
+    /// server's).
+    #[arg(long)]
+    lift_margin_kept: Option<f64>,
     /// ServoOptions.tighten_ratio: grip force added by one slip
     /// tightening, as a fraction (default: the server's).
     #[arg(long)]
@@ -344,6 +350,10 @@ struct EpisodeArgs {
     /// straight from HOLD; the raise then comes at the lift's first frame).
     #[arg(long, default_value_t = 6)]
     preload_frames: u32,
+    /// Frames the lift coasts at constant speed after its acceleration
+    /// (default: the lift plan's).
+    #[arg(long)]
+    coast_frames: Option<u32>,
     /// The sensor the servo's finger renders with: `original` (Lambert)
     /// or `calibrated` (the fit to the real sample, the left pad's optics;
     /// `calibrated-fixed` is the same here: episodes do not randomise).
@@ -390,8 +400,13 @@ impl EpisodeArgs {
             pass_lever_arm: !self.no_lever_arm,
             goal,
             lift_margin: self.lift_margin,
+            lift_margin_kept: self.lift_margin_kept,
             tighten_ratio: self.tighten_ratio,
             preload_frames: self.preload_frames,
+            lift: phytac_client::episode::LiftPlan {
+                coast: self.coast_frames.unwrap_or(d.lift.coast),
+                ..d.lift
+            },
             lift_policy: match self.lift {
                 LiftArg::SlipAware => phytac_proto::v1::LiftPolicy::SlipAware,
                 LiftArg::Blind => phytac_proto::v1::LiftPolicy::Blind,

@@ -21,6 +21,9 @@ pub enum Mode {
     Abort(String),
     /// Lifting, slip seen: close by a bounded step, for this reason.
     Tighten(String),
+    /// Lifting, the arm's acceleration over with no slip seen: open by the
+    /// anticipatory raise's step, for this reason.
+    Relax(String),
 }
 
 /// Bounds and hold logic.
@@ -250,6 +253,18 @@ impl Controller {
         }
         self.mode = Mode::Tighten(reason);
         self.answer(du, error)
+    }
+
+    /// A lift frame that returns the anticipatory raise: opens by
+    /// `step_mm` (> 0), for `reason`. An ABORT stays ABORT. O(1).
+    pub fn lift_relax(&mut self, step_mm: f64, reason: String, error: f64) -> Command {
+        self.frames += 1;
+        self.prev = None;
+        if let Mode::Abort(_) = self.mode {
+            return self.answer(0.0, error);
+        }
+        self.mode = Mode::Relax(reason);
+        self.answer(step_mm.abs(), error)
     }
 
     /// One frame: the normalised latent error `e`, the gripper's opening

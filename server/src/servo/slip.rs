@@ -67,11 +67,19 @@ pub struct SlipConfig {
     /// Force added before any slip, at the first PRELOAD frame (else at
     /// the lift's first frame), as a fraction of the estimated force (0:
     /// none): the anticipatory rise of grip force ahead of the coming
-    /// load. 0.1 by default: it trades a
-    /// little FOSG for much StG on the shipped goal model's grasps, whose
-    /// force at HOLD spreads both ways around F_slip
-    /// (docs/grasp_experiment.md has the measured trade).
+    /// load. 0.25 by default, held through the lift's acceleration and
+    /// returned after it ([`Self::lift_margin_kept`]): the shipped goal
+    /// model's grasps spread both ways around F_slip at HOLD, and the
+    /// raise covers the low ones while the load peaks without leaving the
+    /// high ones over-squeezed once it has passed (docs/grasp_experiment.md
+    /// has the measured trade).
     pub lift_margin: f64,
+    /// Share of the anticipatory raise kept once the arm's acceleration is
+    /// over with no slip seen (1: never relaxed). 0 by default: the grip
+    /// follows the load back down to the goal's force, which the goal
+    /// sized for the lift's peak load.
+    #[serde(default)]
+    pub lift_margin_kept: f64,
     /// Pad width and height, mm: the frame's scale.
     pub pad_mm: (f64, f64),
 }
@@ -87,7 +95,8 @@ impl Default for SlipConfig {
             abort_slide_mm: 3.0,
             tighten_ratio: 0.15,
             max_tightenings: 4,
-            lift_margin: 0.1,
+            lift_margin: 0.25,
+            lift_margin_kept: 0.0,
             pad_mm: (20.0, 35.0),
         }
     }
@@ -549,6 +558,12 @@ pub struct LiftWatch {
     /// A PRELOAD frame was served: the lift's margin is raised before it.
     #[serde(default)]
     preloaded: bool,
+    /// The anticipatory raise's closing step, mm (0: none answered).
+    #[serde(default)]
+    raised_mm: f64,
+    /// The raise has been returned (SERVO_MODE_RELAX answered).
+    #[serde(default)]
+    relaxed: bool,
 }
 
 impl PartialEq for LiftWatch {
@@ -566,6 +581,8 @@ impl PartialEq for LiftWatch {
             && self.commanded_mm == other.commanded_mm
             && self.peak_load == other.peak_load
             && self.preloaded == other.preloaded
+            && self.raised_mm == other.raised_mm
+            && self.relaxed == other.relaxed
     }
 }
 
@@ -579,6 +596,14 @@ const CLEAR_TWIST_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 /// The most lead a gripper's compliance is taken to hold, mm: past it the
 /// command the session integrated no longer describes the robot's.
 const MAX_LEAD_MM: f64 = 10.0;
+
+/// Arm acceleration at or below which the lift's acceleration is over,
+/// m/s² (a robot at constant speed reports 0).
+const COASTING_MPS2: f64 = 0.05;
+
+/// Least peak acceleration of a lift whose end releases the raise, m/s²:
+/// a lift that reports no acceleration keeps it.
+const ACCELERATED_MPS2: f64 = 0.2;
 
 /// Closing frames kept for the force-per-closure slope.
 const SLOPE_FRAMES: usize = 8;
@@ -705,10 +730,49 @@ impl LiftWatch {
         self.tightenings
     }
 
-    /// Records that the lift's anticipatory tightening was answered: the
-    /// gripper follows it as it would a tightening, which it does not
-    /// count.
-    pub fn anticipated(&mut self, config: &SlipConfig) {
+    /// Records that the lift's anticipatory tightening was answered, a
+    /// closing step of `step_mm`: the gripper follows it as it would a
+    /// tightening, which it does not count.
+    pub fn anticipated(&mut self, config: &SlipConfig, step_mm: f64) {
+        self.settling = config.refractory_frames + 1;
+        self.raised_mm += step_mm.abs();
+    }
+
+    /// The opening step that returns the anticipatory raise at a lift
+    /// frame of arm acceleration `accel` (after [`Self::lift_frame`] judged
+    /// it holding), mm, when it is due: the arm's acceleration is over
+    /// after a peak, no slip was tightened, the fingers have settled, and
+    /// the raise was not returned yet. Grip force then follows the load
+    /// back down, as a person's does (grip and load force rise and fall
+    /// together), but never below the force that keeps the friction's
+    /// utilisation at what it was at the lift's peak, where it held: the
+    /// raised grip `(1 + m)·F` scaled by the load's fall `(g + a)/(g +
+    /// a_peak)`. So a fast lift returns all of the raise, a slow one part
+    /// of it; `lift_margin_kept` keeps a share of what would be returned.
+    /// The step is that share of the raise's own step (force per mm taken
+    /// as constant over it, as the raise did). Returns the step, mm, and
+    /// the share of the raise it returns; `None` otherwise. O(1).
+    pub fn relax_step_mm(&self, accel: f64, config: &SlipConfig) -> Option<(f64, f64)> {
+        let due = self.lifting
+            && !self.relaxed
+            && self.tightenings == 0
+            && self.settling == 0
+            && self.peak_load >= G + ACCELERATED_MPS2
+            && accel <= COASTING_MPS2;
+        let m = config.lift_margin;
+        if !due || m <= 0.0 {
+            return None;
+        }
+        let fall = 1.0 - (G + accel).max(0.0) / self.peak_load;
+        let share = (1.0 - config.lift_margin_kept) * ((1.0 + m) * fall / m).clamp(0.0, 1.0);
+        let step = share * self.raised_mm;
+        (step > 0.0).then_some((step, share))
+    }
+
+    /// Records that the raise was returned: the frames while the fingers
+    /// follow are not judged, and the reference is taken again after them.
+    pub fn relaxed(&mut self, config: &SlipConfig) {
+        self.relaxed = true;
         self.settling = config.refractory_frames + 1;
     }
 
@@ -1019,6 +1083,71 @@ mod tests {
         // Given up only after more tightenings did not stop it (or the
         // imprint left the frame).
         assert!(tightened >= 2, "{seen:?}");
+    }
+
+    /// The raise's return over a lift of `accels` whose imprint follows the
+    /// load elastically, after an anticipatory raise of 0.3 mm at the
+    /// preload, with a slip tightening answered at frame `slip_at`: the
+    /// frames at which a return was due and its steps.
+    fn relaxing_over(accels: &[f64], slip_at: Option<usize>, kept: f64) -> Vec<(usize, f64)> {
+        let config = SlipConfig {
+            lift_margin: 0.25,
+            lift_margin_kept: kept,
+            ..SlipConfig::default()
+        };
+        let mut watch = LiftWatch::default();
+        let rest = blob(32, 56, 16.0, 28.0, 0.0);
+        watch.preload_frame(&rest, 50.0, 1.0);
+        watch.anticipated(&config, -0.3);
+        for _ in 0..config.refractory_frames + 1 {
+            watch.preload_frame(&rest, 49.7, 1.1);
+        }
+        let mut due = Vec::new();
+        for (k, &a) in accels.iter().enumerate() {
+            let image = blob(32, 56, 16.0, 28.0 - 0.1 * (G + a), 0.0);
+            let (_, verdict) = watch.lift_frame(&image, a, &config);
+            if slip_at == Some(k) {
+                watch.tightened(&config);
+                continue;
+            }
+            if verdict == SlipVerdict::Holds {
+                if let Some((step, _)) = watch.relax_step_mm(a, &config) {
+                    due.push((k, step));
+                    watch.relaxed(&config);
+                }
+            }
+        }
+        due
+    }
+
+    #[test]
+    fn the_raise_is_returned_once_when_the_acceleration_is_over() {
+        // Peak 2.5 m/s²: the load falls to g / (g + 2.5) = 0.797 of its
+        // peak, more than the raise of 25 % (1 / 1.25 = 0.8): all of it
+        // is returned, once, at the first frame of constant speed.
+        let lift = [
+            0.5, 1.0, 2.0, 2.5, 2.5, 1.5, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        let due = relaxing_over(&lift, None, 0.0);
+        assert_eq!(due.len(), 1, "{due:?}");
+        assert_eq!(due[0].0, 8, "{due:?}");
+        assert!((due[0].1 - 0.3).abs() < 1e-12, "{due:?}");
+        // A share kept: the rest returned.
+        let due = relaxing_over(&lift, None, 0.25);
+        assert!((due[0].1 - 0.225).abs() < 1e-12, "{due:?}");
+        // Peak 1 m/s²: the load falls by 1 / 10.81; the grip may fall as
+        // much, 1.25 · (1 / 10.81) = 11.6 % of F, which is 46 % of the
+        // 25 % raise: the utilisation stays what it was at the peak.
+        let slow = [0.5, 1.0, 1.0, 0.5, 0.0, 0.0, 0.0];
+        let due = relaxing_over(&slow, None, 0.0);
+        let share = 1.25 * (1.0 / (G + 1.0)) / 0.25;
+        assert!((due[0].1 - share * 0.3).abs() < 1e-9, "{due:?}, {share}");
+        // All kept: nothing returned.
+        assert!(relaxing_over(&lift, None, 1.0).is_empty());
+        // A slip was tightened: the grip keeps what it has.
+        assert!(relaxing_over(&lift, Some(4), 0.0).is_empty());
+        // A lift that reports no acceleration keeps the raise.
+        assert!(relaxing_over(&[0.0; 12], None, 0.0).is_empty());
     }
 
     /// Cattaneo–Mindlin for a Winkler sphere (docs/method.md): the

@@ -283,7 +283,7 @@ impl ServoState {
             self.controller
                 .lift_step(input.feedback_mm, force_n, error, raise, None, limit);
         if matches!(command.mode, Mode::Tighten(_)) {
-            self.lift.anticipated(&self.slip);
+            self.lift.anticipated(&self.slip, command.delta_u_mm);
         }
         command
     }
@@ -308,6 +308,19 @@ impl ServoState {
         let (reading, verdict) = self
             .lift
             .lift_frame(input.image, input.accel_mps2, &self.slip);
+        if verdict == SlipVerdict::Holds {
+            if let Some((step, share)) = self.lift.relax_step_mm(input.accel_mps2, &self.slip) {
+                let reason = format!(
+                    "grip-load coupling: {:.0} % of the anticipatory raise returned as the arm's acceleration ended with no slip",
+                    100.0 * share
+                );
+                let command = self.controller.lift_relax(step, reason, error);
+                if matches!(command.mode, Mode::Relax(_)) {
+                    self.lift.relaxed(&self.slip);
+                }
+                return (command, Some(reading));
+            }
+        }
         let margin = self.slip.lift_margin;
         let (tighten, lost, anticipated) = match verdict {
             SlipVerdict::Holds if first && margin > 0.0 => (
@@ -331,7 +344,7 @@ impl ServoState {
                 .lift_step(input.feedback_mm, force_n, error, tighten, lost, limit);
         if matches!(command.mode, Mode::Tighten(_)) {
             if anticipated {
-                self.lift.anticipated(&self.slip);
+                self.lift.anticipated(&self.slip, command.delta_u_mm);
             } else {
                 self.lift.tightened(&self.slip);
             }

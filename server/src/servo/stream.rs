@@ -470,6 +470,7 @@ async fn serve_frame(
         Mode::Hold => (pb::ServoMode::Hold, String::new()),
         Mode::Abort(r) => (pb::ServoMode::Abort, r.clone()),
         Mode::Tighten(r) => (pb::ServoMode::Tighten, r.clone()),
+        Mode::Relax(r) => (pb::ServoMode::Relax, r.clone()),
     };
     let tightenings = answer.slip.map(|r| r.tightenings);
     let slip = answer.slip.map(|r| pb::SlipEstimate {

@@ -79,6 +79,15 @@ pub fn session_options(
             )))
         }
     };
+    let lift_margin_kept = match o.lift_margin_kept {
+        None => slip_default.lift_margin_kept,
+        Some(x) if x.is_finite() && (0.0..=1.0).contains(&x) => x,
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.lift_margin_kept: {x} (must be in [0, 1])"
+            )))
+        }
+    };
     let max_tightenings = match o.max_tightenings {
         None => slip_default.max_tightenings,
         Some(n) if n <= 20 => n,
@@ -118,6 +127,7 @@ pub fn session_options(
             tighten_ratio,
             max_tightenings,
             lift_margin,
+            lift_margin_kept,
             pad_mm,
             ..slip_default
         },

@@ -21,8 +21,8 @@ pub enum Mode {
     Abort(String),
     /// Lifting, slip seen: close by a bounded step, for this reason.
     Tighten(String),
-    /// Lifting, the arm's acceleration over with no slip seen: open by the
-    /// anticipatory raise's step, for this reason.
+    /// Lifting, the arm's acceleration over with no slip seen: open by
+    /// (a share of) the anticipatory raise's step, for this reason.
     Relax(String),
 }
 
@@ -212,15 +212,8 @@ impl Controller {
         lost: Option<String>,
         force_limit_n: f64,
     ) -> Command {
-        self.frames += 1;
-        self.prev = None;
-        if let Mode::Abort(_) = self.mode {
-            return self.answer(0.0, error);
-        }
-        let start = self.start_opening_mm.unwrap_or(feedback_mm);
-        if let Some(reason) = self.contact_fault(start, feedback_mm, force_n) {
-            self.mode = Mode::Abort(format!("during the lift: {reason}"));
-            return self.answer(0.0, error);
+        if let Some(ended) = self.lift_frame_ends(feedback_mm, force_n, error) {
+            return ended;
         }
         if let Some(reason) = lost {
             self.mode = Mode::Abort(reason);
@@ -256,15 +249,37 @@ impl Controller {
     }
 
     /// A lift frame that returns the anticipatory raise: opens by
-    /// `step_mm` (> 0), for `reason`. An ABORT stays ABORT. O(1).
-    pub fn lift_relax(&mut self, step_mm: f64, reason: String, error: f64) -> Command {
-        self.frames += 1;
-        self.prev = None;
-        if let Mode::Abort(_) = self.mode {
-            return self.answer(0.0, error);
+    /// `step_mm` (> 0), for `reason`, unless the contact has a fault
+    /// ([`Self::lift_step`]'s checks: then ABORT). An ABORT stays ABORT.
+    /// O(1).
+    pub fn lift_relax(
+        &mut self,
+        feedback_mm: f64,
+        force_n: f64,
+        error: f64,
+        step_mm: f64,
+        reason: String,
+    ) -> Command {
+        if let Some(ended) = self.lift_frame_ends(feedback_mm, force_n, error) {
+            return ended;
         }
         self.mode = Mode::Relax(reason);
         self.answer(step_mm.abs(), error)
+    }
+
+    /// Counts a lift frame; its ABORT answer when the session is ABORT
+    /// already or the contact has a fault (lost, or past its bounds),
+    /// else `None`. O(1).
+    fn lift_frame_ends(&mut self, feedback_mm: f64, force_n: f64, error: f64) -> Option<Command> {
+        self.frames += 1;
+        self.prev = None;
+        if let Mode::Abort(_) = self.mode {
+            return Some(self.answer(0.0, error));
+        }
+        let start = self.start_opening_mm.unwrap_or(feedback_mm);
+        let fault = self.contact_fault(start, feedback_mm, force_n)?;
+        self.mode = Mode::Abort(format!("during the lift: {fault}"));
+        Some(self.answer(0.0, error))
     }
 
     /// One frame: the normalised latent error `e`, the gripper's opening

@@ -314,7 +314,9 @@ impl ServoState {
                     "grip-load coupling: {:.0} % of the anticipatory raise returned as the arm's acceleration ended with no slip",
                     100.0 * share
                 );
-                let command = self.controller.lift_relax(step, reason, error);
+                let command =
+                    self.controller
+                        .lift_relax(input.feedback_mm, force_n, error, step, reason);
                 if matches!(command.mode, Mode::Relax(_)) {
                     self.lift.relaxed(&self.slip);
                 }

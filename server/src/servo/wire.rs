@@ -70,24 +70,19 @@ pub fn session_options(
             )))
         }
     };
-    let lift_margin = match o.lift_margin {
-        None => slip_default.lift_margin,
-        Some(x) if x.is_finite() && (0.0..=1.0).contains(&x) => x,
-        Some(x) => {
-            return Err(Status::invalid_argument(format!(
-                "{field}.lift_margin: {x} (must be in [0, 1])"
-            )))
-        }
+    let share = |v: Option<f64>, name: &str, default: f64| match v {
+        None => Ok(default),
+        Some(x) if x.is_finite() && (0.0..=1.0).contains(&x) => Ok(x),
+        Some(x) => Err(Status::invalid_argument(format!(
+            "{field}.{name}: {x} (must be in [0, 1])"
+        ))),
     };
-    let lift_margin_kept = match o.lift_margin_kept {
-        None => slip_default.lift_margin_kept,
-        Some(x) if x.is_finite() && (0.0..=1.0).contains(&x) => x,
-        Some(x) => {
-            return Err(Status::invalid_argument(format!(
-                "{field}.lift_margin_kept: {x} (must be in [0, 1])"
-            )))
-        }
-    };
+    let lift_margin = share(o.lift_margin, "lift_margin", slip_default.lift_margin)?;
+    let lift_margin_kept = share(
+        o.lift_margin_kept,
+        "lift_margin_kept",
+        slip_default.lift_margin_kept,
+    )?;
     let max_tightenings = match o.max_tightenings {
         None => slip_default.max_tightenings,
         Some(n) if n <= 20 => n,

@@ -134,29 +134,29 @@ pub async fn demo(
             );
         }
         let mut tightened = false;
+        let mut relaxed = Vec::new();
         for (k, (_, answer)) in r.lift.iter().enumerate() {
-            if let Some(a) = answer.as_ref().filter(|a| a.mode == pb::ServoMode::Tighten) {
-                println!(
-                    "tightened at lift frame {} by {:.3} mm: {}",
-                    k + 1,
-                    -a.delta_u_mm,
-                    a.reason
-                );
-                tightened = true;
+            let Some(a) = answer.as_ref() else { continue };
+            let line = format!(
+                "at lift frame {} by {:.3} mm: {}",
+                k + 1,
+                a.delta_u_mm.abs(),
+                a.reason
+            );
+            match a.mode {
+                pb::ServoMode::Tighten => {
+                    println!("tightened {line}");
+                    tightened = true;
+                }
+                pb::ServoMode::Relax => relaxed.push(format!("relaxed {line}")),
+                _ => {}
             }
         }
         if !tightened {
             println!("no tightening in the lift");
         }
-        for (k, (_, answer)) in r.lift.iter().enumerate() {
-            if let Some(a) = answer.as_ref().filter(|a| a.mode == pb::ServoMode::Relax) {
-                println!(
-                    "relaxed at lift frame {} by {:.3} mm: {}",
-                    k + 1,
-                    a.delta_u_mm,
-                    a.reason
-                );
-            }
+        for line in relaxed {
+            println!("{line}");
         }
     }
     println!(

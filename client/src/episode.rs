@@ -46,9 +46,9 @@ pub struct LiftPlan {
 impl Default for LiftPlan {
     fn default() -> Self {
         // 0.6 s in all: 100 ms up, 100 ms at the peak, 100 ms down,
-        // 300 ms at speed (long enough for a grip relaxed as the
-        // acceleration ends to show whether it still holds: the gripper
-        // follows in about 60 ms, a slip runs out in about 100).
+        // 300 ms at speed: several of the gripper's time constants after
+        // the acceleration ends, so that a grip relaxed then shows in the
+        // judged lift whether it still holds (docs/simulator.md).
         Self {
             ramp: 4,
             hold: 4,

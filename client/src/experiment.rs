@@ -370,7 +370,7 @@ fn write_report(
         .chain(std::iter::once("all"))
         .collect();
     let mut md = format!(
-        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with a preload (the arm still, the server raises the grip by its lift margin, 25 %, held while the arm accelerates and returned after it as far as the load has fallen) and the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one. Tightenings count the preload's raise.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
+        "# Grasp experiment\n\nWritten by `phytac-client grasp-experiment` (`--attempts {} --seed {}{}`) on the shipped weights; the simulator judges every grasp (docs/simulator.md, \"The lift, frame by frame\"). Methods: (a) the planner's top candidate by its score S, closed to first contact plus a fixed squeeze, lifted; (b) the same candidate closed to one constant force; (c) Phy-Tac as in the paper: RankGrasps' W_p, the predicted goal, the LQR servo, a blind lift; (d) the service's own path: (c) with a preload (the arm still, the server raises the grip by its lift margin, {:.0} %, held while the arm accelerates and returned after it as far as the load has fallen) and the slip-aware lift (docs/method.md, \"The lift\"); (e) (d) with the simulator's true goal frame instead of the predicted one. Tightenings count the preload's raise.\n\n{} attempts per category and method, seed {}; the same trials (object, candidates, friction, lift, sensor noise) for every method. (b) closes to {force_n:.2} N, the 90th percentile of F_slip under the lift over the library (5 trials an object, drawn apart). (a) squeezes {:.1} mm past first contact. StG: no slide past {:.1} mm and no turn past {:.0}° in the lift; FOSG: StG, undamaged, final force ≤ 1.3·F_slip.\n\n",
         cfg.attempts,
         cfg.seed,
         match (cfg.margin_ablation, cfg.delta_ablation) {
@@ -379,6 +379,11 @@ fn write_report(
             (false, true) => " --delta-ablation",
             (false, false) => "",
         },
+        100.0
+            * cfg
+                .episode
+                .lift_margin
+                .unwrap_or(phytac_server::servo::slip::SlipConfig::default().lift_margin),
         cfg.attempts,
         cfg.seed,
         cfg.squeeze_mm,

@@ -355,7 +355,7 @@ impl ServoState {
     }
 
     /// The lift margin's raise of the grip before any slip: its closing
-    /// step and its reason ("… raised 10 % `when` the lift").
+    /// step and its reason ("… raised `lift_margin` `when` the lift").
     fn anticipatory_raise(&self, force_n: f64, feedback_mm: f64, when: &str) -> (f64, String) {
         let margin = self.slip.lift_margin;
         (

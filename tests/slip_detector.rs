@@ -5,8 +5,11 @@
 //! Prints the latency and false-alarm figures it measured.
 
 use phytac_client::episode::LiftPlan;
+use std::sync::OnceLock;
+
 use phytac_client::sim::{
-    grasp_physics::slip_force,
+    contact::GraspContact,
+    grasp_physics::{slip_force, Load},
     lift::{lift_at_closure, lift_profile, LiftGeometry, LiftParams, LiftState},
     objects::library,
     sensor::{SensorNoise, SensorParams},
@@ -28,6 +31,42 @@ struct Case {
     flagged: Option<usize>,
 }
 
+/// One library object's grasp, as every lift set below starts from it:
+/// the scene, its trial draw and the contact are the same for each ratio,
+/// so they are built once (building them is most of the cost of a set).
+struct Prepared {
+    object: String,
+    seed: u64,
+    contact: GraspContact,
+    load: Load,
+    geometry: LiftGeometry,
+}
+
+/// Every library object's grasp, built once and shared by the tests.
+fn prepared() -> anyhow::Result<&'static [Prepared]> {
+    static PREPARED: OnceLock<Result<Vec<Prepared>, String>> = OnceLock::new();
+    let built = PREPARED.get_or_init(|| {
+        let sensor = SensorParams::default();
+        let mut all = Vec::new();
+        for (i, spec) in library().into_iter().enumerate() {
+            let scene = Scene::new(spec).map_err(|e| e.to_string())?;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+            let Some(trial) = draw_trial(&scene, &mut rng) else {
+                continue;
+            };
+            all.push(Prepared {
+                object: scene.spec.name.clone(),
+                seed: i as u64,
+                contact: scene.contact(&trial.actual, &sensor),
+                load: scene.load(&trial.actual, trial.friction),
+                geometry: LiftGeometry::new(&trial.actual, &scene.spec.center_of_mass),
+            });
+        }
+        Ok(all)
+    });
+    built.as_deref().map_err(|e| anyhow::anyhow!("{e}"))
+}
+
 /// Lifts every library object at `ratio`·F_slip (of the lift's peak) with
 /// a fixed grip, through the default lift plan at peak `accel`, and runs
 /// the detector over the frames.
@@ -37,25 +76,16 @@ fn lifts(ratio: f64, accel: f64) -> anyhow::Result<Vec<Case>> {
     let profile = lift_profile(accel, plan.ramp, plan.hold, plan.coast);
     let config = SlipConfig::default();
     let mut cases = Vec::new();
-    for (i, spec) in library().into_iter().enumerate() {
-        let scene = Scene::new(spec)?;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
-        let Some(trial) = draw_trial(&scene, &mut rng) else {
-            continue;
-        };
-        let contact = scene.contact(&trial.actual, &sensor);
-        let load = scene.load(&trial.actual, trial.friction);
-        let Some((_, f_slip)) = slip_force(&contact, &load, accel, 15.0) else {
+    for grasp in prepared()? {
+        let (contact, load) = (&grasp.contact, &grasp.load);
+        let Some((_, f_slip)) = slip_force(contact, load, accel, 15.0) else {
             continue;
         };
         let closure = contact.closure_for_force(ratio * f_slip);
-        let physics = LiftState::new(
-            LiftParams::default(),
-            LiftGeometry::new(&trial.actual, &scene.spec.center_of_mass),
-        );
-        let mut noise = SensorNoise::new(&sensor, i as u64);
+        let physics = LiftState::new(LiftParams::default(), grasp.geometry);
+        let mut noise = SensorNoise::new(&sensor, grasp.seed);
         let (rest, frames) = lift_at_closure(
-            &contact, closure, &load, &profile, physics, &sensor, &mut noise,
+            contact, closure, load, &profile, physics, &sensor, &mut noise,
         );
         let mut watch = LiftWatch::default();
         watch.closing_frame(&rest.resize(CONTROL.0, CONTROL.1)?, 40.0, 1.0, true);
@@ -66,7 +96,7 @@ fn lifts(ratio: f64, accel: f64) -> anyhow::Result<Vec<Case>> {
             if std::env::var_os("PHYTAC_DEBUG_SLIP").is_some() {
                 println!(
                     "{} {k} {:?} {reading:?} {verdict:?}",
-                    scene.spec.name, frames[k].0
+                    grasp.object, frames[k].0
                 );
             }
             if verdict != SlipVerdict::Holds && flagged.is_none() {
@@ -74,7 +104,7 @@ fn lifts(ratio: f64, accel: f64) -> anyhow::Result<Vec<Case>> {
             }
         }
         cases.push(Case {
-            object: scene.spec.name.clone(),
+            object: grasp.object.clone(),
             onset: frames.iter().position(|(f, _)| f.slipping),
             turned: frames.iter().position(|(f, _)| f.turning),
             flagged,

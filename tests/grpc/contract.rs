@@ -7,9 +7,9 @@
 use phytac_client::inproc::InProcessServer;
 use phytac_e2e::{imprint_pixels as imprint, server_and_client};
 use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 use tonic::{transport::Channel, Code};
+
+use super::common::{assert_serving, open};
 
 fn raw_image(width: u32, height: u32, data: Vec<u8>) -> Option<pb::Image> {
     Some(pb::Image {
@@ -104,47 +104,22 @@ async fn values_that_break_the_models_floats_fail_only_their_own_request() -> an
     server.shutdown().await
 }
 
-/// The servo's gRPC stream with its sender.
-struct Stream {
-    tx: mpsc::Sender<pb::ServoRequest>,
-    rx: tonic::Streaming<pb::ServoCommand>,
-}
-
-async fn open(client: &mut PhytacClient<Channel>, start: pb::ServoStart) -> anyhow::Result<Stream> {
-    let (tx, rx) = mpsc::channel(4);
-    tx.send(pb::ServoRequest {
-        msg: Some(Msg::Start(start)),
-    })
-    .await?;
-    let rx = client
-        .servo_step(ReceiverStream::new(rx))
-        .await?
-        .into_inner();
-    Ok(Stream { tx, rx })
-}
-
-impl Stream {
-    async fn frame(
-        &mut self,
-        step: u64,
-        image: Option<pb::Image>,
-    ) -> Result<pb::ServoCommand, tonic::Status> {
-        let frame = pb::TactileFrame {
+/// A servo frame of `step` with `image`, at 40 mm of feedback.
+fn frame(step: u64, image: Option<pb::Image>) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Frame(pb::TactileFrame {
             step,
             image,
             feedback_mm: 40.0,
             ..Default::default()
-        };
-        self.tx
-            .send(pb::ServoRequest {
-                msg: Some(Msg::Frame(frame)),
-            })
-            .await
-            .map_err(|_| tonic::Status::internal("the test's stream closed"))?;
-        self.rx
-            .message()
-            .await?
-            .ok_or_else(|| tonic::Status::internal("the stream ended with OK and no answer"))
+        })),
+    }
+}
+
+/// The first message of a stream that starts with `start`.
+fn start(start: pb::ServoStart) -> pb::ServoRequest {
+    pb::ServoRequest {
+        msg: Some(Msg::Start(start)),
     }
 }
 
@@ -162,17 +137,19 @@ async fn an_over_size_servo_frame_is_resource_exhausted_and_the_session_goes_on(
         .max_encoding_message_size(64 << 20);
     let mut stream = open(
         &mut client,
-        pb::ServoStart {
+        start(pb::ServoStart {
             goal: raw_image(100, 175, imprint(25.0)),
             ..Default::default()
-        },
+        }),
     )
     .await?;
-    let first = stream.frame(1, raw_image(100, 175, imprint(5.0))).await?;
+    let first = stream
+        .send(frame(1, raw_image(100, 175, imprint(5.0))))
+        .await?;
     let id = first.session_id.clone();
     // 400 × 700 raw RGB: 840 kB, over the 256 kB limit.
     let big = stream
-        .frame(2, raw_image(400, 700, vec![110; 400 * 700 * 3]))
+        .send(frame(2, raw_image(400, 700, vec![110; 400 * 700 * 3])))
         .await;
     assert_refused(
         big,
@@ -181,13 +158,15 @@ async fn an_over_size_servo_frame_is_resource_exhausted_and_the_session_goes_on(
     );
     let mut again = open(
         &mut client,
-        pb::ServoStart {
+        start(pb::ServoStart {
             session_id: id.clone(),
             ..Default::default()
-        },
+        }),
     )
     .await?;
-    let next = again.frame(2, raw_image(100, 175, imprint(6.0))).await?;
+    let next = again
+        .send(frame(2, raw_image(100, 175, imprint(6.0))))
+        .await?;
     assert_eq!((next.session_id.as_str(), next.step), (id.as_str(), 2));
     drop((stream, again));
     server.shutdown().await
@@ -453,16 +432,7 @@ async fn past_the_call_limit_calls_are_shed_and_health_still_answers() -> anyhow
         "{}",
         shed.message()
     );
-    let channel = Channel::from_shared(server.url())?.connect().await?;
-    let health = tonic_health::pb::health_client::HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: String::new(),
-        })
-        .await?;
-    assert_eq!(
-        health.get_ref().status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    assert_serving(Channel::from_shared(server.url())?.connect().await?).await?;
     assert!(slow.await?.is_ok(), "the call in flight is answered");
     assert!(client
         .clone()

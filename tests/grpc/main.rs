@@ -3,6 +3,7 @@
 //! stacks are compiled and linked once for all of them instead of once a
 //! file (each file as its own binary cost about a minute of build).
 
+mod common;
 mod contract;
 mod goal;
 mod metrics;

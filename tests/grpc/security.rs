@@ -9,6 +9,8 @@ use phytac_proto::v1::{self as pb, phytac_client::PhytacClient};
 use rcgen::{BasicConstraints, CertificateParams, IsCa, KeyPair};
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
 
+use super::common::assert_serving;
+
 /// A certificate and its key, PEM.
 struct Pem {
     cert: String,
@@ -197,14 +199,6 @@ async fn the_bearer_token_guards_every_service_but_health() -> anyhow::Result<()
         .get_model_info(pb::GetModelInfoRequest {})
         .await?;
     assert!(!served.get_ref().loaded);
-    let health = tonic_health::pb::health_client::HealthClient::new(channel.clone())
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: String::new(),
-        })
-        .await?;
-    assert_eq!(
-        health.get_ref().status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    assert_serving(channel.clone()).await?;
     server.shutdown().await
 }

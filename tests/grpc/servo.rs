@@ -12,11 +12,11 @@ use phytac_client::inproc::InProcessServer;
 use phytac_client::sim::objects::library;
 use phytac_client::sim::trial::Scene;
 use phytac_e2e::{imprint as frame_image, server_and_client};
+
+use super::common::{open, Stream};
 use phytac_proto::v1::{self as pb, image::Data, phytac_client::PhytacClient, servo_request::Msg};
 use rand::SeedableRng;
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::{transport::Channel, Code, Streaming};
+use tonic::{transport::Channel, Code};
 
 fn start_with_goal() -> pb::ServoRequest {
     pb::ServoRequest {
@@ -44,40 +44,6 @@ fn frame(step: u64, image: Option<pb::Image>, feedback_mm: f64) -> pb::ServoRequ
             feedback_mm,
             ..Default::default()
         })),
-    }
-}
-
-/// An open stream: its sender and its answers.
-struct Stream {
-    tx: mpsc::Sender<pb::ServoRequest>,
-    rx: Streaming<pb::ServoCommand>,
-}
-
-async fn open(
-    client: &mut PhytacClient<Channel>,
-    first: pb::ServoRequest,
-) -> Result<Stream, tonic::Status> {
-    let (tx, rx) = mpsc::channel(8);
-    tx.send(first)
-        .await
-        .map_err(|_| tonic::Status::internal("send"))?;
-    let rx = client
-        .servo_step(ReceiverStream::new(rx))
-        .await?
-        .into_inner();
-    Ok(Stream { tx, rx })
-}
-
-impl Stream {
-    async fn send(&mut self, msg: pb::ServoRequest) -> Result<pb::ServoCommand, tonic::Status> {
-        self.tx
-            .send(msg)
-            .await
-            .map_err(|_| tonic::Status::internal("stream closed"))?;
-        self.rx
-            .message()
-            .await?
-            .ok_or_else(|| tonic::Status::internal("stream ended"))
     }
 }
 
@@ -295,7 +261,7 @@ async fn a_new_stream_takes_a_session_over_from_the_old_one() -> anyhow::Result<
         })),
     };
     let mut new = open(&mut client, take_over).await?;
-    let ended = old.rx.message().await;
+    let ended = old.next().await;
     let status = ended
         .err()
         .ok_or_else(|| anyhow::anyhow!("the old stream went on"))?;

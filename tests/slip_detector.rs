@@ -4,9 +4,9 @@
 //! lift that slips is flagged within 3 frames of the gross slip's onset.
 //! Prints the latency and false-alarm figures it measured.
 
-use phytac_client::episode::LiftPlan;
 use std::sync::OnceLock;
 
+use phytac_client::episode::LiftPlan;
 use phytac_client::sim::{
     contact::GraspContact,
     grasp_physics::{slip_force, Load},

@@ -117,7 +117,7 @@ fn frame(step: u64, image: Option<pb::Image>) -> pb::ServoRequest {
 }
 
 /// The first message of a stream that starts with `start`.
-fn start(start: pb::ServoStart) -> pb::ServoRequest {
+fn start_message(start: pb::ServoStart) -> pb::ServoRequest {
     pb::ServoRequest {
         msg: Some(Msg::Start(start)),
     }
@@ -137,7 +137,7 @@ async fn an_over_size_servo_frame_is_resource_exhausted_and_the_session_goes_on(
         .max_encoding_message_size(64 << 20);
     let mut stream = open(
         &mut client,
-        start(pb::ServoStart {
+        start_message(pb::ServoStart {
             goal: raw_image(100, 175, imprint(25.0)),
             ..Default::default()
         }),
@@ -158,7 +158,7 @@ async fn an_over_size_servo_frame_is_resource_exhausted_and_the_session_goes_on(
     );
     let mut again = open(
         &mut client,
-        start(pb::ServoStart {
+        start_message(pb::ServoStart {
             session_id: id.clone(),
             ..Default::default()
         }),

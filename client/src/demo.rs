@@ -418,6 +418,10 @@ pub async fn servo_eval(
                 .map_or_else(|| "the server's default".to_string(), |m| format!("{m}")),
         ),
     };
+    let lift = match cfg.known_damage_share {
+        Some(share) => format!("{lift}, force limit {share}·the object's damage force"),
+        None => lift,
+    };
     let mut md = format!(
         "# Servo evaluation\n\n{} grasps ({} failed to run), goal {goal}{refresh}, {steps} DDIM steps, lift {lift}, seed {seed}; sensor {}×{}.\n\n",
         results.len(),

@@ -111,6 +111,10 @@ pub struct EpisodeConfig {
     /// ServoOptions.tighten_ratio asked of the server (`None`: its
     /// default).
     pub tighten_ratio: Option<f64>,
+    /// Tell the server a force limit (ServoOptions.max_force_n) of this
+    /// share of the object's damage force, as a robot that knows its
+    /// objects' crush forces would (`None`: no limit sent).
+    pub known_damage_share: Option<f64>,
     /// W_p's δ asked of RankGrasps (the paper's other weights kept);
     /// `None`: the server's default. δ = 1 ranks by the planner's S alone.
     pub rank_delta: Option<f64>,
@@ -151,6 +155,7 @@ impl Default for EpisodeConfig {
             lift_margin: None,
             lift_margin_kept: None,
             tighten_ratio: None,
+            known_damage_share: None,
             rank_delta: None,
             ddim_steps: None,
             goal_samples: None,
@@ -164,14 +169,18 @@ impl Default for EpisodeConfig {
 }
 
 impl EpisodeConfig {
-    /// The servo session's options: the server's defaults but for the
-    /// lift policy.
-    pub fn servo_options(&self) -> pb::ServoOptions {
+    /// The servo session's options for a grasp of `scene`: the server's
+    /// defaults but for the lift policy, what this configuration asks of
+    /// the lift, and the force limit the robot knows.
+    pub fn servo_options(&self, scene: &Scene) -> pb::ServoOptions {
         pb::ServoOptions {
             lift_policy: self.lift_policy as i32,
             lift_margin: self.lift_margin,
             lift_margin_kept: self.lift_margin_kept,
             tighten_ratio: self.tighten_ratio,
+            max_force_n: self
+                .known_damage_share
+                .map(|share| share * scene.spec.damage_force),
             pad: Some(pb::PadGeometry {
                 width_mm: self.sensor.pad_width,
                 height_mm: self.sensor.pad_height,
@@ -963,7 +972,7 @@ async fn goal(
     Ok((
         pb::ServoStart {
             goal: raw(&img),
-            options: Some(cfg.servo_options()),
+            options: Some(cfg.servo_options(scene)),
             ..Default::default()
         },
         img,
@@ -1123,7 +1132,7 @@ impl GoalQuery<'_> {
                 samples: self.cfg.goal_samples,
                 seed: self.seed,
                 open_session: true,
-                session_options: Some(self.cfg.servo_options()),
+                session_options: Some(self.cfg.servo_options(self.scene)),
                 ..Default::default()
             })
             .await

@@ -346,6 +346,11 @@ struct EpisodeArgs {
     /// tightening, as a fraction (default: the server's).
     #[arg(long)]
     tighten_ratio: Option<f64>,
+    /// Send each grasp a force limit (ServoOptions.max_force_n) of this
+    /// share of the object's damage force, as a robot that knows its
+    /// objects' crush forces would (default: none sent).
+    #[arg(long)]
+    known_damage_share: Option<f64>,
     /// PRELOAD frames between HOLD's settling and the lift (0: lift
     /// straight from HOLD; the raise then comes at the lift's first frame).
     #[arg(long, default_value_t = 6)]
@@ -402,6 +407,7 @@ impl EpisodeArgs {
             lift_margin: self.lift_margin,
             lift_margin_kept: self.lift_margin_kept,
             tighten_ratio: self.tighten_ratio,
+            known_damage_share: self.known_damage_share,
             preload_frames: self.preload_frames,
             lift: phytac_client::episode::LiftPlan {
                 coast: self.coast_frames.unwrap_or(d.lift.coast),

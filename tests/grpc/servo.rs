@@ -493,6 +493,20 @@ async fn bad_starts_and_frames_are_invalid_argument_and_the_session_goes_on() ->
         ),
         (
             pb::ServoOptions {
+                max_force_n: Some(0.0),
+                ..Default::default()
+            },
+            "start.options.max_force_n",
+        ),
+        (
+            pb::ServoOptions {
+                max_force_n: Some(f64::INFINITY),
+                ..Default::default()
+            },
+            "start.options.max_force_n",
+        ),
+        (
+            pb::ServoOptions {
                 max_tightenings: Some(21),
                 ..Default::default()
             },
@@ -996,6 +1010,76 @@ async fn a_preload_raises_the_grip_before_the_lift_and_phases_only_go_forward() 
     let id = c.session_id;
     drop(s);
     close(&mut client, id).await?;
+    assert_eq!(live_sessions(&mut client).await?, (0, 0));
+    server.shutdown().await
+}
+
+/// ServoOptions.max_force_n, a force limit the robot knows: the preload's
+/// raise is cut so as not to pass it, none is made at it, and a slip with
+/// the grip at it is ABORT naming the limit.
+#[tokio::test]
+async fn a_known_force_limit_cuts_the_raise_and_a_slip_at_it_is_abort() -> anyhow::Result<()> {
+    use pb::GraspPhase::{Lifting, Preload};
+    let (server, mut client) = server_and_client().await?;
+    let start = |max_force_n: Option<f64>| pb::ServoRequest {
+        msg: Some(Msg::Start(pb::ServoStart {
+            goal: moved_imprint(0.0),
+            options: Some(pb::ServoOptions {
+                max_force_n,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })),
+    };
+    // No limit: the default 25 % raise, at the goal's own force (the
+    // frames are the goal).
+    let mut s = open(&mut client, start(None)).await?;
+    let step = hold(&mut s, 0).await?;
+    let raised = s.send(lift_frame(step + 1, 0.0, 0.0, Preload)).await?;
+    let force = raised.estimated_force_n;
+    assert!(force > 0.0, "{raised:?}");
+    assert!(raised.reason.contains("raised 25 %"), "{}", raised.reason);
+    assert!(!raised.reason.contains("cut"), "{}", raised.reason);
+    close(&mut client, raised.session_id).await?;
+
+    // A limit 10 % above that force: the raise adds 10 %.
+    let mut s = open(&mut client, start(Some(1.1 * force))).await?;
+    let step = hold(&mut s, 0).await?;
+    let cut = s.send(lift_frame(step + 1, 0.0, 0.0, Preload)).await?;
+    assert_eq!(cut.mode(), pb::ServoMode::Tighten, "{cut:?}");
+    assert!(
+        cut.reason.contains("raised 10 %") && cut.reason.contains("cut from 25 %"),
+        "{}",
+        cut.reason
+    );
+    assert!(cut.delta_u_mm < 0.0);
+    close(&mut client, cut.session_id).await?;
+
+    // A limit under it: no raise; the lift's slide cannot be tightened.
+    let mut s = open(&mut client, start(Some(0.9 * force))).await?;
+    let mut step = hold(&mut s, 0).await?;
+    step += 1;
+    let none = s.send(lift_frame(step, 0.0, 0.0, Preload)).await?;
+    assert_eq!(none.mode(), pb::ServoMode::Hold, "{none:?}");
+    assert_eq!(none.delta_u_mm, 0.0);
+    let mut answers = Vec::new();
+    for (k, a) in [0.5, 1.0, 1.5, 2.0, 2.0, 2.0].into_iter().enumerate() {
+        let up = 0.2 * (9.81 + a) + if k >= 3 { 3.0 * (k - 2) as f64 } else { 0.0 };
+        step += 1;
+        answers.push(s.send(lift_frame(step, up, a, Lifting)).await?);
+    }
+    let aborted = answers
+        .iter()
+        .find(|c| c.mode() != pb::ServoMode::Hold)
+        .expect("the slide is answered");
+    assert_eq!(aborted.mode(), pb::ServoMode::Abort, "{aborted:?}");
+    assert!(
+        aborted.reason.contains("slip") && aborted.reason.contains("cannot tighten"),
+        "{}",
+        aborted.reason
+    );
+    assert_eq!(aborted.delta_u_mm, 0.0);
+    close(&mut client, aborted.session_id.clone()).await?;
     assert_eq!(live_sessions(&mut client).await?, (0, 0));
     server.shutdown().await
 }

@@ -23,6 +23,28 @@ pub struct SessionOptions {
     pub max_lift_force_ratio: f64,
     /// The slip detector and the tightening law.
     pub slip: SlipConfig,
+    /// Absolute force limit, N (E_p's estimate), where the robot knows
+    /// one: closing, the anticipatory raise and the tightenings stop at
+    /// it. `None`: only the ratios bound the force.
+    #[serde(default)]
+    pub max_force_n: Option<f64>,
+}
+
+impl SessionOptions {
+    /// The closing servo's force limit for a goal of `goal_force` N: the
+    /// ratio's, or the absolute limit where that is lower.
+    pub fn closing_force_limit_n(&self, goal_force: f64) -> f64 {
+        self.capped(self.max_force_ratio * goal_force)
+    }
+
+    /// The lift's force limit for a goal of `goal_force` N.
+    pub fn lift_force_limit_n(&self, goal_force: f64) -> f64 {
+        self.capped(self.max_lift_force_ratio * goal_force)
+    }
+
+    fn capped(&self, limit: f64) -> f64 {
+        self.max_force_n.map_or(limit, |m| limit.min(m))
+    }
 }
 
 impl Default for SessionOptions {
@@ -36,6 +58,7 @@ impl Default for SessionOptions {
             lift_policy: LiftPolicy::default(),
             max_lift_force_ratio: 2.0,
             slip: SlipConfig::default(),
+            max_force_n: None,
         }
     }
 }

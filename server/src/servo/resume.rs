@@ -25,8 +25,11 @@ use sha2::Sha256;
 use super::state::ServoState;
 use super::SessionOptions;
 
-/// The token format's version.
-pub const TOKEN_VERSION: u8 = 1;
+/// The token format's version. postcard is positional, so a field added
+/// anywhere in [`Payload`] (the session's options and state included)
+/// changes the layout: the version moves with it, and a token of another
+/// version is refused as such instead of being misread.
+pub const TOKEN_VERSION: u8 = 2;
 
 /// Shortest key accepted, bytes: HMAC-SHA256 keys shorter than its output
 /// weaken it.
@@ -90,6 +93,9 @@ pub enum ResumeError {
     /// Not a token of this format, or altered, or signed with another key.
     #[error("start.resume_token: not a valid token of this service (altered, or signed by replicas with another key)")]
     Invalid,
+    /// Of another format version (issued by a replica of another release).
+    #[error("start.resume_token: format version {0}, this replica reads version {TOKEN_VERSION}; resume on replicas of the same release, or start a new session")]
+    OtherVersion(u8),
     /// Larger than any token the server issues.
     #[error("start.resume_token: {0} bytes (at most {MAX_TOKEN_BYTES})")]
     TooLarge(usize),
@@ -163,13 +169,17 @@ pub fn verify(
     if token.len() > MAX_TOKEN_BYTES {
         return Err(ResumeError::TooLarge(token.len()));
     }
-    if token.len() < 1 + MAC_BYTES || token[0] != TOKEN_VERSION {
+    if token.len() < 1 + MAC_BYTES {
         return Err(ResumeError::Invalid);
     }
     let (signed, tag) = token.split_at(token.len() - MAC_BYTES);
     let mut mac = key.mac();
     mac.update(signed);
     mac.verify_slice(tag).map_err(|_| ResumeError::Invalid)?;
+    // Signed, so the version byte is the issuing replica's own.
+    if token[0] != TOKEN_VERSION {
+        return Err(ResumeError::OtherVersion(token[0]));
+    }
     let payload: Payload = postcard::from_bytes(&signed[1..]).map_err(|_| ResumeError::Invalid)?;
     if payload.session_id != session_id {
         return Err(ResumeError::OtherSession);
@@ -211,6 +221,19 @@ mod tests {
 
     fn key(byte: u8) -> ResumeKey {
         ResumeKey::new(&[byte; 32]).expect("key")
+    }
+
+    /// A token a replica of another release signed (its own version byte,
+    /// its own layout) is refused for its version, not misread.
+    #[test]
+    fn a_token_of_another_version_is_refused_for_it() {
+        let mut token = vec![TOKEN_VERSION - 1];
+        token.extend(postcard::to_stdvec(&payload()).expect("encodes"));
+        let mut mac = key(1).mac();
+        mac.update(&token);
+        token.extend_from_slice(&mac.finalize().into_bytes());
+        let refused = verify(&key(1), &token, "abc", "w1", Duration::from_secs(300));
+        assert_eq!(refused, Err(ResumeError::OtherVersion(TOKEN_VERSION - 1)));
     }
 
     /// A token gives back exactly the state it was issued with (bit for

@@ -126,6 +126,10 @@ pub struct FrameAnswer {
     pub slip: Option<SlipReading>,
 }
 
+/// Least share of the force a raise or a tightening adds: below it the
+/// grip is at its force limit.
+const MIN_ADDED_SHARE: f64 = 0.01;
+
 impl ServoState {
     /// Starts servoing toward `goal_latent` = E_p(x̂_s) with the offline
     /// model (A0, B0) of `model` and the session's options.
@@ -140,7 +144,7 @@ impl ServoState {
             hold_window: options.hold_window,
             max_step_mm: options.max_step_mm,
             max_closure_mm: options.max_closure_mm,
-            force_limit_n: options.max_force_ratio * goal_force,
+            force_limit_n: options.closing_force_limit_n(goal_force),
             ..ControllerConfig::default()
         };
         let controller = Controller::new(
@@ -156,7 +160,7 @@ impl ServoState {
             lift: LiftWatch::default(),
             lift_policy: options.lift_policy,
             slip: options.slip,
-            lift_force_limit_n: options.max_lift_force_ratio * goal_force,
+            lift_force_limit_n: options.lift_force_limit_n(goal_force),
         })
     }
 
@@ -274,9 +278,14 @@ impl ServoState {
     fn preload_frame(&mut self, input: &FrameInput<'_>, error: f64, force_n: f64) -> Command {
         let limit = self.lift_force_limit_n;
         let margin = self.slip.lift_margin;
-        let raise =
-            (self.lift_policy == LiftPolicy::SlipAware && margin > 0.0 && !self.lift.preloaded())
-                .then(|| self.anticipatory_raise(force_n, input.feedback_mm, "before"));
+        let raise = if self.lift_policy == LiftPolicy::SlipAware
+            && margin > 0.0
+            && !self.lift.preloaded()
+        {
+            self.anticipatory_raise(force_n, input.feedback_mm, "before")
+        } else {
+            None
+        };
         self.lift
             .preload_frame(input.image, input.feedback_mm, force_n);
         let command =
@@ -326,19 +335,23 @@ impl ServoState {
         let margin = self.slip.lift_margin;
         let (tighten, lost, anticipated) = match verdict {
             SlipVerdict::Holds if first && margin > 0.0 => (
-                Some(self.anticipatory_raise(force_n, input.feedback_mm, "for")),
+                self.anticipatory_raise(force_n, input.feedback_mm, "for"),
                 None,
                 true,
             ),
             SlipVerdict::Holds => (None, None, false),
-            SlipVerdict::Tighten(why) => (
-                Some((
-                    self.tighten_step_mm(force_n, input.feedback_mm, self.slip.tighten_ratio),
-                    why,
-                )),
-                None,
-                false,
-            ),
+            SlipVerdict::Tighten(why) => {
+                let ratio = self.within_limit(force_n, self.slip.tighten_ratio);
+                if ratio < MIN_ADDED_SHARE {
+                    let lost = format!(
+                        "{why}; cannot tighten: estimated force {force_n:.2} N at the lift's limit {limit:.2} N"
+                    );
+                    (None, Some(lost), false)
+                } else {
+                    let step = self.tighten_step_mm(force_n, input.feedback_mm, ratio);
+                    (Some((step, why)), None, false)
+                }
+            }
             SlipVerdict::Lost(why) => (None, Some(why), false),
         };
         let command =
@@ -355,16 +368,45 @@ impl ServoState {
     }
 
     /// The lift margin's raise of the grip before any slip: its closing
-    /// step and its reason ("… raised `lift_margin` `when` the lift").
-    fn anticipatory_raise(&self, force_n: f64, feedback_mm: f64, when: &str) -> (f64, String) {
-        let margin = self.slip.lift_margin;
-        (
+    /// step and its reason ("… raised `lift_margin` `when` the lift"), cut
+    /// so as not to pass the lift's force limit; `None` when the grip is
+    /// at the limit already.
+    fn anticipatory_raise(
+        &self,
+        force_n: f64,
+        feedback_mm: f64,
+        when: &str,
+    ) -> Option<(f64, String)> {
+        let margin = self.within_limit(force_n, self.slip.lift_margin);
+        if margin < MIN_ADDED_SHARE {
+            return None;
+        }
+        let cut = if margin < self.slip.lift_margin {
+            format!(
+                " (cut from {:.0} % at the force limit {:.2} N)",
+                100.0 * self.slip.lift_margin,
+                self.lift_force_limit_n
+            )
+        } else {
+            String::new()
+        };
+        Some((
             self.tighten_step_mm(force_n, feedback_mm, margin),
             format!(
-                "anticipatory: grip raised {:.0} % {when} the lift",
+                "anticipatory: grip raised {:.0} % {when} the lift{cut}",
                 100.0 * margin
             ),
-        )
+        ))
+    }
+
+    /// The share `ratio` of the estimated force `force_n` that a raise or
+    /// a tightening may add without passing the lift's force limit.
+    fn within_limit(&self, force_n: f64, ratio: f64) -> f64 {
+        if force_n > 0.0 && self.lift_force_limit_n.is_finite() {
+            ratio.min(self.lift_force_limit_n / force_n - 1.0).max(0.0)
+        } else {
+            ratio
+        }
     }
 
     /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`]).

@@ -105,7 +105,9 @@ pub const HANDOVER_WAIT: std::time::Duration = std::time::Duration::from_secs(2)
 fn resume_status(e: ResumeError) -> Status {
     match e {
         ResumeError::Expired(_) => Status::not_found(e.to_string()),
-        ResumeError::OtherWeights(_) => Status::failed_precondition(e.to_string()),
+        ResumeError::OtherWeights(_) | ResumeError::OtherVersion(_) => {
+            Status::failed_precondition(e.to_string())
+        }
         _ => Status::invalid_argument(e.to_string()),
     }
 }

@@ -110,6 +110,15 @@ pub fn session_options(
             )
         }
     };
+    let max_force_n = match o.max_force_n {
+        None => None,
+        Some(x) if x.is_finite() && x > 0.0 => Some(x),
+        Some(x) => {
+            return Err(Status::invalid_argument(format!(
+                "{field}.max_force_n: {x} (must be finite and > 0 N)"
+            )))
+        }
+    };
     Ok(SessionOptions {
         hold_threshold: positive(o.hold_threshold, "hold_threshold", d.hold_threshold)?,
         hold_window,
@@ -126,5 +135,6 @@ pub fn session_options(
             pad_mm,
             ..slip_default
         },
+        max_force_n,
     })
 }

@@ -1040,7 +1040,7 @@ async fn a_known_force_limit_cuts_the_raise_and_a_slip_at_it_is_abort() -> anyho
     assert!(force > 0.0, "{raised:?}");
     assert!(raised.reason.contains("raised 25 %"), "{}", raised.reason);
     assert!(!raised.reason.contains("cut"), "{}", raised.reason);
-    close(&mut client, raised.session_id).await?;
+    close(&mut client, raised.session_id.clone()).await?;
 
     // A limit 10 % above that force: the raise adds 10 %.
     let mut s = open(&mut client, start(Some(1.1 * force))).await?;
@@ -1052,7 +1052,13 @@ async fn a_known_force_limit_cuts_the_raise_and_a_slip_at_it_is_abort() -> anyho
         "{}",
         cut.reason
     );
-    assert!(cut.delta_u_mm < 0.0);
+    // The same frames and gripper as the first session's, so the step is
+    // its raise scaled by 10 / 25.
+    let share = cut.delta_u_mm / raised.delta_u_mm;
+    assert!(
+        (share - 0.4).abs() < 1e-6,
+        "{share}: {cut:?} against {raised:?}"
+    );
     close(&mut client, cut.session_id).await?;
 
     // A limit under it: no raise; the lift's slide cannot be tightened.

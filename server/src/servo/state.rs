@@ -348,7 +348,12 @@ impl ServoState {
                     );
                     (None, Some(lost), false)
                 } else {
-                    let step = self.tighten_step_mm(force_n, input.feedback_mm, ratio);
+                    let step = self.tighten_step_mm(
+                        force_n,
+                        input.feedback_mm,
+                        ratio,
+                        self.slip.tighten_ratio,
+                    );
                     (Some((step, why)), None, false)
                 }
             }
@@ -391,7 +396,7 @@ impl ServoState {
             String::new()
         };
         Some((
-            self.tighten_step_mm(force_n, feedback_mm, margin),
+            self.tighten_step_mm(force_n, feedback_mm, margin, self.slip.lift_margin),
             format!(
                 "anticipatory: grip raised {:.0} % {when} the lift{cut}",
                 100.0 * margin
@@ -409,13 +414,22 @@ impl ServoState {
         }
     }
 
-    /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`]).
-    fn tighten_step_mm(&self, force_n: f64, feedback_mm: f64, ratio: f64) -> f64 {
-        self.lift.tighten_step_mm(
+    /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`])
+    /// for adding `ratio` of the force where `requested` was asked: a
+    /// step cut at the force limit is the requested one scaled by the
+    /// cut's share, also where no force-per-closure slope is on record and
+    /// the step is the blind one.
+    fn tighten_step_mm(&self, force_n: f64, feedback_mm: f64, ratio: f64, requested: f64) -> f64 {
+        let full = self.lift.tighten_step_mm(
             force_n,
             feedback_mm,
-            ratio,
+            requested,
             self.controller.config().max_step_mm,
-        )
+        );
+        if requested > 0.0 && ratio < requested {
+            full * ratio / requested
+        } else {
+            full
+        }
     }
 }

@@ -341,20 +341,14 @@ impl ServoState {
             ),
             SlipVerdict::Holds => (None, None, false),
             SlipVerdict::Tighten(why) => {
-                let ratio = self.within_limit(force_n, self.slip.tighten_ratio);
-                if ratio < MIN_ADDED_SHARE {
-                    let lost = format!(
-                        "{why}; cannot tighten: estimated force {force_n:.2} N at the lift's limit {limit:.2} N"
-                    );
-                    (None, Some(lost), false)
-                } else {
-                    let step = self.tighten_step_mm(
-                        force_n,
-                        input.feedback_mm,
-                        ratio,
-                        self.slip.tighten_ratio,
-                    );
-                    (Some((step, why)), None, false)
+                match self.limited_step(force_n, input.feedback_mm, self.slip.tighten_ratio) {
+                    Some((step, _)) => (Some((step, why)), None, false),
+                    None => {
+                        let lost = format!(
+                            "{why}; cannot tighten: estimated force {force_n:.2} N at the lift's limit {limit:.2} N"
+                        );
+                        (None, Some(lost), false)
+                    }
                 }
             }
             SlipVerdict::Lost(why) => (None, Some(why), false),
@@ -382,54 +376,54 @@ impl ServoState {
         feedback_mm: f64,
         when: &str,
     ) -> Option<(f64, String)> {
-        let margin = self.within_limit(force_n, self.slip.lift_margin);
-        if margin < MIN_ADDED_SHARE {
-            return None;
-        }
-        let cut = if margin < self.slip.lift_margin {
+        let requested = self.slip.lift_margin;
+        let (step, share) = self.limited_step(force_n, feedback_mm, requested)?;
+        let cut = if share < requested {
             format!(
                 " (cut from {:.0} % at the force limit {:.2} N)",
-                100.0 * self.slip.lift_margin,
+                100.0 * requested,
                 self.lift_force_limit_n
             )
         } else {
             String::new()
         };
         Some((
-            self.tighten_step_mm(force_n, feedback_mm, margin, self.slip.lift_margin),
+            step,
             format!(
                 "anticipatory: grip raised {:.0} % {when} the lift{cut}",
-                100.0 * margin
+                100.0 * share
             ),
         ))
     }
 
-    /// The share `ratio` of the estimated force `force_n` that a raise or
-    /// a tightening may add without passing the lift's force limit.
-    fn within_limit(&self, force_n: f64, ratio: f64) -> f64 {
-        if force_n > 0.0 && self.lift_force_limit_n.is_finite() {
-            ratio.min(self.lift_force_limit_n / force_n - 1.0).max(0.0)
+    /// The closing step, mm, that adds the share `requested` (> 0) of the
+    /// estimated force `force_n` ([`LiftWatch::tighten_step_mm`]), cut so
+    /// as not to pass the lift's force limit, and the share it adds; `None`
+    /// with the grip at the limit. A cut step is the requested one scaled
+    /// by the cut's share, also where that step is clamped, or blind for
+    /// want of a force-per-closure slope.
+    fn limited_step(&self, force_n: f64, feedback_mm: f64, requested: f64) -> Option<(f64, f64)> {
+        let share = if force_n > 0.0 && self.lift_force_limit_n.is_finite() {
+            requested
+                .min(self.lift_force_limit_n / force_n - 1.0)
+                .max(0.0)
         } else {
-            ratio
+            requested
+        };
+        if share < MIN_ADDED_SHARE {
+            return None;
         }
-    }
-
-    /// One tightening's closing step, mm ([`LiftWatch::tighten_step_mm`])
-    /// for adding `ratio` of the force where `requested` was asked: a
-    /// step cut at the force limit is the requested one scaled by the
-    /// cut's share, also where no force-per-closure slope is on record and
-    /// the step is the blind one.
-    fn tighten_step_mm(&self, force_n: f64, feedback_mm: f64, ratio: f64, requested: f64) -> f64 {
         let full = self.lift.tighten_step_mm(
             force_n,
             feedback_mm,
             requested,
             self.controller.config().max_step_mm,
         );
-        if requested > 0.0 && ratio < requested {
-            full * ratio / requested
+        let step = if share < requested {
+            full * share / requested
         } else {
             full
-        }
+        };
+        Some((step, share))
     }
 }

@@ -1,15 +1,20 @@
 //! Where one ServoStep frame's CPU time goes, in process: image check and
 //! resize, E_p (candle's network and the fast inference path), and the
 //! controller (RLS + Riccati) while closing, and the slip watch (image
-//! registration) while lifting. Prints medians in µs.
+//! registration) while lifting; and the closing law alone with the
+//! fingers' lag modelled and without, on one synthetic approach. Prints
+//! medians in µs.
 //!
 //! `cargo run --release -p phytac-server --example servo_frame_cost`
 
 use std::time::Instant;
 
 use candle_core::Device;
+use nalgebra::DVector;
 use phytac_models::control::ControlModel;
 use phytac_proto::v1 as pb;
+use phytac_server::servo::controller::{Controller, ControllerConfig};
+use phytac_server::servo::rls::RlsConfig;
 use phytac_server::servo::state::{FrameInput, GraspPhase, ServoState};
 use phytac_server::servo::SessionOptions;
 
@@ -93,6 +98,34 @@ fn main() -> anyhow::Result<()> {
             median(t_enc),
             median(t_ctl),
             median(t_lift)
+        );
+    }
+    // The law alone, one step per frame of a lagging approach to a goal
+    // 1.5 mm away (e along B0, so that it can be zeroed), repeated: its
+    // identification and Riccati solve are what the lag model enlarges.
+    let (a0, b0) = (model.config.a0(), model.config.b0());
+    for lag in [2.4, 0.0] {
+        let config = ControllerConfig {
+            finger_lag_frames: lag,
+            ..ControllerConfig::default()
+        };
+        let mut times = Vec::new();
+        for _ in 0..50 {
+            let mut ctrl = Controller::new(&a0, &b0, config, RlsConfig::default())?;
+            let (mut e, mut u, mut v): (DVector<f64>, f64, f64) = (b0.column(0) * 1.5, 40.0, 0.0);
+            for _ in 0..40 {
+                let t0 = Instant::now();
+                let cmd = ctrl.step(&e, u, 1.0);
+                times.push(t0.elapsed().as_secs_f64() * 1e6);
+                v = 0.66 * v + 0.34 * cmd.delta_u_mm;
+                u += v;
+                e += b0.column(0) * v;
+            }
+        }
+        println!(
+            "closing law, finger lag {lag} frames: {:.1} µs a frame (median of {})",
+            median(times.clone()),
+            times.len()
         );
     }
     Ok(())

@@ -2,13 +2,22 @@
 //! LQR gain from the Riccati equation, the step and closure bounds, and the
 //! SERVO → HOLD → SERVO hysteresis, frame by frame.
 //!
+//! A gripper's fingers trail its command (a position servo has a lag, and
+//! in contact its own compliance), so the plant has a state beside the
+//! error: the fingers' motion per frame `v`. The servo models it as
+//! `v_{c+1} = α·v_c + β·Δu_c` (a first-order lag; β < 1 − α where the
+//! contact resists), identified online like B, and regulates `[e; v]`:
+//! it stops commanding before the error is zero when the fingers still on
+//! their way will zero it, and judges HOLD by the error they will settle
+//! at, not the one they pass through.
+//!
 //! Sign convention: `Δu` is an *opening* increment in mm, so closing the
 //! gripper is negative; closure past first contact is `u_contact − u_f`.
 
 use nalgebra::{DMatrix, DVector};
 
 use super::lqr::solve_dare;
-use super::rls::{Rls, RlsConfig};
+use super::rls::{FirstOrderRls, Rls, RlsConfig};
 
 /// What the servo tells the gripper to do.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -52,7 +61,8 @@ pub struct ControllerConfig {
     pub divergence_factor: f64,
     /// Frames before the divergence check applies.
     pub divergence_frames: u64,
-    /// A servo in contact whose |Δu| stays below this, mm, for
+    /// A servo in contact whose fingers move less than this a frame (with
+    /// the lag model; else whose |Δu| stays below it), mm, for
     /// `settle_frames` frames in a row has settled where the goal's
     /// nearest reachable imprint is: HOLD there, as it would in the band.
     pub settle_step_mm: f64,
@@ -65,6 +75,12 @@ pub struct ControllerConfig {
     pub q: f64,
     /// Input weight.
     pub r: f64,
+    /// The fingers' lag before any frame has measured it, frames: the
+    /// time constant of their first-order response to a command (2.4:
+    /// 60 ms at 40 Hz, a small electric gripper). 0: the fingers are taken
+    /// to follow each command within its frame (no lag model; B is then
+    /// identified against the command, not the measured motion).
+    pub finger_lag_frames: f64,
     /// γ of the discounted cost `J = Σ γᶜ (eᵀQe + ΔuᵀRΔu)`, in (0, 1].
     /// One actuator cannot zero an m-dimensional error: with `A = I` the
     /// components no closure changes are uncontrollable at eigenvalue one,
@@ -93,6 +109,7 @@ impl Default for ControllerConfig {
             force_limit_n: f64::INFINITY,
             q: 1.0,
             r: 0.1,
+            finger_lag_frames: 2.4,
             discount: 0.96,
         }
     }
@@ -118,6 +135,13 @@ pub struct Controller {
     rls: Rls,
     k: DMatrix<f64>,
     prev: Option<(DVector<f64>, f64)>,
+    /// The fingers' response `v_{c+1} = α·v_c + β·Δu_c`, refined online;
+    /// `None` without the lag model.
+    fingers: Option<FirstOrderRls>,
+    /// The last closing frame's opening, mm.
+    last_feedback_mm: Option<f64>,
+    /// The fingers' motion at the last closing frame, mm (opening).
+    velocity_mm: f64,
     start_opening_mm: Option<f64>,
     contact_opening_mm: Option<f64>,
     frames_without_contact: u32,
@@ -151,12 +175,16 @@ impl Controller {
         config: ControllerConfig,
         rls: RlsConfig,
     ) -> Result<Self, ControllerError> {
-        let k = discounted_gain(a0, b0, &config)?;
+        let fingers = finger_prior(&config);
+        let k = discounted_gain(a0, b0, fingers.as_ref().map(finger_response), &config)?;
         Ok(Self {
             config,
             rls: Rls::new(a0, b0, rls),
             k,
             prev: None,
+            fingers,
+            last_feedback_mm: None,
+            velocity_mm: 0.0,
             start_opening_mm: None,
             contact_opening_mm: None,
             frames_without_contact: 0,
@@ -273,6 +301,7 @@ impl Controller {
     fn lift_frame_ends(&mut self, feedback_mm: f64, force_n: f64, error: f64) -> Option<Command> {
         self.frames += 1;
         self.prev = None;
+        self.last_feedback_mm = None;
         if let Mode::Abort(_) = self.mode {
             return Some(self.answer(0.0, error));
         }
@@ -307,11 +336,33 @@ impl Controller {
         // bound above keeps the closing finite.
         let contact = self.contact_opening_mm;
         let first = *self.first_error.get_or_insert(d);
+        let velocity = self.last_feedback_mm.map_or(0.0, |f| feedback_mm - f);
+        self.last_feedback_mm = Some(feedback_mm);
         if let Some((e_prev, du_prev)) = self.prev.take() {
-            let du = DVector::from_element(1, du_prev);
-            self.rls.update(&e_prev, &du, e);
+            let one = |x: f64| DVector::from_element(1, x);
+            // With the lag modelled, B is the error's change per mm the
+            // fingers moved, which the feedback measures, and the fingers'
+            // response is identified from the same frames.
+            let moved = if self.fingers.is_some() {
+                velocity
+            } else {
+                du_prev
+            };
+            self.rls.update(&e_prev, &one(moved), e);
+            // A command or a motion below the fingers' resolution tells
+            // nothing of their response, and a β learnt from noise would
+            // scale the gain by its inverse.
+            let excited = du_prev.abs().max(self.velocity_mm.abs()) >= FINGER_EXCITATION_MM;
+            if let Some(fingers) = self.fingers.as_mut().filter(|_| excited) {
+                fingers.update(self.velocity_mm, du_prev, velocity);
+            }
             self.refresh_gain();
         }
+        self.velocity_mm = velocity;
+        // The error once the fingers have ended the motion they are in,
+        // should no further command come: what HOLD is judged by.
+        let settled = self.settled_error(e, velocity);
+        let d_settled = settled.norm();
         if self.frames > self.config.divergence_frames
             && d > self.config.divergence_factor * first.max(self.config.hold_threshold)
         {
@@ -323,7 +374,7 @@ impl Controller {
             return self.answer(0.0, d);
         }
         // Hold logic with hysteresis.
-        if d <= self.config.hold_threshold {
+        if d_settled <= self.config.hold_threshold {
             self.in_band += 1;
         } else {
             self.in_band = 0;
@@ -346,7 +397,7 @@ impl Controller {
         let mut du = if self.mode == Mode::Hold {
             0.0
         } else {
-            -(&self.k * e)[(0, 0)]
+            -(&self.k * self.plant_state(e, velocity))[(0, 0)]
         };
         du = du.clamp(-self.config.max_step_mm, self.config.max_step_mm);
         // A goal this contact cannot reproduce must not be chased by
@@ -370,7 +421,14 @@ impl Controller {
                 du = du.max(-allowed.max(0.0));
             }
         }
-        if self.mode == Mode::Servo && contact.is_some() && du.abs() < self.config.settle_step_mm {
+        // Settled: the fingers are still (with the lag modelled, the gain
+        // answers the frames' noise with steps the fingers filter out), or
+        // the commands are.
+        let moving = if self.fingers.is_some() { velocity } else { du };
+        if self.mode == Mode::Servo
+            && contact.is_some()
+            && moving.abs() < self.config.settle_step_mm
+        {
             self.still += 1;
         } else {
             self.still = 0;
@@ -415,8 +473,37 @@ impl Controller {
         }
     }
 
+    /// The fingers' (α, β) as the gain uses them, when modelled.
+    pub fn finger_response(&self) -> Option<(f64, f64)> {
+        self.fingers.as_ref().map(finger_response)
+    }
+
+    /// The state the gain acts on: `e`, and with the lag model the
+    /// fingers' motion `v` after it.
+    fn plant_state(&self, e: &DVector<f64>, velocity: f64) -> DVector<f64> {
+        match self.fingers {
+            Some(_) => {
+                let mut x = DVector::zeros(e.len() + 1);
+                x.rows_mut(0, e.len()).copy_from(e);
+                x[e.len()] = velocity;
+                x
+            }
+            None => e.clone(),
+        }
+    }
+
+    /// `e` plus what the fingers' motion `v` still carries with no further
+    /// command: `Σ_{k≥1} αᵏ·v = α·v/(1 − α)` more mm through B. O(n).
+    fn settled_error(&self, e: &DVector<f64>, velocity: f64) -> DVector<f64> {
+        match self.finger_response() {
+            Some((alpha, _)) => e + self.rls.b().column(0) * (alpha * velocity / (1.0 - alpha)),
+            None => e.clone(),
+        }
+    }
+
     fn refresh_gain(&mut self) {
-        match discounted_gain(&self.rls.a(), &self.rls.b(), &self.config) {
+        let fingers = self.finger_response();
+        match discounted_gain(&self.rls.a(), &self.rls.b(), fingers, &self.config) {
             Ok(k) => self.k = k,
             Err(_) => self.gain_fallbacks += 1,
         }
@@ -431,18 +518,76 @@ impl Controller {
     }
 }
 
+/// Least command step or finger motion in a frame that identifies the
+/// fingers' response, mm.
+const FINGER_EXCITATION_MM: f64 = 0.02;
+
+/// Largest α the gain takes: a lag of about 20 frames.
+const MAX_FINGER_ALPHA: f64 = 0.95;
+
+/// Least β the gain takes: a finger that barely answers its command.
+const MIN_FINGER_BETA: f64 = 0.02;
+
+/// The fingers' response before any frame: `α = e^(−1/lag)`, and free
+/// fingers that end where commanded (`β = 1 − α`). Refined with a
+/// forgetting of 0.9, so that contact's stiffening shows within a few
+/// frames. `None` without the lag model.
+fn finger_prior(config: &ControllerConfig) -> Option<FirstOrderRls> {
+    let lag = config.finger_lag_frames;
+    if !(lag.is_finite() && lag > 0.0) {
+        return None;
+    }
+    let alpha = (-1.0 / lag).exp().min(MAX_FINGER_ALPHA);
+    Some(FirstOrderRls::new(alpha, 1.0 - alpha, 0.9))
+}
+
+/// (α, β) of an identified finger model, within the bounds the gain
+/// takes.
+fn finger_response(fingers: &FirstOrderRls) -> (f64, f64) {
+    let (alpha, beta) = (fingers.alpha(), fingers.beta());
+    let alpha = if alpha.is_finite() {
+        alpha.clamp(0.0, MAX_FINGER_ALPHA)
+    } else {
+        0.0
+    };
+    let beta = if beta.is_finite() {
+        beta.clamp(MIN_FINGER_BETA, 2.0)
+    } else {
+        1.0
+    };
+    (alpha, beta)
+}
+
 /// K of the discounted LQR: the Riccati equation of (√γ·A, √γ·B), whose
-/// undiscounted cost equals the discounted one of (A, B).
+/// undiscounted cost equals the discounted one of (A, B). With the
+/// fingers' response (α, β) the state is `[e; v]`: `e_{c+1} = A·e_c +
+/// B·v_{c+1}`, `v_{c+1} = α·v_c + β·Δu_c`, the cost on `e` alone. O((n+1)³)
+/// per Riccati iteration.
 fn discounted_gain(
     a: &DMatrix<f64>,
     b: &DMatrix<f64>,
+    fingers: Option<(f64, f64)>,
     config: &ControllerConfig,
 ) -> Result<DMatrix<f64>, super::lqr::RiccatiError> {
     let n = a.nrows();
-    let q = DMatrix::identity(n, n) * config.q;
+    let (a, b, q) = match fingers.filter(|_| b.ncols() == 1) {
+        None => (a.clone(), b.clone(), DMatrix::identity(n, n) * config.q),
+        Some((alpha, beta)) => {
+            let mut aa = DMatrix::zeros(n + 1, n + 1);
+            aa.view_mut((0, 0), (n, n)).copy_from(a);
+            aa.view_mut((0, n), (n, 1)).copy_from(&(b * alpha));
+            aa[(n, n)] = alpha;
+            let mut bb = DMatrix::zeros(n + 1, 1);
+            bb.view_mut((0, 0), (n, 1)).copy_from(&(b * beta));
+            bb[(n, 0)] = beta;
+            let mut q = DMatrix::zeros(n + 1, n + 1);
+            q.view_mut((0, 0), (n, n)).fill_with_identity();
+            (aa, bb, q * config.q)
+        }
+    };
     let r = DMatrix::identity(b.ncols(), b.ncols()) * config.r;
     let g = config.discount.clamp(1e-6, 1.0).sqrt();
-    Ok(solve_dare(&(a * g), &(b * g), &q, &r)?.k)
+    Ok(solve_dare(&(&a * g), &(&b * g), &q, &r)?.k)
 }
 
 #[cfg(test)]
@@ -478,19 +623,30 @@ mod tests {
     #[test]
     fn drives_the_error_into_the_band_and_holds() {
         let (a, b) = plant();
-        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
-            .expect("gain");
-        let cmds = run(&mut ctrl, DVector::from_vec(vec![1.2, 0.6]), &a, &b, 80);
-        let hold = cmds
-            .iter()
-            .position(|c| c.mode == Mode::Hold)
-            .expect("reaches HOLD");
-        // HOLD only after τ frames inside the band.
-        assert!(cmds[hold + 1 - 5..=hold].iter().all(|c| c.error <= 0.15));
-        assert!(cmds[hold..]
-            .iter()
-            .all(|c| c.delta_u_mm == 0.0 && c.mode == Mode::Hold));
-        assert!(cmds.iter().all(|c| c.delta_u_mm.abs() <= 0.2 + 1e-12));
+        // Fingers that follow each command within its frame, and a servo
+        // that takes them so: D itself is what HOLD is judged by.
+        let no_lag = ControllerConfig {
+            finger_lag_frames: 0.0,
+            ..ControllerConfig::default()
+        };
+        // The default servo expects a lag these fingers do not have: it
+        // learns that from the frames and holds in the band all the same.
+        for config in [no_lag, ControllerConfig::default()] {
+            let mut ctrl = Controller::new(&a, &b, config, RlsConfig::default()).expect("gain");
+            let cmds = run(&mut ctrl, DVector::from_vec(vec![1.2, 0.6]), &a, &b, 80);
+            let hold = cmds
+                .iter()
+                .position(|c| c.mode == Mode::Hold)
+                .expect("reaches HOLD");
+            if config.finger_lag_frames == 0.0 {
+                // HOLD only after τ frames inside the band.
+                assert!(cmds[hold + 1 - 5..=hold].iter().all(|c| c.error <= 0.15));
+            }
+            assert!(cmds[hold..]
+                .iter()
+                .all(|c| c.delta_u_mm == 0.0 && c.mode == Mode::Hold && c.error <= 0.15));
+            assert!(cmds.iter().all(|c| c.delta_u_mm.abs() <= 0.2 + 1e-12));
+        }
     }
 
     #[test]
@@ -556,6 +712,91 @@ mod tests {
             Controller::new(&a, &b, undiscounted, RlsConfig::default()),
             Err(ControllerError::Offline(_))
         ));
+    }
+
+    /// A goal-invariant plant behind fingers with a first-order lag:
+    /// `v_{c+1} = α·v_c + β·Δu_c`, the opening moves by v, and
+    /// `e_{c+1} = e_c + B·v_{c+1}`. Runs `frames` frames and then lets the
+    /// fingers come to rest; returns the commands and the error at rest.
+    fn run_lagged(
+        ctrl: &mut Controller,
+        e0: DVector<f64>,
+        b: &DMatrix<f64>,
+        (alpha, beta): (f64, f64),
+        frames: usize,
+    ) -> (Vec<Command>, DVector<f64>) {
+        let (mut e, mut u, mut v) = (e0, 80.0, 0.0);
+        let mut out = Vec::new();
+        for _ in 0..frames {
+            let cmd = ctrl.step(&e, u, 1.0);
+            v = alpha * v + beta * cmd.delta_u_mm;
+            u += v;
+            e += b * DVector::from_element(1, v);
+            out.push(cmd);
+        }
+        // What the fingers still travel once commands stop: α·v/(1 − α).
+        e += b * DVector::from_element(1, alpha * v / (1.0 - alpha));
+        (out, e)
+    }
+
+    #[test]
+    fn a_lagging_gripper_holds_at_the_error_it_settles_at() {
+        // The simulated gripper's lag: a 60 ms time constant at 40 Hz.
+        let lag = ((-0.025f64 / 0.06).exp(), 1.0 - (-0.025f64 / 0.06).exp());
+        let a = DMatrix::identity(3, 3);
+        let b = DMatrix::from_row_slice(3, 1, &[-0.6, -0.5, -0.3]);
+        // A reachable goal 1.5 mm of closing away.
+        let e0: DVector<f64> = b.column(0) * 1.5;
+        let cfg = ControllerConfig {
+            settle_frames: 0,
+            ..ControllerConfig::default()
+        };
+        let mut ctrl = Controller::new(&a, &b, cfg, RlsConfig::default()).expect("gain");
+        let (cmds, at_rest) = run_lagged(&mut ctrl, e0.clone(), &b, lag, 80);
+        let hold = cmds
+            .iter()
+            .position(|c| c.mode == Mode::Hold)
+            .expect("reaches HOLD");
+        assert!(cmds[hold..].iter().all(|c| c.mode == Mode::Hold));
+        // HOLD is judged by the error the fingers settle at: at rest it is
+        // inside the band, with the lag's own parameters identified.
+        assert!(
+            at_rest.norm() <= 0.15,
+            "at rest D = {:.3} after HOLD at frame {hold}",
+            at_rest.norm()
+        );
+        let (alpha, beta) = ctrl.finger_response().expect("modelled");
+        assert!(
+            (alpha - lag.0).abs() < 0.05 && (beta - lag.1).abs() < 0.05,
+            "identified (α, β) = ({alpha:.3}, {beta:.3}), plant ({:.3}, {:.3})",
+            lag.0,
+            lag.1
+        );
+
+        // Without the lag model the same servo, on the same plant, overshoots
+        // the goal: the closure it passes through is past the goal's.
+        let unaware = ControllerConfig {
+            finger_lag_frames: 0.0,
+            ..cfg
+        };
+        let closure = |cmds: &[Command]| {
+            // The most the fingers closed, mm, replaying the lag.
+            let (mut u, mut v, mut most) = (0.0f64, 0.0, 0.0f64);
+            for c in cmds {
+                v = lag.0 * v + lag.1 * c.delta_u_mm;
+                u += v;
+                most = most.max(-u);
+            }
+            most
+        };
+        let mut plain = Controller::new(&a, &b, unaware, RlsConfig::default()).expect("gain");
+        let (plain_cmds, _) = run_lagged(&mut plain, e0, &b, lag, 80);
+        assert!(plain.finger_response().is_none());
+        let (aware, naive) = (closure(&cmds), closure(&plain_cmds));
+        assert!(
+            aware < naive && aware < 1.5 + 0.15,
+            "most closing: lag-aware {aware:.3} mm, lag-unaware {naive:.3} mm, goal 1.5 mm"
+        );
     }
 
     #[test]

@@ -29,7 +29,7 @@ use super::SessionOptions;
 /// anywhere in [`Payload`] (the session's options and state included)
 /// changes the layout: the version moves with it, and a token of another
 /// version is refused as such instead of being misread.
-pub const TOKEN_VERSION: u8 = 2;
+pub const TOKEN_VERSION: u8 = 3;
 
 /// Shortest key accepted, bytes: HMAC-SHA256 keys shorter than its output
 /// weaken it.

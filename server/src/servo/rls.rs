@@ -12,7 +12,7 @@
 //! only regressor, a frame without motion carries no information and
 //! changes nothing.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
 
 /// Settings of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -60,7 +60,12 @@ pub struct Rls {
     p: DMatrix<f64>,
     config: RlsConfig,
     n: usize,
+    /// The last `window` squared prediction errors, online and offline,
+    /// held to single precision: they only decide a reset, and in half
+    /// the bytes they keep a resume token under a kilobyte.
+    #[serde(with = "single_precision")]
     errors_online: Vec<f64>,
+    #[serde(with = "single_precision")]
     errors_offline: Vec<f64>,
     /// Resets so far.
     pub resets: usize,
@@ -182,8 +187,8 @@ impl Rls {
 
     fn push_errors(&mut self, online: f64, offline: f64) {
         let w = self.config.window;
-        self.errors_online.push(online);
-        self.errors_offline.push(offline);
+        self.errors_online.push(f64::from(online as f32));
+        self.errors_offline.push(f64::from(offline as f32));
         if self.errors_online.len() > w {
             self.errors_online.remove(0);
             self.errors_offline.remove(0);
@@ -207,6 +212,96 @@ impl Rls {
         self.errors_online.clear();
         self.errors_offline.clear();
         self.resets += 1;
+    }
+}
+
+/// Serde for values held to single precision: written as `f32`, read
+/// back exactly.
+mod single_precision {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        values
+            .iter()
+            .map(|&v| v as f32)
+            .collect::<Vec<f32>>()
+            .serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<f32>::deserialize(d)?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    }
+}
+
+/// Recursive least squares for a first-order response `y_{c+1} = α·y_c +
+/// β·u_c`: the gripper's fingers (their motion per frame `y`) following
+/// its command steps `u`. Forgetting, a bounded covariance, and a return
+/// to the prior when an estimate is not finite. Eight numbers, so that it
+/// rides in every resume token at little cost. O(1) per update.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FirstOrderRls {
+    theta: [f64; 2],
+    prior: [f64; 2],
+    p: [[f64; 2]; 2],
+    forgetting: f64,
+}
+
+/// Covariance the first-order estimator starts from and returns to (P₀ =
+/// this·I); its trace is kept within ten times that. Its data are steps
+/// of about 0.1 mm, whose squares carry about 0.01 of information a frame:
+/// 25 lets a handful of frames move the prior.
+const FIRST_ORDER_P0: f64 = 25.0;
+
+impl FirstOrderRls {
+    /// Starts from the prior (α, β) with forgetting λ ∈ (0, 1].
+    pub fn new(alpha: f64, beta: f64, forgetting: f64) -> Self {
+        Self {
+            theta: [alpha, beta],
+            prior: [alpha, beta],
+            p: [[FIRST_ORDER_P0, 0.0], [0.0, FIRST_ORDER_P0]],
+            forgetting: forgetting.clamp(1e-3, 1.0),
+        }
+    }
+
+    /// The current α.
+    pub fn alpha(&self) -> f64 {
+        self.theta[0]
+    }
+
+    /// The current β.
+    pub fn beta(&self) -> f64 {
+        self.theta[1]
+    }
+
+    /// One observation (y_c, u_c) → y_{c+1}; non-finite data are ignored
+    /// (returns false).
+    pub fn update(&mut self, y: f64, u: f64, y_next: f64) -> bool {
+        if !(y.is_finite() && u.is_finite() && y_next.is_finite()) {
+            return false;
+        }
+        let phi = Vector2::new(y, u);
+        let p = Matrix2::new(self.p[0][0], self.p[0][1], self.p[1][0], self.p[1][1]);
+        let theta = Vector2::new(self.theta[0], self.theta[1]);
+        let lambda = self.forgetting;
+        let p_phi = p * phi;
+        let gain = p_phi / (lambda + phi.dot(&p_phi));
+        let theta = theta + gain * (y_next - theta.dot(&phi));
+        let p = (p - gain * p_phi.transpose()) / lambda;
+        let p = (p + p.transpose()) * 0.5;
+        self.theta = [theta[0], theta[1]];
+        self.p = [[p[(0, 0)], p[(0, 1)]], [p[(1, 0)], p[(1, 1)]]];
+        let trace = self.p[0][0] + self.p[1][1];
+        let bound = 10.0 * FIRST_ORDER_P0;
+        if !self.theta.iter().all(|t| t.is_finite()) || !trace.is_finite() {
+            *self = Self::new(self.prior[0], self.prior[1], lambda);
+        } else if trace > bound {
+            let s = bound / trace;
+            self.p.iter_mut().flatten().for_each(|v| *v *= s);
+        }
+        true
     }
 }
 
@@ -342,5 +437,33 @@ mod tests {
         let one = DVector::from_vec(vec![1.0]);
         assert!(!rls.update(&nan, &one, &one));
         assert_eq!(rls.a()[(0, 0)], 1.0);
+    }
+
+    #[test]
+    fn a_first_order_response_is_recovered() {
+        // The simulated gripper: a 60 ms lag at 40 Hz, half its command
+        // taken up by the contact's compliance.
+        let (alpha, beta) = (
+            (-0.025f64 / 0.06).exp(),
+            0.5 * (1.0 - (-0.025f64 / 0.06).exp()),
+        );
+        let mut est = FirstOrderRls::new(0.2, 0.8, 0.9);
+        let mut y = 0.0;
+        for c in 0..60 {
+            // A closing staircase with reversals: exciting enough.
+            let u = if (c / 7) % 2 == 0 { -0.2 } else { 0.1 };
+            let next = alpha * y + beta * u;
+            assert!(est.update(y, u, next));
+            y = next;
+        }
+        assert!(
+            (est.alpha() - alpha).abs() < 0.01 && (est.beta() - beta).abs() < 0.01,
+            "({:.4}, {:.4}) against ({alpha:.4}, {beta:.4})",
+            est.alpha(),
+            est.beta()
+        );
+        let before = est;
+        assert!(!est.update(f64::NAN, 0.1, 0.0));
+        assert_eq!(est, before, "a NaN changes nothing");
     }
 }

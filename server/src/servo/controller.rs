@@ -61,8 +61,9 @@ pub struct ControllerConfig {
     pub divergence_factor: f64,
     /// Frames before the divergence check applies.
     pub divergence_frames: u64,
-    /// A servo in contact whose fingers move less than this a frame (with
-    /// the lag model; else whose |Δu| stays below it), mm, for
+    /// A servo in contact whose fingers move less than this a frame, its
+    /// step under half of `max_step_mm` (with the lag model; else whose
+    /// |Δu| stays below it), mm, for
     /// `settle_frames` frames in a row has settled where the goal's
     /// nearest reachable imprint is: HOLD there, as it would in the band.
     pub settle_step_mm: f64,
@@ -421,14 +422,19 @@ impl Controller {
                 du = du.max(-allowed.max(0.0));
             }
         }
-        // Settled: the fingers are still (with the lag modelled, the gain
-        // answers the frames' noise with steps the fingers filter out), or
-        // the commands are.
-        let moving = if self.fingers.is_some() { velocity } else { du };
-        if self.mode == Mode::Servo
-            && contact.is_some()
-            && moving.abs() < self.config.settle_step_mm
-        {
+        // Settled: the fingers are still and the servo is not pressing on
+        // (with the lag modelled, the gain answers the frames' noise with
+        // steps the fingers filter out; fingers held by a stiff contact
+        // barely move while the command still closes hard), or, without
+        // the lag model, the commands are still.
+        let settled = match self.fingers {
+            Some(_) => {
+                velocity.abs() < self.config.settle_step_mm
+                    && du.abs() < 0.5 * self.config.max_step_mm
+            }
+            None => du.abs() < self.config.settle_step_mm,
+        };
+        if self.mode == Mode::Servo && contact.is_some() && settled {
             self.still += 1;
         } else {
             self.still = 0;
@@ -797,6 +803,27 @@ mod tests {
             aware < naive && aware < 1.5 + 0.15,
             "most closing: lag-aware {aware:.3} mm, lag-unaware {naive:.3} mm, goal 1.5 mm"
         );
+    }
+
+    #[test]
+    fn fingers_held_by_a_stiff_contact_are_not_taken_for_settled() {
+        // Fingers that take up a tenth of each command (a contact ten
+        // times the gripper's stiffness): they creep while the servo
+        // closes at its largest step, and the goal is far.
+        let stiff = ((-1.0f64 / 2.4).exp(), 0.1 * (1.0 - (-1.0f64 / 2.4).exp()));
+        let a = DMatrix::identity(3, 3);
+        let b = DMatrix::from_row_slice(3, 1, &[-0.6, -0.5, -0.3]);
+        let e0: DVector<f64> = b.column(0) * 3.0;
+        let mut ctrl = Controller::new(&a, &b, ControllerConfig::default(), RlsConfig::default())
+            .expect("gain");
+        let (cmds, _) = run_lagged(&mut ctrl, e0, &b, stiff, 60);
+        for (i, c) in cmds.iter().enumerate() {
+            assert!(
+                c.mode != Mode::Hold || c.error <= 0.5,
+                "HOLD at frame {i} with D = {:.3}",
+                c.error
+            );
+        }
     }
 
     #[test]

@@ -143,6 +143,9 @@ pub struct Controller {
     last_feedback_mm: Option<f64>,
     /// The fingers' motion at the last closing frame, mm (opening).
     velocity_mm: f64,
+    /// The robot's commanded opening at this frame and at the last one,
+    /// mm, where its frames report it ([`Self::commanded`]).
+    command_mm: (Option<f64>, Option<f64>),
     start_opening_mm: Option<f64>,
     contact_opening_mm: Option<f64>,
     frames_without_contact: u32,
@@ -186,6 +189,7 @@ impl Controller {
             fingers,
             last_feedback_mm: None,
             velocity_mm: 0.0,
+            command_mm: (None, None),
             start_opening_mm: None,
             contact_opening_mm: None,
             frames_without_contact: 0,
@@ -303,6 +307,7 @@ impl Controller {
         self.frames += 1;
         self.prev = None;
         self.last_feedback_mm = None;
+        self.command_mm = (None, None);
         if let Mode::Abort(_) = self.mode {
             return Some(self.answer(0.0, error));
         }
@@ -310,6 +315,15 @@ impl Controller {
         let fault = self.contact_fault(start, feedback_mm, force_n)?;
         self.mode = Mode::Abort(format!("during the lift: {fault}"));
         Some(self.answer(0.0, error))
+    }
+
+    /// Records the robot's own commanded opening for the next frame
+    /// [`Self::step`] serves, mm (`TactileFrame.command_mm`). The fingers'
+    /// response is then identified against the commands the robot sent,
+    /// which may differ from the answers (a gripper that rate-limits or
+    /// clips them); without it, against the answers. O(1).
+    pub fn commanded(&mut self, command_mm: f64) {
+        self.command_mm.0 = Some(command_mm);
     }
 
     /// One frame: the normalised latent error `e`, the gripper's opening
@@ -339,7 +353,15 @@ impl Controller {
         let first = *self.first_error.get_or_insert(d);
         let velocity = self.last_feedback_mm.map_or(0.0, |f| feedback_mm - f);
         self.last_feedback_mm = Some(feedback_mm);
-        if let Some((e_prev, du_prev)) = self.prev.take() {
+        let (command_now, command_before) = self.command_mm;
+        self.command_mm = (None, command_now);
+        if let Some((e_prev, answered)) = self.prev.take() {
+            // The command step the fingers answered to: the robot's own
+            // where its frames report it, else the servo's answer.
+            let du_prev = match (command_now, command_before) {
+                (Some(now), Some(before)) => now - before,
+                _ => answered,
+            };
             let one = |x: f64| DVector::from_element(1, x);
             // With the lag modelled, B is the error's change per mm the
             // fingers moved, which the feedback measures, and the fingers'

@@ -254,6 +254,9 @@ impl ServoState {
         let force_n = model.force_n(z);
         let (command, slip) = match input.phase {
             GraspPhase::Closing => {
+                if let Some(c) = input.command_mm {
+                    self.controller.commanded(c);
+                }
                 let command = self.controller.step(&e, feedback_mm, force_n);
                 let in_contact = self.controller.contact_opening_mm().is_some();
                 self.lift

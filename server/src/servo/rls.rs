@@ -11,6 +11,9 @@
 //! the gain chases a component no closure can change. With `Δu` as the
 //! only regressor, a frame without motion carries no information and
 //! changes nothing.
+//!
+//! [`FirstOrderRls`] is the same estimator for two numbers: how the
+//! gripper's fingers follow its command steps.
 
 use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
 
@@ -61,8 +64,8 @@ pub struct Rls {
     config: RlsConfig,
     n: usize,
     /// The last `window` squared prediction errors, online and offline,
-    /// held to single precision: they only decide a reset, and in half
-    /// the bytes they keep a resume token under a kilobyte.
+    /// held to single precision: they only decide a reset, and every
+    /// resume token carries them, in half the bytes.
     #[serde(with = "single_precision")]
     errors_online: Vec<f64>,
     #[serde(with = "single_precision")]

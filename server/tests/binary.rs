@@ -378,7 +378,7 @@ async fn a_session_resumes_on_another_replica_after_a_kill_9() -> anyhow::Result
         .last()
         .ok_or_else(|| anyhow::anyhow!("no answers"))?
         .clone();
-    // The proto's bound: about a kilobyte closing, 1.2 kB at most lifting.
+    // About a kilobyte, as the proto says: small enough for every answer.
     assert!(!last.resume_token.is_empty() && last.resume_token.len() < 1280);
     a.kill()?;
     a.wait()?;
